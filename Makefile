@@ -1,0 +1,31 @@
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.dolfinx_st_stamp
+PYTEST := -m pytest -q
+
+export OMP_NUM_THREADS=1
+
+.PHONY: setup test test-slow demo lint clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml scripts/install.sh
+	scripts/install.sh $(VENV)
+
+test: setup
+	$(PY) $(PYTEST) -m "not slow"
+	timeout 1500 $(VENV)/bin/mpiexec -n 2 $(PY) -m mpi4py $(PYTEST) -m "not slow" tests
+
+test-slow: setup
+	$(PY) $(PYTEST) -m slow
+
+demo: setup
+	$(PY) demos/demo_geometry_convergence.py
+
+lint: setup
+	$(PY) -m ruff --version >/dev/null 2>&1 || $(PY) -m pip install -q ruff
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf build results .pytest_cache out_*/ *.bp/ dolfinx_st.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -exec rm -rf {} +

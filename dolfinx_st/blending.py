@@ -1,0 +1,83 @@
+"""Blending variants: FE blending (b = 0) and smooth blending (eq. ``eq:def_b_example``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["Blending", "FEBlending", "SmoothBlending", "smooth_blending_function"]
+
+
+def smooth_blending_function(
+    levelset_values: npt.ArrayLike, width: float, smoothness: int
+) -> npt.NDArray[np.float64]:
+    r"""Smooth blending :math:`b(\phi)` of eq. ``eq:def_b_example``.
+
+    .. math::
+        b = 0 \text{ if } |\phi| \le w_b,\quad b = 1 \text{ if } |\phi| > 2 w_b,\quad
+        b = \pi_s\big((|\phi| - w_b)/w_b\big) \text{ else},
+
+    with :math:`\pi_s(x) = 2^{s-1}x^s` for :math:`x \le 1/2` and
+    :math:`1 - 2^{s-1}(1-x)^s` otherwise.
+
+    Args:
+        levelset_values: Values of the exact :math:`\phi`, any shape.
+        width: :math:`w_b > 0`.
+        smoothness: :math:`s \ge 1`.
+
+    Returns:
+        :math:`b \in [0, 1]`, same shape as the input.
+    """
+    x = np.clip((np.abs(np.asarray(levelset_values, dtype=np.float64)) - width) / width, 0.0, 1.0)
+    c = 2.0 ** (smoothness - 1)
+    return np.where(x <= 0.5, c * x**smoothness, 1.0 - c * (1.0 - x) ** smoothness)
+
+
+@dataclass(frozen=True)
+class FEBlending:
+    r"""FE blending: :math:`b \equiv 0`, active cells :math:`\mathcal{T}^\Gamma_{b1}` = cut cells.
+
+    The extension :math:`\mathcal{E}_1` keeps the deformation on the dofs of active cells
+    and sets every other dof to zero (decay within one layer of cells).
+    """
+
+    name: str = "fe"
+
+    def __call__(self, levelset_values: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Return :math:`b = 0` with the shape of ``levelset_values``."""
+        return np.zeros(np.shape(levelset_values))
+
+
+@dataclass(frozen=True)
+class SmoothBlending:
+    r"""Smooth blending :math:`b_2` with width :math:`w_b` and smoothness :math:`s`.
+
+    Active cells :math:`\mathcal{T}^\Gamma_{b2}` are those where :math:`b < 1` at a
+    P^{q_s} node at some time node (plus the cut cells); outside them
+    :math:`\Theta_h = \mathrm{id}` (extension :math:`\mathcal{E}_2`). ``b`` is evaluated
+    from the exact level set, as in the paper's experiments.
+
+    Args:
+        width: :math:`w_b > 0`.
+        smoothness: :math:`s \ge 1`.
+    """
+
+    width: float = 0.1
+    smoothness: int = 4
+    name: str = "smooth"
+
+    def __post_init__(self) -> None:
+        """Validate the parameters."""
+        if not (np.isfinite(self.width) and self.width > 0):
+            raise ValueError(f"smooth blending width w_b must be > 0, got {self.width}")
+        if int(self.smoothness) != self.smoothness or self.smoothness < 1:
+            raise ValueError(f"smooth blending smoothness s must be an integer >= 1, got {self.smoothness}")
+
+    def __call__(self, levelset_values: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Return :math:`b(\\phi)`."""
+        return smooth_blending_function(levelset_values, self.width, int(self.smoothness))
+
+
+Blending = FEBlending | SmoothBlending

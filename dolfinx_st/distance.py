@@ -1,0 +1,214 @@
+r"""The distance kernel: per-node Newton solves for :math:`d_{h,i}` (eq. ``def_dhi``).
+
+For an active cell :math:`T`, a time node :math:`t_i` and a P^{q_s} node :math:`x` of
+:math:`T`, find the :math:`d` of smallest modulus with
+
+.. math::
+    \mathcal{E}_T\phi_{h,i}(x + d\,G_{h,i}(x)) = (1 - b_i(x))\,\phi^{lin}_i(x) + b_i(x)\,\phi_{h,i}(x).
+
+:math:`\mathcal{E}_T\phi_{h,i}` is a polynomial of degree :math:`q_s` in reference
+coordinates, so along the search line it is the polynomial
+:math:`g(d) = \sum_{m \le q_s} c_m d^m` with
+:math:`c_m = \sum_{|\alpha| = m} \partial^\alpha\hat\phi(\hat x)\,\hat w^\alpha/\alpha!`,
+:math:`\hat w = J_T^{-1} G`. The derivatives at the fixed reference nodes are tabulated once;
+the Newton iteration then runs on scalar polynomials for all nodes at once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from mpi4py import MPI
+
+import basix
+
+__all__ = [
+    "DistanceNewtonError",
+    "line_polynomial_coefficients",
+    "solve_distance_reference",
+    "solve_line_polynomials",
+]
+
+
+class DistanceNewtonError(RuntimeError):
+    """Newton for the distance :math:`d_{h,i}` did not converge within the allowed range.
+
+    Raised on every rank. ``failures`` lists ``(global_cell, node, time_node, residual,
+    distance_over_h)`` for the first failing points found on each rank.
+    """
+
+    def __init__(self, failures: list[tuple[int, int, int, float, float]], total: int):
+        """Build the message from the failing points."""
+        self.failures = failures
+        self.total = total
+        lines = [
+            f"  cell {c} (global), node {j}, time node {i}: residual {r:.3e}, |d G|/h = {q:.3g}"
+            for c, j, i, r, q in failures
+        ]
+        super().__init__(
+            f"distance Newton did not converge at {total} node(s) (eq. def_dhi):\n"
+            + "\n".join(lines)
+            + "\nThe mesh is too coarse for the geometry (|d G| must stay below "
+            "max_distance_ratio * h): refine the mesh or the time step, or raise "
+            "max_distance_ratio / max_newton_iterations."
+        )
+
+
+def line_polynomial_coefficients(
+    derivatives: npt.NDArray[np.float64],
+    direction: npt.NDArray[np.float64],
+    alphas: npt.NDArray[np.int64],
+    inverse_factorials: npt.NDArray[np.float64],
+    degree: int,
+) -> npt.NDArray[np.float64]:
+    r"""Coefficients :math:`c_m` of :math:`d \mapsto \hat\phi(\hat x + d\hat w)`.
+
+    Args:
+        derivatives: :math:`\partial^\alpha\hat\phi(\hat x)` per point, shape ``(n, num_derivs)``
+            in basix derivative order.
+        direction: Reference direction :math:`\hat w`, shape ``(n, tdim)``.
+        alphas: Multi-indices, shape ``(num_derivs, tdim)``.
+        inverse_factorials: :math:`1/\alpha!`, shape ``(num_derivs,)``.
+        degree: Polynomial degree :math:`q_s`.
+
+    Returns:
+        Shape ``(n, degree + 1)``, increasing powers of ``d``.
+    """
+    n, tdim = direction.shape
+    powers = np.ones((tdim, degree + 1, n))
+    for p in range(1, degree + 1):
+        powers[:, p] = powers[:, p - 1] * direction.T
+    coeffs = np.zeros((n, degree + 1))
+    for a, alpha in enumerate(alphas):
+        term = derivatives[:, a] * inverse_factorials[a]
+        for k in range(tdim):
+            if alpha[k]:
+                term = term * powers[k, alpha[k]]
+        coeffs[:, int(alpha.sum())] += term
+    return coeffs
+
+
+def solve_line_polynomials(
+    coefficients: npt.NDArray[np.float64],
+    target: npt.NDArray[np.float64],
+    length_scale: npt.NDArray[np.float64],
+    *,
+    max_iterations: int = 20,
+    step_tolerance: float = 1e-10,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    r"""Newton from :math:`d = 0` for :math:`\sum_m c_m d^m = \text{target}`, vectorised.
+
+    A point has converged once its Newton step is below ``step_tolerance * length_scale``;
+    that step is still applied, so the final error is of the order of its square.
+
+    Args:
+        coefficients: Shape ``(n, q + 1)``, increasing powers.
+        target: Right-hand side, shape ``(n,)``.
+        length_scale: Per-point scale for the step test (the search direction times the
+            cell size), shape ``(n,)``.
+        max_iterations: Newton iterations before giving up.
+        step_tolerance: Relative step size that counts as converged.
+
+    Returns:
+        ``(d, converged, residual)``, each of shape ``(n,)``.
+    """
+    n, q1 = coefficients.shape
+    d = np.zeros(n)
+    converged = np.zeros(n, dtype=bool)
+    residual = coefficients[:, 0] - target
+    work = np.flatnonzero(residual != 0.0)
+    converged[residual == 0.0] = True
+    for _ in range(max_iterations):
+        if work.size == 0:
+            break
+        c = coefficients[work]
+        dw = d[work]
+        value = c[:, q1 - 1].copy()
+        slope = np.zeros(work.size)
+        for m in range(q1 - 2, -1, -1):
+            slope = slope * dw + value
+            value = value * dw + c[:, m]
+        g = value - target[work]
+        residual[work] = g
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = -g / slope
+        finite = np.isfinite(step)
+        d[work[finite]] += step[finite]
+        done = finite & (np.abs(step) <= step_tolerance * length_scale[work])
+        converged[work[done]] = True
+        work = work[finite & ~done]
+    c = coefficients
+    value = np.zeros(n)
+    for m in range(q1 - 1, -1, -1):
+        value = value * d + c[:, m]
+    residual = value - target
+    return d, converged, residual
+
+
+def solve_distance_reference(
+    element: basix.finite_element.FiniteElement,
+    dof_values: npt.NDArray[np.float64],
+    reference_point: npt.NDArray[np.float64],
+    reference_direction: npt.NDArray[np.float64],
+    target: float,
+    *,
+    max_iterations: int = 50,
+    tolerance: float = 1e-14,
+) -> float:
+    r"""Scalar reference twin of the kernel, for testing only.
+
+    Newton on :math:`\hat\phi(\hat x + d\hat w) - \text{target}` with basix tabulation at
+    every iterate (no Taylor expansion).
+
+    Args:
+        element: The P^{q_s} basix element.
+        dof_values: Cell dofs of :math:`\phi_{h,i}`, shape ``(num_dofs,)``.
+        reference_point: :math:`\hat x`, shape ``(tdim,)``.
+        reference_direction: :math:`\hat w = J^{-1}G`, shape ``(tdim,)``.
+        target: Right-hand side of eq. ``def_dhi``.
+        max_iterations: Iteration limit.
+        tolerance: Absolute step tolerance.
+
+    Returns:
+        The distance :math:`d`.
+    """
+    d = 0.0
+    tdim = reference_point.size
+    for _ in range(max_iterations):
+        tab = element.tabulate(1, (reference_point + d * reference_direction)[None, :])[:, 0, :, 0]
+        g = float(tab[0] @ dof_values) - target
+        slope = float(sum(reference_direction[k] * (tab[1 + k] @ dof_values) for k in range(tdim)))
+        step = -g / slope
+        d += step
+        if abs(step) < tolerance:
+            break
+    return d
+
+
+def raise_on_failure(
+    comm: MPI.Comm,
+    failed: npt.NDArray[np.bool_],
+    global_cells: npt.NDArray[np.int64],
+    residual: npt.NDArray[np.float64],
+    ratio: npt.NDArray[np.float64],
+) -> None:
+    """Raise :class:`DistanceNewtonError` on every rank if any rank has a failed point.
+
+    Args:
+        comm: Communicator of the mesh.
+        failed: Shape ``(T, nc, nn)``.
+        global_cells: Global indices of the ``nc`` cells.
+        residual: Residuals, shape ``(T, nc, nn)``.
+        ratio: :math:`|d G|/h`, shape ``(T, nc, nn)``.
+    """
+    local = int(failed.sum())
+    total = comm.allreduce(local, op=MPI.SUM)
+    if total == 0:
+        return
+    entries = []
+    for i, c, j in np.argwhere(failed)[:3]:
+        entries.append(
+            (int(global_cells[c]), int(j), int(i), float(residual[i, c, j]), float(ratio[i, c, j]))
+        )
+    gathered = comm.allgather(entries)
+    raise DistanceNewtonError([e for rank in gathered for e in rank][:6], total)

@@ -1,0 +1,254 @@
+r"""Geometry measures: :math:`\mathrm{dist}^*`, the ideal mapping :math:`\Psi` and its distance to :math:`\Theta_h`."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+from mpi4py import MPI
+
+import basix
+
+from dolfinx_st.blending import FEBlending
+from dolfinx_st.levelset import LevelSetCallable, evaluate_levelset
+from dolfinx_st.mapping import SpaceTimeMapping
+from dolfinx_st.reference_geometry import interface_pieces
+from dolfinx_st.space import BackgroundSpace
+
+__all__ = [
+    "GradientCallable",
+    "eoc",
+    "evaluate_vector_field",
+    "geometry_error",
+    "ideal_distance",
+    "mapping_errors",
+    "slab_time_samples",
+]
+
+GradientCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
+
+
+def eoc(errors: npt.ArrayLike, sizes: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    r"""Experimental orders :math:`\log(e_{l-1}/e_l)/\log(h_{l-1}/h_l)`; first entry NaN."""
+    e = np.asarray(errors, dtype=np.float64)
+    h = np.asarray(sizes, dtype=np.float64)
+    out = np.full(e.shape, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[1:] = np.log(e[:-1] / e[1:]) / np.log(h[:-1] / h[1:])
+    return out
+
+
+def slab_time_samples(time_degree: int, num_gauss: int | None = None) -> npt.NDArray[np.float64]:
+    """Reference times for maxima over a slab: both ends and Gauss–Legendre points.
+
+    Args:
+        time_degree: :math:`q_t`; ``num_gauss`` defaults to :math:`q_t + 2`.
+        num_gauss: Number of interior Gauss points.
+
+    Returns:
+        Sorted reference times in [0, 1].
+    """
+    n = time_degree + 2 if num_gauss is None else num_gauss
+    g, _ = np.polynomial.legendre.leggauss(n)
+    return np.concatenate([[0.0], 0.5 * (g + 1.0), [1.0]])
+
+
+def evaluate_vector_field(
+    space: BackgroundSpace,
+    dof_values: npt.NDArray[np.float64],
+    cells: npt.NDArray[np.int32],
+    reference_points: npt.NDArray[np.float64],
+    *,
+    gradient: bool = False,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64] | None]:
+    r"""Evaluate a vector P^{q_s} field (e.g. :math:`D(t)`) at per-cell reference points.
+
+    Args:
+        space: Background space.
+        dof_values: Shape ``(num_dofs, gdim)``.
+        cells: Cell of each point, shape ``(m,)``.
+        reference_points: Shape ``(m, tdim)``.
+        gradient: Also return the physical gradient.
+
+    Returns:
+        ``(values, gradients)`` of shapes ``(m, gdim)`` and ``(m, gdim, gdim)`` (or None).
+    """
+    tdim = space.tdim
+    tab = space.element.tabulate(1 if gradient else 0, reference_points)[..., 0]
+    local = dof_values[space.cell_dofs[cells]]  # (m, ndofs, gdim)
+    values = np.einsum("mk,mkg->mg", tab[0], local)
+    if not gradient:
+        return values, None
+    grad_ref = np.einsum("amk,mkg->mga", tab[1 : tdim + 1], local)  # d D_g / d X_a
+    grads = np.einsum("mga,mai->mgi", grad_ref, space.inverse_jacobians[cells])
+    return values, grads
+
+
+def _interface_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    cell = basix.CellType.interval if tdim == 2 else basix.CellType.triangle
+    return basix.make_quadrature(cell, degree)
+
+
+def geometry_error(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> float:
+    r""":math:`\max_t \mathrm{dist}^*(t) = \max_t \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|`.
+
+    Interface points are the Gauss points of the P1 interface pieces of every owned cell
+    cut at time ``t``; ``t`` runs over ``tau`` (default :func:`slab_time_samples`).
+
+    Args:
+        mapping: A mapping after :meth:`SpaceTimeMapping.update`.
+        levelset: The exact ``phi(x, t)``.
+        tau: Reference times in [0, 1].
+        quadrature_degree: Degree of the interface Gauss rule (default ``2 q_s``).
+
+    Returns:
+        The maximum over all ranks (same value on every rank).
+    """
+    space = mapping.space
+    slab = mapping._require_slab()
+    phi_h = mapping.levelset
+    assert phi_h is not None
+    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
+    rule_points, _ = _interface_rule(space.tdim, quadrature_degree or 2 * space.degree)
+    owned = np.arange(space.num_owned_cells)
+    candidates = owned[mapping.cut_cells[: space.num_owned_cells]]
+    deformation = mapping.deformation_values_at(taus)
+    vertex_values = phi_h.vertex_values_at(taus)[:, candidates]  # (m, nc, nv)
+    worst = 0.0
+    for k, t_ref in enumerate(taus):
+        rows, pieces = interface_pieces(vertex_values[k])
+        if rows.size:
+            edges = pieces[:, 1:] - pieces[:, :1]  # (p, tdim-1, tdim)
+            ref = pieces[:, None, 0] + np.einsum("qs,psk->pqk", rule_points, edges)
+            cells = np.repeat(candidates[rows], rule_points.shape[0])
+            ref = ref.reshape(-1, space.tdim)
+            x = space.push_forward(cells, ref[:, None, :])[:, 0]
+            disp, _ = evaluate_vector_field(space, deformation[k], cells, ref)
+            t = float(slab.to_physical(t_ref))
+            values = evaluate_levelset(levelset, x + disp, t)
+            worst = max(worst, float(np.max(np.abs(values))))
+    return float(space.mesh.comm.allreduce(worst, op=MPI.MAX))
+
+
+def _gradient(
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None,
+    points: npt.NDArray[np.float64],
+    t: float,
+    gdim: int,
+) -> npt.NDArray[np.float64]:
+    if gradient is not None:
+        x = np.zeros((3, points.shape[0]))
+        x[:gdim] = points.T
+        return np.asarray(gradient(x, t), dtype=np.float64)[:gdim].T
+    step = 1e-6
+    grads = np.empty_like(points)
+    for k in range(gdim):
+        e = np.zeros(gdim)
+        e[k] = step
+        grads[:, k] = (
+            evaluate_levelset(levelset, points + e, t) - evaluate_levelset(levelset, points - e, t)
+        ) / (2 * step)
+    return grads
+
+
+def ideal_distance(
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None,
+    points: npt.NDArray[np.float64],
+    t: float,
+    target: npt.NDArray[np.float64],
+    *,
+    max_iterations: int = 30,
+    tolerance: float = 1e-14,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Ideal distance :math:`d(x,t)` of eq. ``ddef`` with :math:`G = \nabla\phi(x,t)`.
+
+    Solves :math:`\phi(x + d\,G(x,t), t) = \text{target}` by Newton from :math:`d = 0`
+    (finite differences for :math:`\nabla\phi` if ``gradient`` is None).
+
+    Args:
+        levelset: Exact ``phi(x, t)``.
+        gradient: Exact ``grad_phi(x, t)`` returning shape ``(gdim, n)``, or None.
+        points: Shape ``(n, gdim)``.
+        t: Physical time.
+        target: :math:`(1-b)\phi^{lin} + b\phi`, shape ``(n,)``.
+        max_iterations: Newton iterations.
+        tolerance: Absolute step tolerance.
+
+    Returns:
+        ``(d, G)`` of shapes ``(n,)`` and ``(n, gdim)``; :math:`\Psi = x + dG`.
+    """
+    gdim = points.shape[1]
+    direction = _gradient(levelset, gradient, points, t, gdim)
+    d = np.zeros(points.shape[0])
+    work = np.arange(points.shape[0])
+    for _ in range(max_iterations):
+        if work.size == 0:
+            break
+        y = points[work] + d[work, None] * direction[work]
+        g = evaluate_levelset(levelset, y, t) - target[work]
+        slope = np.einsum("ng,ng->n", _gradient(levelset, gradient, y, t, gdim), direction[work])
+        step = -g / slope
+        d[work] += step
+        work = work[np.abs(step) > tolerance]
+    return d, direction
+
+
+def mapping_errors(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None = None,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> dict[str, float]:
+    r"""Distances of :math:`\Theta_h` to the ideal mapping on the active cells.
+
+    Theorem ``lemma_diff_Theta_h_Psi_small``: reports
+    ``mapping_error`` :math:`= \|\Theta_h - \Psi\|_\infty`,
+    ``deformation_gradient`` :math:`= \|\nabla(\Theta_h - \mathrm{id})\|_\infty` (Frobenius
+    norm) and ``mapping_time_derivative`` :math:`= \|\partial_t\Theta_h\|_\infty`, maxima over
+    Gauss points of the owned active cells at the reference times ``tau``, over all ranks.
+    """
+    space = mapping.space
+    slab = mapping._require_slab()
+    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
+    cell = space.mesh.topology.cell_type.name
+    ref, _ = basix.make_quadrature(getattr(basix.CellType, cell), quadrature_degree or space.degree + 1)
+    cells_active = mapping.owned_active_cells
+    deformation = mapping.deformation_values_at(taus)
+    stacked = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+    dt_weights = slab.basis_derivative(taus)
+    phi_h = mapping.levelset
+    assert phi_h is not None
+    bary = np.column_stack([1.0 - ref.sum(axis=1), ref])
+    result = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
+    if cells_active.size:
+        cells = np.repeat(cells_active, ref.shape[0])
+        refs = np.tile(ref, (cells_active.size, 1))
+        x = space.push_forward(cells_active, ref).reshape(-1, space.gdim)
+        vertex_values = phi_h.vertex_values_at(taus)[:, cells_active]  # (m, nc, nv)
+        for k, t_ref in enumerate(taus):
+            t = float(slab.to_physical(t_ref))
+            disp, grad = evaluate_vector_field(space, deformation[k], cells, refs, gradient=True)
+            linear = np.einsum("qv,cv->cq", bary, vertex_values[k]).ravel()
+            exact = evaluate_levelset(levelset, x, t)
+            b = np.zeros_like(exact) if isinstance(mapping.blending, FEBlending) else mapping.blending(exact)
+            d, direction = ideal_distance(levelset, gradient, x, t, (1 - b) * linear + b * exact)
+            psi_minus_x = d[:, None] * direction
+            dt_values = np.einsum("i,idg->dg", dt_weights[:, k], stacked)
+            dtheta, _ = evaluate_vector_field(space, dt_values, cells, refs)
+            assert grad is not None
+            result["mapping_error"] = max(result["mapping_error"], float(np.max(np.linalg.norm(disp - psi_minus_x, axis=1))))
+            result["deformation_gradient"] = max(result["deformation_gradient"], float(np.max(np.linalg.norm(grad, axis=(1, 2)))))
+            result["mapping_time_derivative"] = max(result["mapping_time_derivative"], float(np.max(np.linalg.norm(dtheta, axis=1))))
+    comm = space.mesh.comm
+    return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in result.items()}

@@ -1,0 +1,136 @@
+r"""The P1 reference geometry :math:`Q^{lin}`: cut, inside and active cells of a slab."""
+
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+import numpy.typing as npt
+
+from dolfinx_st.levelset import SpaceTimeLevelSet
+from dolfinx_st.slab import roots_in_unit_interval
+
+__all__ = ["classify_cells", "slab_sample_times"]
+
+
+def _nodal_to_bernstein(nodes: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Matrix mapping values at ``nodes`` to Bernstein coefficients on [0, 1]."""
+    q = nodes.size - 1
+    k = np.arange(q + 1)
+    binom = np.array([comb(q, j) for j in k], dtype=np.float64)
+    bernstein_at_nodes = binom[None, :] * nodes[:, None] ** k[None, :] * (1 - nodes[:, None]) ** (q - k)[None, :]
+    return np.linalg.inv(bernstein_at_nodes)
+
+
+def slab_sample_times(levelset: SpaceTimeLevelSet) -> npt.NDArray[np.float64]:
+    r"""Per-cell reference times at which the sign pattern of :math:`\phi^{lin}` is sampled.
+
+    The vertex polynomials :math:`\tau \mapsto \phi^{lin}(v, \tau)` of a cell have constant
+    signs between consecutive roots, so the midpoints of the sub-intervals of [0, 1] cut at
+    all vertex roots, plus both ends, see every sign pattern the cell takes in the slab.
+
+    Returns:
+        Shape ``(num_cells, m)``, sorted per row, in reference time.
+    """
+    values = levelset.vertex_values  # (q+1, nc, nv)
+    q1, nc, nv = values.shape
+    per_vertex = values.transpose(1, 2, 0).reshape(nc * nv, q1)
+    # Bernstein coefficients bound a polynomial on [0, 1]: only a sign-indefinite one can
+    # have a root there, so the eigenvalue solve runs on few vertices.
+    bernstein = per_vertex @ _nodal_to_bernstein(levelset.slab.tau).T
+    maybe = np.flatnonzero(~(np.all(bernstein > 0, axis=1) | np.all(bernstein < 0, axis=1)))
+    roots = np.full((nc * nv, q1 - 1), np.nan)
+    roots[maybe] = roots_in_unit_interval(per_vertex[maybe], levelset.slab.tau)
+    roots = roots.reshape(nc, nv * (q1 - 1))
+    breaks = np.sort(np.concatenate([np.zeros((nc, 1)), roots, np.ones((nc, 1))], axis=1), axis=1)
+    breaks = np.where(np.isnan(breaks), 1.0, breaks)
+    mids = 0.5 * (breaks[:, 1:] + breaks[:, :-1])
+    return np.concatenate([breaks[:, :1], mids, np.ones((nc, 1))], axis=1)
+
+
+def classify_cells(
+    levelset: SpaceTimeLevelSet,
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    r"""Cut cells :math:`\mathcal{T}^\Gamma_{b1}` and cells meeting :math:`\Omega^{lin}(t)`.
+
+    A cell is *cut* in :math:`I_n` if :math:`\partial\Omega^{lin}(t) \cap T \neq \emptyset`
+    for some :math:`t \in I_n`, i.e. its vertex values take both signs (or a zero) at one
+    time; found from the roots of the vertex polynomials, not by sampling. A cell is
+    *inside* (meets :math:`\Omega^{lin}(t)`) if some vertex value is negative at some time.
+
+    Returns:
+        ``(cut, inside)`` boolean masks over all local cells (owned and ghost).
+    """
+    tau = slab_sample_times(levelset)  # (nc, m)
+    nc, m = tau.shape
+    basis = levelset.slab.basis(tau.ravel()).reshape(-1, nc, m)  # (q+1, nc, m)
+    values = np.einsum("icm,icv->cmv", basis, levelset.vertex_values)
+    vmin = values.min(axis=2)
+    vmax = values.max(axis=2)
+    cut = np.any((vmin <= 0.0) & (vmax >= 0.0), axis=1)
+    inside = np.any(vmin < 0.0, axis=1)
+    return cut, inside
+
+
+def _reference_vertices(tdim: int) -> npt.NDArray[np.float64]:
+    return np.vstack([np.zeros(tdim), np.eye(tdim)])
+
+
+def _edges(tdim: int) -> npt.NDArray[np.int64]:
+    nv = tdim + 1
+    return np.array([(a, b) for a in range(nv) for b in range(a + 1, nv)], dtype=np.int64)
+
+
+def interface_pieces(
+    vertex_values: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    r"""Simplices of the interface :math:`\{\phi^{lin} = 0\} \cap T` in reference coordinates.
+
+    :math:`\phi^{lin}` is linear on each cell, so the interface is a segment (2D) or a
+    triangle or quadrilateral (3D, split into two triangles). A vertex with value 0 counts
+    as positive, so no 0/0 occurs.
+
+    Args:
+        vertex_values: :math:`\phi^{lin}` at the cell vertices, shape ``(n, tdim + 1)``.
+
+    Returns:
+        ``(rows, pieces)``: for each piece the row of ``vertex_values`` it comes from,
+        shape ``(m,)``, and its vertices, shape ``(m, tdim, tdim)``.
+    """
+    n, nv = vertex_values.shape
+    tdim = nv - 1
+    ref = _reference_vertices(tdim)
+    edges = _edges(tdim)
+    fa = vertex_values[:, edges[:, 0]]
+    fb = vertex_values[:, edges[:, 1]]
+    crossing = (fa < 0.0) != (fb < 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(crossing, fa / (fa - fb), 0.0)
+    points = ref[edges[:, 0]][None] + s[..., None] * (ref[edges[:, 1]] - ref[edges[:, 0]])[None]
+    ncross = crossing.sum(axis=1)
+    order = np.argsort(~crossing, axis=1, kind="stable")
+    if tdim == 2:
+        rows = np.flatnonzero(ncross == 2)
+        sel = order[rows, :2]
+        pieces = np.take_along_axis(points[rows], sel[..., None], axis=1)
+        return rows, pieces
+    rows3 = np.flatnonzero(ncross == 3)
+    tri = np.take_along_axis(points[rows3], order[rows3, :3, None], axis=1)
+    rows4 = np.flatnonzero(ncross == 4)
+    quad = np.take_along_axis(points[rows4], order[rows4, :4, None], axis=1)
+    if rows4.size:
+        # order the four crossing points cyclically in the interface plane
+        centre = quad.mean(axis=1, keepdims=True)
+        normal = np.linalg.solve(
+            (ref[1:] - ref[0])[None].repeat(rows4.size, 0),
+            (vertex_values[rows4, 1:] - vertex_values[rows4, :1]),
+        )
+        e1 = quad[:, 0] - centre[:, 0]
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(normal, e1)
+        rel = quad - centre
+        angle = np.arctan2(np.einsum("npk,nk->np", rel, e2), np.einsum("npk,nk->np", rel, e1))
+        quad = np.take_along_axis(quad, np.argsort(angle, axis=1)[..., None], axis=1)
+    rows = np.concatenate([rows3, rows4, rows4])
+    pieces = np.concatenate([tri, quad[:, [0, 1, 2]], quad[:, [0, 2, 3]]])
+    return rows, pieces
