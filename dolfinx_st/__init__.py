@@ -1,1 +1,59 @@
-"""dolfinx_st."""
+r"""dolfinx_st: higher-order unfitted space-time geometry for dolfinx.
+
+Implements the parametric space-time mapping of Heimann & Lehrenfeld, *Geometry error
+analysis of a parametric mapping for higher order unfitted space-time methods*.
+
+=====================================  ==========================================
+paper symbol                           where
+=====================================  ==========================================
+:math:`I_n`, :math:`\ell_i`, :math:`t_i`   :class:`TimeSlab`
+:math:`\phi_h`, :math:`\phi^{lin}`         :class:`SpaceTimeLevelSet`
+:math:`\mathcal{T}^\Gamma_{b1}`            :func:`classify_cells` (cut cells)
+:math:`b` (FE / smooth)                    :class:`FEBlending`, :class:`SmoothBlending`
+:math:`P_h^\Gamma`                         :func:`oswald_average`
+:math:`d_{h,i}` (``def_dhi``)              :mod:`dolfinx_st.distance`
+:math:`\Theta_h` (``eq:def:ThehG``)        :class:`SpaceTimeMapping`
+:math:`\mathrm{dist}^*`, :math:`\Psi`      :func:`geometry_error`, :func:`mapping_errors`
+=====================================  ==========================================
+"""
+
+from dolfinx_st.averaging import oswald_average
+from dolfinx_st.blending import FEBlending, SmoothBlending, smooth_blending_function
+from dolfinx_st.cases import Case, available_cases, load_case
+from dolfinx_st.distance import DistanceNewtonError
+from dolfinx_st.errors import eoc, geometry_error, ideal_distance, mapping_errors
+from dolfinx_st.levelset import SpaceTimeLevelSet
+from dolfinx_st.mapping import IdentityMapping, SpaceTimeMapping
+from dolfinx_st.meshes import create_box_mesh, mesh_size
+from dolfinx_st.reference_geometry import classify_cells, interface_pieces
+from dolfinx_st.slab import TimeSlab, time_slabs
+from dolfinx_st.space import BackgroundSpace
+from dolfinx_st.studies import geometry_study
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BackgroundSpace",
+    "Case",
+    "DistanceNewtonError",
+    "FEBlending",
+    "IdentityMapping",
+    "SmoothBlending",
+    "SpaceTimeLevelSet",
+    "SpaceTimeMapping",
+    "TimeSlab",
+    "available_cases",
+    "classify_cells",
+    "create_box_mesh",
+    "eoc",
+    "geometry_error",
+    "geometry_study",
+    "ideal_distance",
+    "interface_pieces",
+    "load_case",
+    "mapping_errors",
+    "mesh_size",
+    "oswald_average",
+    "smooth_blending_function",
+    "time_slabs",
+]

@@ -220,35 +220,42 @@ def mapping_errors(
     """
     space = mapping.space
     slab = mapping._require_slab()
-    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
-    cell = space.mesh.topology.cell_type.name
-    ref, _ = basix.make_quadrature(getattr(basix.CellType, cell), quadrature_degree or space.degree + 1)
-    cells_active = mapping.owned_active_cells
-    deformation = mapping.deformation_values_at(taus)
-    stacked = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
-    dt_weights = slab.basis_derivative(taus)
     phi_h = mapping.levelset
     assert phi_h is not None
-    bary = np.column_stack([1.0 - ref.sum(axis=1), ref])
+    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
+    celltype = getattr(basix.CellType, space.mesh.topology.cell_type.name)
+    ref, _ = basix.make_quadrature(celltype, quadrature_degree or space.degree + 1)
+    cells = mapping.owned_active_cells
     result = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
-    if cells_active.size:
-        cells = np.repeat(cells_active, ref.shape[0])
-        refs = np.tile(ref, (cells_active.size, 1))
-        x = space.push_forward(cells_active, ref).reshape(-1, space.gdim)
-        vertex_values = phi_h.vertex_values_at(taus)[:, cells_active]  # (m, nc, nv)
+    if cells.size:
+        # D_i and grad D_i at the fixed reference points of every active cell, once per slab
+        tab = space.element.tabulate(1, ref)[..., 0]  # (1 + tdim, nq, ndofs)
+        stacked = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+        local = stacked[:, space.cell_dofs[cells]]  # (T, nc, ndofs, gdim)
+        values = np.einsum("qk,tckg->tcqg", tab[0], local, optimize=True)
+        grad_ref = np.einsum("aqk,tckg->tcqga", tab[1:], local, optimize=True)
+        grads = np.einsum("tcqga,cai->tcqgi", grad_ref, space.inverse_jacobians[cells], optimize=True)
+        basis = slab.basis(taus)  # (T, m)
+        basis_dt = slab.basis_derivative(taus)
+        x = space.push_forward(cells, ref).reshape(-1, space.gdim)
+        bary = np.column_stack([1.0 - ref.sum(axis=1), ref])
+        vertex_values = phi_h.vertex_values_at(taus)[:, cells]  # (m, nc, nv)
         for k, t_ref in enumerate(taus):
             t = float(slab.to_physical(t_ref))
-            disp, grad = evaluate_vector_field(space, deformation[k], cells, refs, gradient=True)
+            disp = np.einsum("t,tcqg->cqg", basis[:, k], values).reshape(-1, space.gdim)
+            grad = np.einsum("t,tcqgi->cqgi", basis[:, k], grads)
+            dtheta = np.einsum("t,tcqg->cqg", basis_dt[:, k], values)
             linear = np.einsum("qv,cv->cq", bary, vertex_values[k]).ravel()
             exact = evaluate_levelset(levelset, x, t)
-            b = np.zeros_like(exact) if isinstance(mapping.blending, FEBlending) else mapping.blending(exact)
+            fe = isinstance(mapping.blending, FEBlending)
+            b = np.zeros_like(exact) if fe else mapping.blending(exact)
             d, direction = ideal_distance(levelset, gradient, x, t, (1 - b) * linear + b * exact)
-            psi_minus_x = d[:, None] * direction
-            dt_values = np.einsum("i,idg->dg", dt_weights[:, k], stacked)
-            dtheta, _ = evaluate_vector_field(space, dt_values, cells, refs)
-            assert grad is not None
-            result["mapping_error"] = max(result["mapping_error"], float(np.max(np.linalg.norm(disp - psi_minus_x, axis=1))))
-            result["deformation_gradient"] = max(result["deformation_gradient"], float(np.max(np.linalg.norm(grad, axis=(1, 2)))))
-            result["mapping_time_derivative"] = max(result["mapping_time_derivative"], float(np.max(np.linalg.norm(dtheta, axis=1))))
+            psi_error = np.linalg.norm(disp - d[:, None] * direction, axis=-1)
+            updates = {
+                "mapping_error": np.max(psi_error),
+                "deformation_gradient": np.max(np.sqrt(np.sum(grad**2, axis=(-2, -1)))),
+                "mapping_time_derivative": np.max(np.linalg.norm(dtheta, axis=-1)),
+            }
+            result = {key: max(result[key], float(updates[key])) for key in result}
     comm = space.mesh.comm
     return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in result.items()}

@@ -1,0 +1,121 @@
+r"""Convergence studies over refinement levels: the geometry study (``fig:geom_approx_conv``)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+from mpi4py import MPI
+
+from dolfinx_st.blending import Blending, FEBlending, SmoothBlending
+from dolfinx_st.cases import Case
+from dolfinx_st.errors import eoc, geometry_error, mapping_errors
+from dolfinx_st.mapping import SpaceTimeMapping
+from dolfinx_st.meshes import create_box_mesh
+from dolfinx_st.slab import time_slabs
+
+__all__ = ["geometry_study", "make_blending"]
+
+
+def make_blending(name: str, width: float = 0.1, smoothness: int = 4) -> Blending:
+    """Blending object from its CLI name ``"fe"`` or ``"smooth"``."""
+    if name == "fe":
+        return FEBlending()
+    if name == "smooth":
+        return SmoothBlending(width, smoothness)
+    raise ValueError(f"blending must be 'fe' or 'smooth', got {name!r}")
+
+
+def geometry_study(
+    case: Case,
+    degree: int,
+    levels: Sequence[int],
+    *,
+    comm: MPI.Comm,
+    blending: Blending | None = None,
+    search_direction: Literal["averaged", "cellwise"] = "averaged",
+    mesh_kind: Literal["unstructured", "structured"] = "unstructured",
+    progress: bool = False,
+) -> dict[str, Any]:
+    r"""Geometry error study with :math:`k = q_s = q_t` over all slabs of :math:`[0, T]`.
+
+    Level ``i`` uses :math:`h = h_0 2^{-i}`, :math:`\Delta t = \Delta t_0 2^{-i}`. Per level
+    it records :math:`\max_t \mathrm{dist}^*` (``geometry_error``),
+    :math:`\|\Theta_h - \Psi\|_\infty` (``mapping_error``), :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`, :math:`\|\partial_t\Theta_h\|_\infty`,
+    seconds per stage and distance solves per second.
+
+    Returns:
+        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
+    """
+    blending = FEBlending() if blending is None else blending
+    results: list[dict[str, Any]] = []
+    for level in levels:
+        h = case.mesh_size(level)
+        dt = case.time_step(level)
+        n_slabs = case.num_slabs(level)
+        seconds: dict[str, float] = {}
+        tic = time.perf_counter()
+        mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
+        seconds["mesh"] = time.perf_counter() - tic
+        mapping = SpaceTimeMapping(
+            mesh, degree, degree, blending=blending, search_direction=search_direction
+        )
+        geom = 0.0
+        measures = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
+        solves = 0
+        active = 0
+        wall = time.perf_counter()
+        for slab in time_slabs(case.t_end, n_slabs, degree):
+            mapping.update(case.levelset, slab)
+            for key, value in mapping.timings.items():
+                seconds[key] = seconds.get(key, 0.0) + value
+            solves += mapping.num_distance_solves
+            active = max(active, mapping.owned_active_cells.size)
+            tic = time.perf_counter()
+            geom = max(geom, geometry_error(mapping, case.levelset))
+            seconds["geometry_error"] = seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
+            tic = time.perf_counter()
+            slab_measures = mapping_errors(mapping, case.levelset, case.levelset_gradient)
+            measures = {key: max(measures[key], slab_measures[key]) for key in measures}
+            seconds["mapping_error"] = seconds.get("mapping_error", 0.0) + time.perf_counter() - tic
+            if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
+                print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
+        seconds["total"] = time.perf_counter() - wall + seconds["mesh"]
+        solves = comm.allreduce(solves, op=MPI.SUM)
+        num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
+        distance_seconds = comm.allreduce(seconds["distance"], op=MPI.MAX)
+        results.append(
+            {
+                "level": int(level),
+                "h": h,
+                "dt": dt,
+                "n_slabs": n_slabs,
+                "n_cells": int(num_cells),
+                "n_active_cells": int(comm.allreduce(active, op=MPI.SUM)),
+                "geometry_error": geom,
+                **measures,
+                "distance_solves": int(solves),
+                "distance_solves_per_second": solves / max(distance_seconds, 1e-300),
+                "ranks": comm.size,
+                "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
+            }
+        )
+    errors = [r["geometry_error"] for r in results]
+    sizes = [r["h"] for r in results]
+    for r, rate in zip(results, eoc(errors, sizes), strict=True):
+        r["eoc"] = None if np.isnan(rate) else float(rate)
+    info: dict[str, Any] = {
+        "case": case.name,
+        "k": degree,
+        "blending": blending.name,
+        "search_direction": search_direction,
+        "mesh": mesh_kind,
+        "levels": results,
+    }
+    if isinstance(blending, SmoothBlending):
+        info["wb"] = blending.width
+        info["s"] = blending.smoothness
+    return info
