@@ -17,6 +17,9 @@ paper symbol                           where
 =====================================  ==========================================
 """
 
+# mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack).
+from mpi4py import MPI as _MPI  # noqa: F401  isort: skip
+
 from dolfinx_st.averaging import oswald_average
 from dolfinx_st.blending import FEBlending, SmoothBlending, smooth_blending_function
 from dolfinx_st.cases import Case, available_cases, load_case

@@ -121,10 +121,8 @@ def interface_pieces(
     if rows4.size:
         # order the four crossing points cyclically in the interface plane
         centre = quad.mean(axis=1, keepdims=True)
-        normal = np.linalg.solve(
-            (ref[1:] - ref[0])[None].repeat(rows4.size, 0),
-            (vertex_values[rows4, 1:] - vertex_values[rows4, :1]),
-        )
+        # reference vertices are 0, e_1, e_2, e_3: the gradient of the linear function
+        normal = vertex_values[rows4, 1:] - vertex_values[rows4, :1]
         e1 = quad[:, 0] - centre[:, 0]
         e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
         e2 = np.cross(normal, e1)

@@ -73,7 +73,7 @@ def geometry_study(
             for key, value in mapping.timings.items():
                 seconds[key] = seconds.get(key, 0.0) + value
             solves += mapping.num_distance_solves
-            active = max(active, mapping.owned_active_cells.size)
+            active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
             tic = time.perf_counter()
             geom = max(geom, geometry_error(mapping, case.levelset))
             seconds["geometry_error"] = seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
@@ -94,7 +94,7 @@ def geometry_study(
                 "dt": dt,
                 "n_slabs": n_slabs,
                 "n_cells": int(num_cells),
-                "n_active_cells": int(comm.allreduce(active, op=MPI.SUM)),
+                "n_active_cells": int(active),
                 "geometry_error": geom,
                 **measures,
                 "distance_solves": int(solves),
