@@ -55,8 +55,11 @@ def test_box_mesh_size_and_measure(kind: str, dim: int, h: float) -> None:
 
     # The mesh covers exactly the box: the bounding box of all vertices equals it.
     x = mesh.geometry.x[:, :dim]
-    xmin = comm.allreduce(x.min(axis=0) if x.size else np.full(dim, np.inf), op=MPI.MIN)
-    xmax = comm.allreduce(x.max(axis=0) if x.size else np.full(dim, -np.inf), op=MPI.MAX)
+    local_min = x.min(axis=0) if x.size else np.full(dim, np.inf)
+    local_max = x.max(axis=0) if x.size else np.full(dim, -np.inf)
+    xmin, xmax = np.empty(dim), np.empty(dim)
+    comm.Allreduce(local_min, xmin, op=MPI.MIN)
+    comm.Allreduce(local_max, xmax, op=MPI.MAX)
     np.testing.assert_allclose(xmin, lower, atol=1e-14)
     np.testing.assert_allclose(xmax, upper, atol=1e-14)
 
