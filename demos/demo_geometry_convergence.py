@@ -8,7 +8,8 @@
 # - the space-time mapping $\Theta_h$ of order $k = q_s = q_t$ with smooth blending
 #   ($w_b = 0.1$, $s = 4$) and FE blending;
 # - the geometry error
-#   $$\max_{t} \mathrm{dist}^*(t) = \max_t \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|,$$
+#   $$\max_{t} \mathrm{dist}^*(t)
+#     = \max_t \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|,$$
 #   which converges like $h^{k+1} = \Delta t^{k+1}$ under simultaneous refinement
 #   $h = 0.9\cdot 2^{-i}$, $\Delta t = T\cdot 2^{-i-2}$.
 #

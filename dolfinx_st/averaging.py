@@ -2,10 +2,9 @@ r"""Oswald averaging :math:`P_h^\Gamma` over a set of cells, MPI-aware (sum and 
 
 from __future__ import annotations
 
+import dolfinx
 import numpy as np
 import numpy.typing as npt
-
-import dolfinx
 
 __all__ = ["oswald_average"]
 
@@ -33,7 +32,7 @@ def oswald_average(
         ``(averaged, count)`` of shapes ``(num_dofs, m)`` and ``(num_dofs,)`` (ghosts
         included and up to date).
     """
-    n, num_nodes, m = cell_values.shape
+    m = cell_values.shape[2]
     size = index_map.size_local + index_map.num_ghosts
     accumulated = dolfinx.la.vector(index_map, bs=m + 1)
     data = accumulated.array.reshape(size, m + 1)

@@ -73,10 +73,12 @@ class SmoothBlending:
         if not (np.isfinite(self.width) and self.width > 0):
             raise ValueError(f"smooth blending width w_b must be > 0, got {self.width}")
         if int(self.smoothness) != self.smoothness or self.smoothness < 1:
-            raise ValueError(f"smooth blending smoothness s must be an integer >= 1, got {self.smoothness}")
+            raise ValueError(
+                f"smooth blending smoothness s must be an integer >= 1, got {self.smoothness}"
+            )
 
     def __call__(self, levelset_values: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """Return :math:`b(\\phi)`."""
+        r"""Return :math:`b(\phi)`."""
         return smooth_blending_function(levelset_values, self.width, int(self.smoothness))
 
 

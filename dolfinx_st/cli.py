@@ -40,9 +40,7 @@ def format_geometry_table(info: dict[str, Any]) -> str:
     stages = [k for k in info["levels"][-1]["seconds"] if k != "total"] if info["levels"] else []
     rows.append("seconds per stage: " + ", ".join(stages))
     for r in info["levels"]:
-        rows.append(
-            f"  i={r['level']}: " + " ".join(f"{r['seconds'][k]:.3f}" for k in stages)
-        )
+        rows.append(f"  i={r['level']}: " + " ".join(f"{r['seconds'][k]:.3f}" for k in stages))
     return "\n".join(rows)
 
 
@@ -56,9 +54,7 @@ def _parser() -> argparse.ArgumentParser:
     geo.add_argument("--blending", choices=["fe", "smooth"], default="fe")
     geo.add_argument("--wb", type=float, default=0.1, help="smooth blending width w_b")
     geo.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
-    geo.add_argument(
-        "--search-direction", choices=["averaged", "cellwise"], default="averaged"
-    )
+    geo.add_argument("--search-direction", choices=["averaged", "cellwise"], default="averaged")
     geo.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
     geo.add_argument("--json", help="write the results to this JSON file")
     geo.add_argument("--quiet", action="store_true", help="no progress output")

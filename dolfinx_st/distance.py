@@ -4,7 +4,8 @@ For an active cell :math:`T`, a time node :math:`t_i` and a P^{q_s} node :math:`
 :math:`T`, find the :math:`d` of smallest modulus with
 
 .. math::
-    \mathcal{E}_T\phi_{h,i}(x + d\,G_{h,i}(x)) = (1 - b_i(x))\,\phi^{lin}_i(x) + b_i(x)\,\phi_{h,i}(x).
+    \mathcal{E}_T\phi_{h,i}(x + d\,G_{h,i}(x))
+    = (1 - b_i(x))\,\phi^{lin}_i(x) + b_i(x)\,\phi_{h,i}(x).
 
 :math:`\mathcal{E}_T\phi_{h,i}` is a polynomial of degree :math:`q_s` in reference
 coordinates, so along the search line it is the polynomial
@@ -16,11 +17,11 @@ the Newton iteration then runs on scalar polynomials for all nodes at once.
 
 from __future__ import annotations
 
-import numpy as np
-import numpy.typing as npt
 from mpi4py import MPI
 
 import basix
+import numpy as np
+import numpy.typing as npt
 
 __all__ = [
     "DistanceNewtonError",

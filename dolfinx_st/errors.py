@@ -1,14 +1,14 @@
-r"""Geometry measures: :math:`\mathrm{dist}^*`, the ideal mapping :math:`\Psi` and its distance to :math:`\Theta_h`."""
+r"""Geometry measures: dist*, the ideal mapping Psi, and the distance of Theta_h to Psi."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
-import numpy as np
-import numpy.typing as npt
 from mpi4py import MPI
 
 import basix
+import numpy as np
+import numpy.typing as npt
 
 from dolfinx_st.blending import FEBlending
 from dolfinx_st.levelset import LevelSetCallable, evaluate_levelset
@@ -85,7 +85,9 @@ def evaluate_vector_field(
     return values, grads
 
 
-def _interface_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+def _interface_rule(
+    tdim: int, degree: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     cell = basix.CellType.interval if tdim == 2 else basix.CellType.triangle
     return basix.make_quadrature(cell, degree)
 
@@ -97,7 +99,10 @@ def geometry_error(
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
 ) -> float:
-    r""":math:`\max_t \mathrm{dist}^*(t) = \max_t \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|`.
+    r"""Geometry error :math:`\max_t \mathrm{dist}^*(t)` on the current slab.
+
+    .. math::
+        \mathrm{dist}^*(t) = \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|.
 
     Interface points are the Gauss points of the P1 interface pieces of every owned cell
     cut at time ``t``; ``t`` runs over ``tau`` (default :func:`slab_time_samples`).
@@ -234,7 +239,9 @@ def mapping_errors(
         local = stacked[:, space.cell_dofs[cells]]  # (T, nc, ndofs, gdim)
         values = np.einsum("qk,tckg->tcqg", tab[0], local, optimize=True)
         grad_ref = np.einsum("aqk,tckg->tcqga", tab[1:], local, optimize=True)
-        grads = np.einsum("tcqga,cai->tcqgi", grad_ref, space.inverse_jacobians[cells], optimize=True)
+        grads = np.einsum(
+            "tcqga,cai->tcqgi", grad_ref, space.inverse_jacobians[cells], optimize=True
+        )
         basis = slab.basis(taus)  # (T, m)
         basis_dt = slab.basis_derivative(taus)
         x = space.push_forward(cells, ref).reshape(-1, space.gdim)

@@ -5,10 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from functools import cached_property
 
-import numpy as np
-import numpy.typing as npt
 from mpi4py import MPI
 
+import numpy as np
+import numpy.typing as npt
 from dolfinx import fem
 
 from dolfinx_st.slab import TimeSlab

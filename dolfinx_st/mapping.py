@@ -1,14 +1,13 @@
-r"""The space-time mapping :math:`\Theta_h = \mathrm{id} + \sum_i \ell_i(t) D_i` (``eq:def:ThehG``)."""
+r"""Space-time mapping :math:`\Theta_h = \mathrm{id} + \sum_i \ell_i(t) D_i` (``eq:def:ThehG``)."""
 
 from __future__ import annotations
 
 import time
 from typing import Literal
 
+import dolfinx
 import numpy as np
 import numpy.typing as npt
-
-import dolfinx
 from dolfinx import fem
 
 from dolfinx_st.averaging import oswald_average
@@ -189,7 +188,9 @@ class SpaceTimeMapping:
         if self.search_direction == "averaged":
             stacked = gradient.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
             averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[cells], stacked)
-            search = averaged[space.cell_dofs[cells]].reshape(nc, nn, nt, gdim).transpose(2, 0, 1, 3)
+            search = (
+                averaged[space.cell_dofs[cells]].reshape(nc, nn, nt, gdim).transpose(2, 0, 1, 3)
+            )
         else:
             search = gradient
         direction_ref = np.einsum("ckg,tcjg->tcjk", inv_jac, search)
@@ -280,6 +281,11 @@ class IdentityMapping(SpaceTimeMapping):
         cells: npt.NDArray[np.int32],
         node_blending: npt.NDArray[np.float64],
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        shape = (phi.slab.num_nodes, cells.size, self.space.reference_nodes.shape[0], self.space.gdim)
+        shape = (
+            phi.slab.num_nodes,
+            cells.size,
+            self.space.reference_nodes.shape[0],
+            self.space.gdim,
+        )
         self.distance_values = np.zeros(shape[:3])
         return np.zeros(shape), np.zeros(shape)

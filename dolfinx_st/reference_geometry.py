@@ -18,7 +18,9 @@ def _nodal_to_bernstein(nodes: npt.NDArray[np.float64]) -> npt.NDArray[np.float6
     q = nodes.size - 1
     k = np.arange(q + 1)
     binom = np.array([comb(q, j) for j in k], dtype=np.float64)
-    bernstein_at_nodes = binom[None, :] * nodes[:, None] ** k[None, :] * (1 - nodes[:, None]) ** (q - k)[None, :]
+    bernstein_at_nodes = (
+        binom[None, :] * nodes[:, None] ** k[None, :] * (1 - nodes[:, None]) ** (q - k)[None, :]
+    )
     return np.linalg.inv(bernstein_at_nodes)
 
 
@@ -97,7 +99,7 @@ def interface_pieces(
         ``(rows, pieces)``: for each piece the row of ``vertex_values`` it comes from,
         shape ``(m,)``, and its vertices, shape ``(m, tdim, tdim)``.
     """
-    n, nv = vertex_values.shape
+    nv = vertex_values.shape[1]
     tdim = nv - 1
     ref = _reference_vertices(tdim)
     edges = _edges(tdim)

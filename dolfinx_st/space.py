@@ -5,11 +5,10 @@ from __future__ import annotations
 from functools import cached_property
 from math import comb, factorial
 
-import numpy as np
-import numpy.typing as npt
-
 import basix
 import dolfinx
+import numpy as np
+import numpy.typing as npt
 from dolfinx import fem
 
 from dolfinx_st.meshes import check_simplex_affine
@@ -18,10 +17,10 @@ __all__ = ["BackgroundSpace", "derivative_multi_indices"]
 
 
 def derivative_multi_indices(tdim: int, max_order: int) -> list[tuple[int, ...]]:
-    """Multi-indices alpha in basix's derivative ordering up to ``max_order``.
+    r"""Multi-indices alpha in basix's derivative ordering up to ``max_order``.
 
     Entry ``basix.index(*alpha)`` of ``tabulate(max_order, X)`` holds the derivative
-    :math:`\\partial^\\alpha`.
+    :math:`\partial^\alpha`.
 
     Returns:
         List of length ``comb(max_order + tdim, tdim)``.

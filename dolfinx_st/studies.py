@@ -7,8 +7,9 @@ import time
 from collections.abc import Sequence
 from typing import Any, Literal
 
-import numpy as np
 from mpi4py import MPI
+
+import numpy as np
 
 from dolfinx_st.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.cases import Case
@@ -44,7 +45,8 @@ def geometry_study(
 
     Level ``i`` uses :math:`h = h_0 2^{-i}`, :math:`\Delta t = \Delta t_0 2^{-i}`. Per level
     it records :math:`\max_t \mathrm{dist}^*` (``geometry_error``),
-    :math:`\|\Theta_h - \Psi\|_\infty` (``mapping_error``), :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`, :math:`\|\partial_t\Theta_h\|_\infty`,
+    :math:`\|\Theta_h - \Psi\|_\infty` (``mapping_error``),
+    :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`, :math:`\|\partial_t\Theta_h\|_\infty`,
     seconds per stage and distance solves per second.
 
     Returns:
@@ -64,7 +66,11 @@ def geometry_study(
             mesh, degree, degree, blending=blending, search_direction=search_direction
         )
         geom = 0.0
-        measures = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
+        measures = {
+            "mapping_error": 0.0,
+            "deformation_gradient": 0.0,
+            "mapping_time_derivative": 0.0,
+        }
         solves = 0
         active = 0
         wall = time.perf_counter()
@@ -76,7 +82,9 @@ def geometry_study(
             active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
             tic = time.perf_counter()
             geom = max(geom, geometry_error(mapping, case.levelset))
-            seconds["geometry_error"] = seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
+            seconds["geometry_error"] = (
+                seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
+            )
             tic = time.perf_counter()
             slab_measures = mapping_errors(mapping, case.levelset, case.levelset_gradient)
             measures = {key: max(measures[key], slab_measures[key]) for key in measures}

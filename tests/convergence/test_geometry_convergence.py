@@ -1,8 +1,9 @@
 """Slow tier: fitted convergence rates of the geometry error (paper fig. geom_approx_conv)."""
 
+from mpi4py import MPI
+
 import numpy as np
 import pytest
-from mpi4py import MPI
 
 from dolfinx_st import FEBlending, SmoothBlending, geometry_study, load_case
 
