@@ -92,30 +92,14 @@ def _interface_rule(
     return basix.make_quadrature(cell, degree)
 
 
-def geometry_error(
+def _geometry_error_local(
     mapping: SpaceTimeMapping,
     levelset: LevelSetCallable,
     *,
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
 ) -> float:
-    r"""Geometry error :math:`\max_t \mathrm{dist}^*(t)` on the current slab.
-
-    .. math::
-        \mathrm{dist}^*(t) = \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|.
-
-    Interface points are the Gauss points of the P1 interface pieces of every owned cell
-    cut at time ``t``; ``t`` runs over ``tau`` (default :func:`slab_time_samples`).
-
-    Args:
-        mapping: A mapping after :meth:`SpaceTimeMapping.update`.
-        levelset: The exact ``phi(x, t)``.
-        tau: Reference times in [0, 1].
-        quadrature_degree: Degree of the interface Gauss rule (default ``2 q_s``).
-
-    Returns:
-        The maximum over all ranks (same value on every rank).
-    """
+    """Rank-local part of :func:`geometry_error`."""
     space = mapping.space
     slab = mapping._require_slab()
     phi_h = mapping.levelset
@@ -139,7 +123,7 @@ def geometry_error(
             t = float(slab.to_physical(t_ref))
             values = evaluate_levelset(levelset, x + disp, t)
             worst = max(worst, float(np.max(np.abs(values))))
-    return float(space.mesh.comm.allreduce(worst, op=MPI.MAX))
+    return worst
 
 
 def _gradient(
@@ -207,7 +191,7 @@ def ideal_distance(
     return d, direction
 
 
-def mapping_errors(
+def _mapping_errors_local(
     mapping: SpaceTimeMapping,
     levelset: LevelSetCallable,
     gradient: GradientCallable | None = None,
@@ -215,14 +199,7 @@ def mapping_errors(
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
 ) -> dict[str, float]:
-    r"""Distances of :math:`\Theta_h` to the ideal mapping on the active cells.
-
-    Theorem ``lemma_diff_Theta_h_Psi_small``: reports
-    ``mapping_error`` :math:`= \|\Theta_h - \Psi\|_\infty`,
-    ``deformation_gradient`` :math:`= \|\nabla(\Theta_h - \mathrm{id})\|_\infty` (Frobenius
-    norm) and ``mapping_time_derivative`` :math:`= \|\partial_t\Theta_h\|_\infty`, maxima over
-    Gauss points of the owned active cells at the reference times ``tau``, over all ranks.
-    """
+    """Rank-local part of :func:`mapping_errors`."""
     space = mapping.space
     slab = mapping._require_slab()
     phi_h = mapping.levelset
@@ -264,5 +241,87 @@ def mapping_errors(
                 "mapping_time_derivative": np.max(np.linalg.norm(dtheta, axis=-1)),
             }
             result = {key: max(result[key], float(updates[key])) for key in result}
-    comm = space.mesh.comm
-    return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in result.items()}
+    return result
+
+
+def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
+    """Run a local computation; if it raises ValueError on one rank, raise on every rank."""
+    try:
+        value: T | None = compute()
+        message = None
+    except ValueError as error:
+        value, message = None, str(error)
+    messages = [m for m in comm.allgather(message) if m is not None]
+    if messages:
+        raise ValueError(messages[0])
+    assert value is not None
+    return value
+
+
+def geometry_error(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> float:
+    r"""Geometry error :math:`\max_t \mathrm{dist}^*(t)` on the current slab.
+
+    .. math::
+        \mathrm{dist}^*(t) = \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|.
+
+    Interface points are the Gauss points of the P1 interface pieces of every owned cell
+    cut at time ``t``; ``t`` runs over ``tau`` (default :func:`slab_time_samples`).
+
+    Args:
+        mapping: A mapping after :meth:`SpaceTimeMapping.update`.
+        levelset: The exact ``phi(x, t)``.
+        tau: Reference times in [0, 1].
+        quadrature_degree: Degree of the interface Gauss rule (default ``2 q_s``).
+
+    Returns:
+        The maximum over all ranks (same value on every rank).
+
+    Raises:
+        ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
+    """
+    comm = mapping.mesh.comm
+    worst = _on_every_rank(
+        comm,
+        lambda: _geometry_error_local(
+            mapping, levelset, tau=tau, quadrature_degree=quadrature_degree
+        ),
+    )
+    return float(comm.allreduce(worst, op=MPI.MAX))
+
+
+def mapping_errors(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None = None,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> dict[str, float]:
+    r"""Distances of :math:`\Theta_h` to the ideal mapping :math:`\Psi` on the active cells.
+
+    Theorem ``lemma_diff_Theta_h_Psi_small``: ``mapping_error``
+    :math:`= \|\Theta_h - \Psi\|_\infty` (Euclidean norm pointwise),
+    ``deformation_gradient`` :math:`= \|\nabla(\Theta_h - \mathrm{id})\|_\infty` (Frobenius
+    norm) and ``mapping_time_derivative`` :math:`= \|\partial_t\Theta_h\|_\infty`: maxima
+    over the Gauss points (degree ``q_s + 1`` by default) of the owned active cells at the
+    reference times ``tau`` (default :func:`slab_time_samples`), over all ranks. :math:`\Psi`
+    comes from :func:`ideal_distance` with the exact level set (and ``gradient``, or finite
+    differences).
+
+    Raises:
+        ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
+    """
+    comm = mapping.mesh.comm
+    local = _on_every_rank(
+        comm,
+        lambda: _mapping_errors_local(
+            mapping, levelset, gradient, tau=tau, quadrature_degree=quadrature_degree
+        ),
+    )
+    return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in local.items()}

@@ -52,15 +52,19 @@ def evaluate_levelset(
             "array of shape (n,) for x of shape (3, n)"
         )
     values = values.reshape(n)
-    bad = int(not np.all(np.isfinite(values)))
+    raise_if_any(comm, not np.all(np.isfinite(values)), name, t)
+    return values
+
+
+def raise_if_any(comm: MPI.Comm | None, bad: bool, name: str, t: float) -> None:
+    """Raise the non-finite-value error on every rank of ``comm`` if ``bad`` on one of them."""
     if comm is not None:
-        bad = comm.allreduce(bad, op=MPI.MAX)
+        bad = bool(comm.allreduce(int(bad), op=MPI.MAX))
     if bad:
         raise ValueError(
             f"{name}(x, t) returned NaN or inf at t={t}; check the callable for divisions "
             "by zero or values outside its domain on the background mesh"
         )
-    return values
 
 
 class SpaceTimeLevelSet:

@@ -129,10 +129,11 @@ class SpaceTimeMapping:
         cut, inside = classify_cells(phi)
         if isinstance(self.blending, FEBlending):
             active = cut
-            node_blending = np.zeros((slab.num_nodes, space.num_cells, space.cell_dofs.shape[1]))
+            dof_blending = None
         else:
-            node_blending = self.blending(phi.cell_values)  # (T, nc, nn)
-            active = cut | np.any(node_blending < 1.0, axis=(0, 2))
+            dof_blending = self.blending(phi.nodal_values)  # b_i at the P^{q_s} nodes
+            near = np.any(dof_blending < 1.0, axis=0)
+            active = cut | np.any(near[space.cell_dofs], axis=1)
         self.cut_cells = cut
         self.inside_cells = inside
         self.active_cells = active
@@ -140,7 +141,7 @@ class SpaceTimeMapping:
         timings["active_cells"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
-        displacement, search = self._cell_displacements(phi, owned_active, node_blending)
+        displacement, search = self._cell_displacements(phi, owned_active, dof_blending)
         timings["distance"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -167,7 +168,7 @@ class SpaceTimeMapping:
         self,
         phi: SpaceTimeLevelSet,
         cells: npt.NDArray[np.int32],
-        node_blending: npt.NDArray[np.float64],
+        dof_blending: npt.NDArray[np.float64] | None,
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         r"""Per-cell :math:`d_{h,i}G_{h,i}` at the P^{q_s} nodes of ``cells``.
 
@@ -196,8 +197,11 @@ class SpaceTimeMapping:
         direction_ref = np.einsum("ckg,tcjg->tcjk", inv_jac, search)
         vertex_values = phi.vertex_values[:, cells, :]  # (T, nc, tdim+1)
         linear = np.einsum("jv,tcv->tcj", space.node_barycentric, vertex_values)
-        b = node_blending[:, cells, :]
-        target = (1.0 - b) * linear + b * derivs[..., 0]
+        if dof_blending is None:
+            target = linear
+        else:
+            b = dof_blending[:, space.cell_dofs[cells]]
+            target = (1.0 - b) * linear + b * derivs[..., 0]
         alphas, inv_fact = space.taylor_weights
         coeffs = line_polynomial_coefficients(
             derivs.reshape(-1, derivs.shape[-1]),
@@ -279,7 +283,7 @@ class IdentityMapping(SpaceTimeMapping):
         self,
         phi: SpaceTimeLevelSet,
         cells: npt.NDArray[np.int32],
-        node_blending: npt.NDArray[np.float64],
+        dof_blending: npt.NDArray[np.float64] | None,
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         shape = (
             phi.slab.num_nodes,

@@ -24,26 +24,25 @@ def _nodal_to_bernstein(nodes: npt.NDArray[np.float64]) -> npt.NDArray[np.float6
     return np.linalg.inv(bernstein_at_nodes)
 
 
-def slab_sample_times(levelset: SpaceTimeLevelSet) -> npt.NDArray[np.float64]:
+def slab_sample_times(
+    vertex_values: npt.NDArray[np.float64], nodes: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
     r"""Per-cell reference times at which the sign pattern of :math:`\phi^{lin}` is sampled.
 
     The vertex polynomials :math:`\tau \mapsto \phi^{lin}(v, \tau)` of a cell have constant
     signs between consecutive roots, so the midpoints of the sub-intervals of [0, 1] cut at
     all vertex roots, plus both ends, see every sign pattern the cell takes in the slab.
 
+    Args:
+        vertex_values: :math:`\phi^{lin}_i(v)`, shape ``(q_t + 1, num_cells, tdim + 1)``.
+        nodes: Reference time nodes, shape ``(q_t + 1,)``.
+
     Returns:
         Shape ``(num_cells, m)``, sorted per row, in reference time.
     """
-    values = levelset.vertex_values  # (q+1, nc, nv)
-    q1, nc, nv = values.shape
-    per_vertex = values.transpose(1, 2, 0).reshape(nc * nv, q1)
-    # Bernstein coefficients bound a polynomial on [0, 1]: only a sign-indefinite one can
-    # have a root there, so the eigenvalue solve runs on few vertices.
-    bernstein = per_vertex @ _nodal_to_bernstein(levelset.slab.tau).T
-    maybe = np.flatnonzero(~(np.all(bernstein > 0, axis=1) | np.all(bernstein < 0, axis=1)))
-    roots = np.full((nc * nv, q1 - 1), np.nan)
-    roots[maybe] = roots_in_unit_interval(per_vertex[maybe], levelset.slab.tau)
-    roots = roots.reshape(nc, nv * (q1 - 1))
+    q1, nc, nv = vertex_values.shape
+    per_vertex = vertex_values.transpose(1, 2, 0).reshape(nc * nv, q1)
+    roots = roots_in_unit_interval(per_vertex, nodes).reshape(nc, nv * (q1 - 1))
     breaks = np.sort(np.concatenate([np.zeros((nc, 1)), roots, np.ones((nc, 1))], axis=1), axis=1)
     breaks = np.where(np.isnan(breaks), 1.0, breaks)
     mids = 0.5 * (breaks[:, 1:] + breaks[:, :-1])
@@ -60,17 +59,36 @@ def classify_cells(
     time; found from the roots of the vertex polynomials, not by sampling. A cell is
     *inside* (meets :math:`\Omega^{lin}(t)`) if some vertex value is negative at some time.
 
+    Bernstein coefficients bound a polynomial on [0, 1]: a cell whose vertex polynomials all
+    have positive (all negative) Bernstein coefficients keeps one sign in the slab, so only
+    the other cells, those near the interface, need the roots.
+
     Returns:
         ``(cut, inside)`` boolean masks over all local cells (owned and ghost).
     """
-    tau = slab_sample_times(levelset)  # (nc, m)
-    nc, m = tau.shape
-    basis = levelset.slab.basis(tau.ravel()).reshape(-1, nc, m)  # (q+1, nc, m)
-    values = np.einsum("icm,icv->cmv", basis, levelset.vertex_values)
-    vmin = values.min(axis=2)
-    vmax = values.max(axis=2)
-    cut = np.any((vmin <= 0.0) & (vmax >= 0.0), axis=1)
-    inside = np.any(vmin < 0.0, axis=1)
+    space = levelset.space
+    slab = levelset.slab
+    vertex_dofs = np.unique(space.vertex_dofs)
+    bernstein = _nodal_to_bernstein(slab.tau) @ levelset.nodal_values[:, vertex_dofs]
+    sign_class = np.zeros(space.num_dofs, dtype=np.int8)
+    sign_class[vertex_dofs[np.all(bernstein > 0, axis=0)]] = 1
+    sign_class[vertex_dofs[np.all(bernstein < 0, axis=0)]] = -1
+    cell_class = sign_class[space.vertex_dofs]
+    positive = np.all(cell_class == 1, axis=1)
+    negative = np.all(cell_class == -1, axis=1)
+    cut = np.zeros(space.num_cells, dtype=bool)
+    inside = negative.copy()
+    candidates = np.flatnonzero(~(positive | negative))
+    if candidates.size:
+        vertex_values = levelset.vertex_values[:, candidates]
+        tau = slab_sample_times(vertex_values, slab.tau)  # (n, m)
+        n, m = tau.shape
+        basis = slab.basis(tau.ravel()).reshape(-1, n, m)  # (q+1, n, m)
+        values = np.einsum("icm,icv->cmv", basis, vertex_values)
+        vmin = values.min(axis=2)
+        vmax = values.max(axis=2)
+        cut[candidates] = np.any((vmin <= 0.0) & (vmax >= 0.0), axis=1)
+        inside[candidates] = np.any(vmin < 0.0, axis=1)
     return cut, inside
 
 

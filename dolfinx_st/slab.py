@@ -110,7 +110,8 @@ class TimeSlab:
             )
         if int(self.time_degree) != self.time_degree or self.time_degree < 1:
             raise ValueError(f"time degree q_t must be an integer >= 1, got {self.time_degree}")
-        object.__setattr__(self, "tau", gauss_lobatto_nodes(int(self.time_degree)))
+        object.__setattr__(self, "time_degree", int(self.time_degree))
+        object.__setattr__(self, "tau", gauss_lobatto_nodes(self.time_degree))
 
     @property
     def dt(self) -> float:

@@ -51,7 +51,11 @@ def _random_points_in_owned_cells(space: BackgroundSpace, per_cell: int, seed: i
     bary = rng.dirichlet(np.ones(tdim + 1), size=(nc, per_cell))
     ref = bary[..., 1:]
     x = space.push_forward(np.arange(nc), ref)
-    return np.repeat(np.arange(nc, dtype=np.int32), per_cell), ref.reshape(-1, tdim), x.reshape(-1, tdim)
+    return (
+        np.repeat(np.arange(nc, dtype=np.int32), per_cell),
+        ref.reshape(-1, tdim),
+        x.reshape(-1, tdim),
+    )
 
 
 CASES = [(2, qs, qt) for qs in (1, 2, 3, 4) for qt in (1, 2, 3)] + [
@@ -100,7 +104,9 @@ def test_phi_h_at_time_nodes_is_interpolant(comm, dim: int, qs: int, qt: int) ->
         np.testing.assert_allclose(ls.function_at(t).x.array, exact, rtol=0, atol=10 * EPS)
 
 
-@pytest.mark.parametrize(("dim", "qs", "qt"), [(2, 1, 1), (2, 2, 2), (2, 3, 1), (3, 2, 2), (3, 3, 3)])
+@pytest.mark.parametrize(
+    ("dim", "qs", "qt"), [(2, 1, 1), (2, 2, 2), (2, 3, 1), (3, 2, 2), (3, 3, 3)]
+)
 def test_phi_lin_equals_phi_h_at_vertices(comm, dim: int, qs: int, qt: int) -> None:
     mesh = _mesh(comm, dim)
     space = BackgroundSpace(mesh, qs)
@@ -132,10 +138,14 @@ def test_phi_lin_equals_phi_h_at_vertices(comm, dim: int, qs: int, qt: int) -> N
             lin.x.array, evaluate_levelset(phi, p1_x, t), rtol=0, atol=1e-14 * np.max(np.abs(exact))
         )
     # phi_lin(v, t) in time: nodal interpolation of the vertex values
-    np.testing.assert_allclose(ls.vertex_values_at(slab.tau), vv, rtol=0, atol=1e-14 * np.abs(vv).max())
+    np.testing.assert_allclose(
+        ls.vertex_values_at(slab.tau), vv, rtol=0, atol=1e-14 * np.abs(vv).max()
+    )
     tau = np.array([0.13, 0.71])
     expected = np.einsum("im,icv->mcv", slab.basis(tau), vv)
-    np.testing.assert_allclose(ls.vertex_values_at(tau), expected, rtol=0, atol=1e-14 * np.abs(vv).max())
+    np.testing.assert_allclose(
+        ls.vertex_values_at(tau), expected, rtol=0, atol=1e-14 * np.abs(vv).max()
+    )
 
 
 def test_phi_lin_is_linear_interpolant_inside_cells(comm) -> None:

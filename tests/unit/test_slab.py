@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -80,10 +82,14 @@ def test_basis_reproduces_polynomials(q: int) -> None:
         coef = rng.standard_normal(p + 1)
         poly = np.polynomial.Polynomial(coef)  # polynomial in physical t
         nodal = poly(slab.time_nodes)
-        np.testing.assert_allclose(nodal @ slab.basis(tau), poly(t), rtol=0, atol=1e-12 * np.abs(coef).sum())
+        np.testing.assert_allclose(
+            nodal @ slab.basis(tau), poly(t), rtol=0, atol=1e-12 * np.abs(coef).sum()
+        )
         # derivative in physical time
         np.testing.assert_allclose(
-            nodal @ slab.basis_derivative(tau), poly.deriv()(t), rtol=0,
+            nodal @ slab.basis_derivative(tau),
+            poly.deriv()(t),
+            rtol=0,
             atol=1e-11 * np.abs(coef).sum() / slab.dt,
         )
     # degree q + 1 is *not* reproduced (the basis has degree q)
@@ -163,7 +169,7 @@ def test_time_slabs_cover_interval() -> None:
     slabs = list(time_slabs(0.5, 4, 2, t_start=0.1))
     assert len(slabs) == 4
     assert slabs[0].t_start == 0.1 and slabs[-1].t_end == 0.5
-    for a, b in zip(slabs[:-1], slabs[1:], strict=True):
+    for a, b in itertools.pairwise(slabs):
         assert a.t_end == b.t_start
         assert b.index == a.index + 1
     assert all(s.time_degree == 2 for s in slabs)
@@ -172,8 +178,15 @@ def test_time_slabs_cover_interval() -> None:
 
 @pytest.mark.parametrize(
     "args",
-    [(0.2, 0.2, 2), (0.5, 0.2, 2), (0.0, 1.0, 0), (0.0, 1.0, -1), (0.0, 1.0, 1.5),
-     (0.0, np.nan, 1), (-np.inf, 1.0, 1)],
+    [
+        (0.2, 0.2, 2),
+        (0.5, 0.2, 2),
+        (0.0, 1.0, 0),
+        (0.0, 1.0, -1),
+        (0.0, 1.0, 1.5),
+        (0.0, np.nan, 1),
+        (-np.inf, 1.0, 1),
+    ],
 )
 def test_bad_slab_raises(args) -> None:
     with pytest.raises(ValueError):
