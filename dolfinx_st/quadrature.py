@@ -30,7 +30,9 @@ __all__ = [
     "full_cell_rule",
     "map_rule",
     "negative_part_simplices",
+    "restrict_rule",
     "simplex_rule",
+    "spatial_rule_at",
     "time_pieces",
 ]
 
@@ -233,6 +235,52 @@ def cut_cell_rule(
     )
 
 
+def spatial_rule_at(
+    levelset: SpaceTimeLevelSet, tau: float, *, degree: int, cells: npt.NDArray[np.int32]
+) -> tuple[CellRule, CellRule]:
+    r"""Spatial rules for :math:`\Omega^{lin}(t) \cap T` at one reference time ``tau``.
+
+    Args:
+        levelset: The slab's discrete level set.
+        tau: Reference time in [0, 1].
+        degree: Spatial polynomial degree of exactness.
+        cells: Candidate local cells.
+
+    Returns:
+        ``(cut, full)``: the subdivision of the negative part of the cells cut at ``tau``,
+        and the plain Gauss rule (shared points) on cells entirely inside. Weights include
+        :math:`|\det J_T|`, no time weight.
+    """
+    space = levelset.space
+    values = levelset.vertex_values_at([tau])[0][cells]  # (n, nv)
+    inside = np.all(values < 0.0, axis=1)
+    cut = np.any(values < 0.0, axis=1) & ~inside
+    cut_cells = cells[cut]
+    simplices, volumes = negative_part_simplices(values[cut])
+    xi, xw = simplex_rule(space.tdim, degree)
+    edges = simplices[:, :, 1:] - simplices[:, :, :1]
+    points = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", xi, edges)
+    det = np.abs(np.linalg.det(space.jacobians[cut_cells]))
+    weights = (volumes / xw.sum())[:, :, None] * xw * det[:, None, None]
+    n = cut_cells.size
+    cut_rule = CellRule(
+        cells=cut_cells,
+        tau=np.full((n, weights.shape[1] * xw.size), float(tau)),
+        points=points.reshape(n, -1, space.tdim),
+        weights=weights.reshape(n, -1),
+    )
+    full_cells = cells[inside]
+    det = np.abs(np.linalg.det(space.jacobians[full_cells]))
+    full_rule = CellRule(
+        cells=full_cells,
+        tau=np.full((full_cells.size, xw.size), float(tau)),
+        points=np.broadcast_to(xi, (full_cells.size, *xi.shape)),
+        weights=det[:, None] * xw[None, :],
+        shared_points=xi,
+    )
+    return cut_rule, full_rule
+
+
 def full_cell_rule(
     space: BackgroundSpace,
     cells: npt.NDArray[np.int32],
@@ -267,6 +315,17 @@ def full_cell_rule(
         points=np.broadcast_to(points, (n, *points.shape)),
         weights=det[:, None] * ref_weights[None, :],
         shared_points=points,
+    )
+
+
+def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
+    """The rule on the cells ``rule.cells[keep]``."""
+    return CellRule(
+        cells=rule.cells[keep],
+        tau=rule.tau[keep],
+        points=rule.points[keep],
+        weights=rule.weights[keep],
+        shared_points=rule.shared_points,
     )
 
 

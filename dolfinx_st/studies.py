@@ -18,7 +18,7 @@ from dolfinx_st.mapping import SpaceTimeMapping
 from dolfinx_st.meshes import create_box_mesh
 from dolfinx_st.slab import time_slabs
 
-__all__ = ["geometry_study", "make_blending"]
+__all__ = ["geometry_study", "make_blending", "projection_study"]
 
 
 def make_blending(name: str, width: float = 0.1, smoothness: int = 4) -> Blending:
@@ -121,6 +121,91 @@ def geometry_study(
         "blending": blending.name,
         "search_direction": search_direction,
         "mesh": mesh_kind,
+        "levels": results,
+    }
+    if isinstance(blending, SmoothBlending):
+        info["wb"] = blending.width
+        info["s"] = blending.smoothness
+    return info
+
+
+def projection_study(
+    case: Case,
+    degree: int,
+    levels: Sequence[int],
+    *,
+    comm: MPI.Comm,
+    blending: Blending | None = None,
+    gamma: float = 0.05,
+    mesh_kind: Literal["unstructured", "structured"] = "unstructured",
+    quadrature_degree: int | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    r"""Stabilised space-time L² projection study (paper table ``num_res2``).
+
+    :math:`k = k_s = k_t = q_s = q_t`; per level the errors
+    :math:`\|u - u_h\|_{L^2(\Omega_h(T))}` (``err_T``) and :math:`\|u - u_h\|_{L^2(Q_h)}`
+    (``err_Q``), the number of space-time unknowns of the last slab and seconds per stage.
+
+    Returns:
+        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
+    """
+    from dolfinx_st.projection import SpaceTimeL2Projection
+
+    if case.solution is None:
+        raise ValueError(f"case {case.name!r} defines no solution u(x, t) to project")
+    blending = FEBlending() if blending is None else blending
+    results: list[dict[str, Any]] = []
+    for level in levels:
+        h = case.mesh_size(level)
+        n_slabs = case.num_slabs(level)
+        seconds: dict[str, float] = {}
+        wall = time.perf_counter()
+        mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
+        seconds["mesh"] = time.perf_counter() - wall
+        mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
+        projection = SpaceTimeL2Projection(
+            mapping, degree, degree, gamma=gamma, quadrature_degree=quadrature_degree
+        )
+        err_q = 0.0
+        max_dofs = 0
+        for slab in time_slabs(case.t_end, n_slabs, degree):
+            tic = time.perf_counter()
+            mapping.update(case.levelset, slab)
+            seconds["mapping"] = seconds.get("mapping", 0.0) + time.perf_counter() - tic
+            result = projection.solve(case.solution)
+            for key, value in result.seconds.items():
+                seconds[key] = seconds.get(key, 0.0) + value
+            err_q += result.error_squared
+            max_dofs = max(max_dofs, result.num_dofs)
+            if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
+                print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
+        seconds["total"] = time.perf_counter() - wall
+        results.append(
+            {
+                "level": int(level),
+                "h": h,
+                "dt": case.time_step(level),
+                "n_slabs": n_slabs,
+                "n_cells": int(mesh.topology.index_map(mesh.topology.dim).size_global),
+                "err_T": float(np.sqrt(result.final_error_squared)),
+                "err_Q": float(np.sqrt(err_q)),
+                "ndofs": int(max_dofs),
+                "ranks": comm.size,
+                "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
+            }
+        )
+    sizes = [r["h"] for r in results]
+    for key in ("err_T", "err_Q"):
+        for r, rate in zip(results, eoc([r[key] for r in results], sizes), strict=True):
+            r[f"eoc_{key[4:]}"] = None if np.isnan(rate) else float(rate)
+    info: dict[str, Any] = {
+        "case": case.name,
+        "k": degree,
+        "blending": blending.name,
+        "gamma": gamma,
+        "mesh": mesh_kind,
+        "quadrature_degree": quadrature_degree or 2 * degree + 2,
         "levels": results,
     }
     if isinstance(blending, SmoothBlending):

@@ -1,0 +1,464 @@
+r"""Ghost-penalty stabilised space-time L² projection on :math:`Q_h^n` (SPEC §8).
+
+Per slab find :math:`u_h \in V_h^{k_s,k_t}(\mathcal{E}Q^{lin}) \circ (\Theta^{st})^{-1}` with
+
+.. math::
+    (u_h, v_h)_{Q_h^n} + J(u_h, v_h) = (u, v_h)_{Q_h^n} \quad \forall v_h,
+
+:math:`V_h^{k_s,k_t}` = spatial P^{k_s} on the cells that meet :math:`\Omega^{lin}(t)` for
+some :math:`t \in I_n` times P^{k_t} in time, and the direct ghost penalty
+:math:`J(u, v) = \gamma (1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_F \int_{\omega_F}
+(\mathcal{E}_1 u - \mathcal{E}_2 u)(\mathcal{E}_1 v - \mathcal{E}_2 v)` on the facets of the
+band with a cut cell on one side, on the deformed patch. Dofs outside the band are not
+unknowns. Assembled with PETSc (COO, global indices) and solved with MUMPS.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import numpy as np
+import numpy.typing as npt
+import scipy.sparse
+
+from dolfinx_st.ghost_penalty import band_facets, patch_penalty_matrices
+from dolfinx_st.levelset import evaluate_levelset
+from dolfinx_st.mapping import SpaceTimeMapping
+from dolfinx_st.quadrature import (
+    CellRule,
+    cut_cell_rule,
+    full_cell_rule,
+    map_rule,
+    restrict_rule,
+    spatial_rule_at,
+)
+from dolfinx_st.slab import TimeSlab
+from dolfinx_st.space import BackgroundSpace
+
+__all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
+
+SolutionCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
+
+
+@dataclass
+class ProjectionResult:
+    r"""Errors and sizes of the projection on one slab.
+
+    Attributes:
+        error_squared: :math:`\|u - u_h\|^2_{L^2(Q_h^n)}` (all ranks).
+        final_error_squared: :math:`\|u - u_h\|^2_{L^2(\Omega_h(t_n))}` (all ranks).
+        num_dofs: Global number of space-time unknowns.
+        seconds: Wall time per stage on this rank.
+    """
+
+    error_squared: float
+    final_error_squared: float
+    num_dofs: int
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _band_numbering(
+    space: BackgroundSpace, band_cells: npt.NDArray[np.int32]
+) -> tuple[npt.NDArray[np.int64], int, int]:
+    """Global numbers of the dofs of ``band_cells`` (local, owned and ghost): -1 elsewhere.
+
+    Returns:
+        ``(numbers, num_owned_selected, num_global_selected)``.
+    """
+    index_map = space.dof_index_map
+    size_local = index_map.size_local
+    flags = dolfinx.la.vector(index_map, bs=1)
+    flags.array[:] = 0.0
+    flags.array[np.unique(space.cell_dofs[band_cells])] = 1.0
+    flags.scatter_reverse(dolfinx.la.InsertMode.add)
+    owned_selected = np.flatnonzero(flags.array[:size_local] > 0)
+    comm = space.mesh.comm
+    n_owned = owned_selected.size
+    offset = comm.exscan(n_owned) or 0
+    total = comm.allreduce(n_owned)
+    numbers = dolfinx.la.vector(index_map, bs=1)
+    numbers.array[:] = -1.0
+    numbers.array[owned_selected] = offset + np.arange(n_owned, dtype=np.float64)
+    numbers.scatter_forward()
+    return np.rint(numbers.array).astype(np.int64), n_owned, total
+
+
+def _sum_duplicates(
+    rows: npt.NDArray[np.int64],
+    cols: npt.NDArray[np.int64],
+    values: npt.NDArray[np.float64],
+    size: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Merge repeated (row, col) entries locally before handing the COO triplets to PETSc."""
+    merged = scipy.sparse.coo_matrix((values, (rows, cols)), shape=(size, size)).tocsr()
+    merged.sum_duplicates()
+    coo = merged.tocoo()
+    return coo.row, coo.col, coo.data
+
+
+def evaluate_solution(
+    solution: SolutionCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Evaluate ``u(x, t)`` at points with per-point times.
+
+    The callable is first given ``t`` as an array of shape ``(n,)`` (numpy broadcasting,
+    as the built-in cases allow); if that fails or gives the wrong shape, it is called
+    once per distinct time with a float ``t``.
+
+    Args:
+        solution: ``u(x, t)``, ``x`` of shape ``(3, n)``.
+        points: Shape ``(..., gdim)``.
+        t: Physical times, shape ``points.shape[:-1]``.
+
+    Returns:
+        Values of shape ``t.shape``.
+
+    Raises:
+        ValueError: Non-finite values.
+    """
+    shape = t.shape
+    flat = points.reshape(-1, points.shape[-1])
+    times = t.ravel()
+    x = np.zeros((3, flat.shape[0]))
+    x[: flat.shape[1]] = flat.T
+    try:
+        values = np.asarray(solution(x, times), dtype=np.float64)
+        if values.shape != (flat.shape[0],):
+            raise ValueError("shape")
+    except (TypeError, ValueError):
+        values = np.empty(times.size)
+        for tval in np.unique(times):
+            sel = times == tval
+            values[sel] = evaluate_levelset(solution, flat[sel], float(tval), name="u")
+    if not np.all(np.isfinite(values)):
+        raise ValueError("u(x, t) returned NaN or inf; check the callable")
+    return values.reshape(shape)
+
+
+class SpaceTimeL2Projection:
+    r"""The stabilised space-time L² projection of the paper's section "Interpolation Quality".
+
+    Args:
+        mapping: Space-time mapping; :meth:`solve` uses its current slab.
+        degree: Spatial order :math:`k_s` of the unknowns.
+        time_degree: Temporal order :math:`k_t` of the unknowns.
+        gamma: Ghost-penalty parameter :math:`\gamma` (paper: 0.05).
+        dt_over_h_factor: Multiply the penalty by :math:`1 + \Delta t/h_F`.
+        penalty_h_power: :math:`p` of the factor :math:`h_F^{-2p}` (0 for the L² projection).
+        deformed_penalty: Integrate the patch penalty on the deformed patch (else on the
+            background patch).
+        quadrature_degree: Spatial degree of the rules (default :math:`2k_s + 2`).
+        time_points: Gauss points per time piece (default :math:`k_t + q_t + 2`).
+    """
+
+    def __init__(
+        self,
+        mapping: SpaceTimeMapping,
+        degree: int,
+        time_degree: int,
+        *,
+        gamma: float = 0.05,
+        dt_over_h_factor: bool = True,
+        penalty_h_power: float = 0.0,
+        deformed_penalty: bool = False,
+        quadrature_degree: int | None = None,
+        time_points: int | None = None,
+    ):
+        """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
+        if int(time_degree) != time_degree or time_degree < 0:
+            raise ValueError(f"time degree k_t must be an integer >= 0, got {time_degree}")
+        if not gamma > 0:
+            raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
+        self.mapping = mapping
+        self.space = BackgroundSpace(mapping.mesh, degree)
+        self.time_degree = int(time_degree)
+        self.gamma = float(gamma)
+        self.dt_over_h_factor = dt_over_h_factor
+        self.penalty_h_power = float(penalty_h_power)
+        self.deformed_penalty = deformed_penalty
+        self.quadrature_degree = quadrature_degree or 2 * self.space.degree + 2
+        self.time_points = time_points or self.time_degree + mapping.time_degree + 2
+        self.solution: npt.NDArray[np.float64] | None = None
+
+    def _time_basis(self, slab: TimeSlab, tau: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Basis :math:`\\psi_j(\\tau)` of P^{k_t}, shape ``(k_t + 1, *tau.shape)``."""
+        if self.time_degree == 0:
+            return np.ones((1, *tau.shape))
+        unknown_slab = TimeSlab(slab.t_start, slab.t_end, self.time_degree)
+        return unknown_slab.basis(tau.ravel()).reshape(-1, *tau.shape)
+
+    def _geometry(self, rule: CellRule, deformation: npt.NDArray[np.float64]):
+        slab = self.mapping._require_slab()
+        basis = slab.basis(rule.tau.ravel()).reshape(-1, *rule.tau.shape)
+        moved = None if self._undeformed(rule.cells, deformation).all() else deformation
+        return map_rule(self.mapping.space, rule, basis, moved)
+
+    def _undeformed(
+        self, cells: npt.NDArray[np.int32], deformation: npt.NDArray[np.float64]
+    ) -> npt.NDArray[np.bool_]:
+        """Cells on which :math:`D_i = 0` at every dof and time node (:math:`\\Theta_h = id`)."""
+        local = deformation[:, self.mapping.space.cell_dofs[cells]]  # (T, n, ndofs, gdim)
+        return ~np.any(local != 0.0, axis=(0, 2, 3))
+
+    def _split_by_deformation(
+        self, rule: CellRule, deformation: npt.NDArray[np.float64]
+    ) -> list[CellRule]:
+        """Split a rule into its cells with and without deformation (cheaper mapping)."""
+        fixed = self._undeformed(rule.cells, deformation)
+        return [restrict_rule(rule, fixed), restrict_rule(rule, ~fixed)]
+
+    def _rules(self, cells_cut: npt.NDArray[np.int32], cells_full: npt.NDArray[np.int32]):
+        phi = self.mapping.levelset
+        assert phi is not None
+        slab = phi.slab
+        return [
+            cut_cell_rule(
+                phi, cells_cut, degree=self.quadrature_degree, time_points=self.time_points
+            ),
+            full_cell_rule(
+                self.mapping.space,
+                cells_full,
+                slab.dt,
+                degree=self.quadrature_degree,
+                time_points=self.time_points,
+            ),
+        ]
+
+    def _products(self, rule: CellRule, slab: TimeSlab) -> npt.NDArray[np.float64]:
+        """Space-time basis :math:`N_a(x)\\psi_j(\\tau)`, index ``a * (k_t + 1) + j``.
+
+        Returns:
+            ``(p, nb)`` for a rule with shared points, else ``(n, p, nb)``.
+        """
+        element = self.space.element
+        if rule.shared_points is not None:
+            spatial = element.tabulate(0, rule.shared_points)[0, :, :, 0]  # (p, ndofs)
+            temporal = self._time_basis(slab, rule.tau[0])  # (nt, p)
+            return (spatial[:, :, None] * temporal.T[:, None, :]).reshape(spatial.shape[0], -1)
+        n, p, tdim = rule.points.shape
+        spatial = element.tabulate(0, rule.points.reshape(-1, tdim))[0, :, :, 0].reshape(n, p, -1)
+        temporal = np.moveaxis(self._time_basis(slab, rule.tau), 0, -1)  # (n, p, nt)
+        return (spatial[:, :, :, None] * temporal[:, :, None, :]).reshape(n, p, -1)
+
+    def solve(self, solution: SolutionCallable) -> ProjectionResult:
+        r"""Assemble and solve on the mapping's current slab; return the errors.
+
+        Args:
+            solution: The function :math:`u(x, t)` to project, ``x`` of shape ``(3, n)``.
+
+        Returns:
+            :class:`ProjectionResult` with :math:`\|u - u_h\|^2` on :math:`Q_h^n` and on
+            :math:`\Omega_h(t_n)`.
+        """
+        mapping = self.mapping
+        slab = mapping._require_slab()
+        space = self.space
+        comm = space.mesh.comm
+        seconds: dict[str, float] = {}
+        tic = time.perf_counter()
+        num_owned = space.num_owned_cells
+        cut = mapping.cut_cells
+        band = cut | mapping.inside_cells
+        owned = np.arange(num_owned, dtype=np.int32)
+        cells_cut = owned[cut[:num_owned]]
+        cells_full = owned[(band & ~cut)[:num_owned]]
+        numbers, n_owned, n_global = _band_numbering(space, np.flatnonzero(band))
+        nt = self.time_degree + 1
+        deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+        cut_rule, full_rule = self._rules(cells_cut, cells_full)
+        rules = [cut_rule, *self._split_by_deformation(full_rule, deformation)]
+        seconds["quadrature"] = time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        rows, cols, vals = [], [], []
+        rhs_rows, rhs_vals = [], []
+        cache = []
+        for rule in rules:
+            if rule.cells.size == 0:
+                continue
+            y, w = self._geometry(rule, deformation)
+            u = evaluate_solution(solution, y, slab.to_physical(rule.tau))
+            basis = self._products(rule, slab)
+            if basis.ndim == 2:  # same points on every cell
+                outer = (basis[:, :, None] * basis[:, None, :]).reshape(basis.shape[0], -1)
+                local = w @ outer
+                local_rhs = (w * u) @ basis
+            else:
+                local = np.matmul(np.swapaxes(basis, 1, 2) * w[:, None, :], basis)
+                local_rhs = np.einsum("cp,cpa->ca", w * u, basis)
+            gdofs = numbers[space.cell_dofs[rule.cells]]  # (n, ndofs)
+            st = (gdofs[:, :, None] * nt + np.arange(nt)).reshape(gdofs.shape[0], -1)
+            rows.append(np.repeat(st, st.shape[1], axis=1).ravel())
+            cols.append(np.tile(st, (1, st.shape[1])).ravel())
+            vals.append(local.ravel())
+            rhs_rows.append(st.ravel())
+            rhs_vals.append(local_rhs.ravel())
+            local_st = (space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
+                rule.cells.size, -1
+            )
+            cache.append((u, w, basis, local_st))
+        seconds["assembly"] = time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        penalty = self._penalty(cut, band, numbers, deformation)
+        if penalty is not None:
+            rows.append(penalty[0])
+            cols.append(penalty[1])
+            vals.append(penalty[2])
+        seconds["ghost_penalty"] = time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        size = (n_owned * nt, n_global * nt)
+        matrix = PETSc.Mat().create(comm=comm)
+        matrix.setSizes((size, size))
+        matrix.setType(PETSc.Mat.Type.AIJ)
+        r, c, v = _sum_duplicates(
+            np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), n_global * nt
+        )
+        matrix.setPreallocationCOO(r.astype(PETSc.IntType), c.astype(PETSc.IntType))
+        matrix.setValuesCOO(v, addv=PETSc.InsertMode.ADD_VALUES)
+        matrix.assemble()
+        rhs = matrix.createVecLeft()
+        rhs.set(0.0)
+        if rhs_rows:
+            rhs.setValues(
+                np.concatenate(rhs_rows).astype(PETSc.IntType),
+                np.concatenate(rhs_vals),
+                addv=PETSc.InsertMode.ADD_VALUES,
+            )
+        rhs.assemble()
+        seconds["assembly"] += time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        ksp = PETSc.KSP().create(comm)
+        ksp.setOperators(matrix)
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("lu")
+        pc.setFactorSolverType("mumps")
+        x = matrix.createVecRight()
+        ksp.solve(rhs, x)
+        reason = ksp.getConvergedReason()
+        if reason < 0:
+            raise RuntimeError(f"L2 projection solve failed (KSP reason {reason})")
+        seconds["solve"] = time.perf_counter() - tic
+
+        tic = time.perf_counter()
+        coefficients = self._distribute(x.getArray(readonly=True), numbers, n_owned)
+        err_q = 0.0
+        for u, w, basis, local_st in cache:
+            c = coefficients[local_st]
+            uh = c @ basis.T if basis.ndim == 2 else np.einsum("cpa,ca->cp", basis, c)
+            err_q += float(np.sum(w * (u - uh) ** 2))
+        err_t = self._final_error(solution, coefficients, deformation)
+        seconds["errors"] = time.perf_counter() - tic
+        for obj in (ksp, matrix, rhs, x):
+            obj.destroy()
+        self.solution = coefficients
+        return ProjectionResult(
+            error_squared=comm.allreduce(err_q, op=MPI.SUM),
+            final_error_squared=comm.allreduce(err_t, op=MPI.SUM),
+            num_dofs=n_global * nt,
+            seconds=seconds,
+        )
+
+    def _final_error(
+        self,
+        solution: SolutionCallable,
+        coefficients: npt.NDArray[np.float64],
+        deformation: npt.NDArray[np.float64],
+    ) -> float:
+        r"""Local part of the squared L² error on :math:`\Omega_h(t_n)` (reference time 1)."""
+        mapping = self.mapping
+        phi = mapping.levelset
+        assert phi is not None
+        slab = phi.slab
+        cells = np.arange(self.space.num_owned_cells, dtype=np.int32)
+        nt = self.time_degree + 1
+        error = 0.0
+        for part in spatial_rule_at(phi, 1.0, degree=self.quadrature_degree, cells=cells):
+            for rule in self._split_by_deformation(part, deformation):
+                if rule.cells.size == 0:
+                    continue
+                y, w = self._geometry(rule, deformation)
+                basis = self._products(rule, slab)
+                st = (self.space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
+                    rule.cells.size, -1
+                )
+                c = coefficients[st]
+                uh = c @ basis.T if basis.ndim == 2 else np.einsum("cpa,ca->cp", basis, c)
+                u = evaluate_solution(solution, y, np.full(w.shape, slab.t_end))
+                error += float(np.sum(w * (u - uh) ** 2))
+        return error
+
+    def _distribute(
+        self, owned_values: npt.NDArray[np.float64], numbers: npt.NDArray[np.int64], n_owned: int
+    ) -> npt.NDArray[np.float64]:
+        """Space-time coefficients on all local dofs, ghosts by a forward scatter.
+
+        Returns:
+            Shape ``(num_local_dofs * (k_t + 1),)``, entry ``dof * (k_t + 1) + j``; zero
+            on dofs outside the band.
+        """
+        nt = self.time_degree + 1
+        index_map = self.space.dof_index_map
+        values = dolfinx.la.vector(index_map, bs=nt)
+        data = values.array.reshape(-1, nt)
+        data[:] = 0.0
+        local_owned = np.flatnonzero(numbers[: index_map.size_local] >= 0)
+        data[local_owned] = owned_values.reshape(n_owned, nt)
+        values.scatter_forward()
+        return values.array.copy()
+
+    def _penalty(
+        self,
+        cut: npt.NDArray[np.bool_],
+        band: npt.NDArray[np.bool_],
+        numbers: npt.NDArray[np.int64],
+        deformation: npt.NDArray[np.float64],
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
+        """COO triplets of :math:`J` in space-time global numbering."""
+        mapping = self.mapping
+        slab = mapping._require_slab()
+        _, pairs = band_facets(mapping.mesh, cut, band)
+        if pairs.shape[0] == 0:
+            return None
+        g, gw = np.polynomial.legendre.leggauss(self.time_points)
+        g, gw = 0.5 * (g + 1.0), 0.5 * gw * slab.dt
+        psi = self._time_basis(slab, g)  # (nt, q)
+        geometry_basis = slab.basis(g)  # (T, q)
+        if self.deformed_penalty:
+            local = 0.0
+            for q in range(g.size):
+                d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
+                spatial = patch_penalty_matrices(
+                    self.space.element, mapping.space, pairs, deformation_values=d_q
+                )
+                local = local + np.einsum("fab,j,l->fajbl", spatial, gw[q] * psi[:, q], psi[:, q])
+        else:
+            spatial = patch_penalty_matrices(self.space.element, mapping.space, pairs)
+            time_mass = np.einsum("q,jq,lq->jl", gw, psi, psi)
+            local = np.einsum("fab,jl->fajbl", spatial, time_mass)
+        h = np.max(mapping.space.cell_diameters[pairs], axis=1)
+        scale = self.gamma * h ** (-2.0 * self.penalty_h_power)
+        if self.dt_over_h_factor:
+            scale = scale * (1.0 + slab.dt / h)
+        nt = self.time_degree + 1
+        nf = pairs.shape[0]
+        matrices = np.asarray(local).reshape(nf, -1, nt, np.shape(local)[3], nt)
+        matrices = scale[:, None, None] * matrices.reshape(nf, matrices.shape[1] * nt, -1)
+        patch_dofs = numbers[
+            np.concatenate(
+                [self.space.cell_dofs[pairs[:, 0]], self.space.cell_dofs[pairs[:, 1]]], axis=1
+            )
+        ]
+        st = (patch_dofs[:, :, None] * nt + np.arange(nt)).reshape(nf, -1)
+        rows = np.repeat(st, st.shape[1], axis=1).ravel()
+        cols = np.tile(st, (1, st.shape[1])).ravel()
+        return rows, cols, matrices.ravel()
