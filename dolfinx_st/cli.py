@@ -1,4 +1,4 @@
-"""Command line: ``dolfinx-st geometry ...`` and ``dolfinx-st project ...`` (convergence studies)."""
+"""Command line: ``dolfinx-st geometry`` and ``dolfinx-st project`` (convergence studies)."""
 
 from __future__ import annotations
 

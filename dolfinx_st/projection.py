@@ -187,7 +187,7 @@ class SpaceTimeL2Projection:
         self.solution: npt.NDArray[np.float64] | None = None
 
     def _time_basis(self, slab: TimeSlab, tau: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        """Basis :math:`\\psi_j(\\tau)` of P^{k_t}, shape ``(k_t + 1, *tau.shape)``."""
+        r"""Basis :math:`\psi_j(\tau)` of P^{k_t}, shape ``(k_t + 1, *tau.shape)``."""
         if self.time_degree == 0:
             return np.ones((1, *tau.shape))
         unknown_slab = TimeSlab(slab.t_start, slab.t_end, self.time_degree)
@@ -202,7 +202,7 @@ class SpaceTimeL2Projection:
     def _undeformed(
         self, cells: npt.NDArray[np.int32], deformation: npt.NDArray[np.float64]
     ) -> npt.NDArray[np.bool_]:
-        """Cells on which :math:`D_i = 0` at every dof and time node (:math:`\\Theta_h = id`)."""
+        r"""Cells on which :math:`D_i = 0` at every dof and time node (:math:`\Theta_h = id`)."""
         local = deformation[:, self.mapping.space.cell_dofs[cells]]  # (T, n, ndofs, gdim)
         return ~np.any(local != 0.0, axis=(0, 2, 3))
 
@@ -231,7 +231,7 @@ class SpaceTimeL2Projection:
         ]
 
     def _products(self, rule: CellRule, slab: TimeSlab) -> npt.NDArray[np.float64]:
-        """Space-time basis :math:`N_a(x)\\psi_j(\\tau)`, index ``a * (k_t + 1) + j``.
+        r"""Space-time basis :math:`N_a(x)\psi_j(\tau)`, index ``a * (k_t + 1) + j``.
 
         Returns:
             ``(p, nb)`` for a rule with shared points, else ``(n, p, nb)``.
