@@ -23,7 +23,8 @@ dense ``(n, 2 ndofs, 2 ndofs)`` array and turned into COO triplets by
 
 from __future__ import annotations
 
-from typing import Protocol
+import warnings
+from typing import Literal, Protocol
 
 from mpi4py import MPI
 
@@ -330,6 +331,8 @@ def _patch_matrices_chunk(
             tolerance=tolerance,
             max_iterations=max_iterations,
         )
+        # points where the deformed map could not be inverted keep the affine pull-back
+        x_new[failed] = x_other.reshape(n * 2, nq, tdim)[failed]
         x_other = x_new.reshape(n, 2, nq, tdim)
         num_failed = int(failed.sum())
         max_residual = float(res[failed].max(initial=0.0))
@@ -358,6 +361,7 @@ def patch_penalty_matrices(
     max_newton_iterations: int = 20,
     newton_tolerance: float = 1e-13,
     chunk_size: int | None = None,
+    on_newton_failure: Literal["raise", "affine"] = "raise",
 ) -> npt.NDArray[np.float64]:
     r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches (SPEC §8).
 
@@ -399,6 +403,9 @@ def patch_penalty_matrices(
         newton_tolerance: Newton tolerance relative to the cell diameter.
         chunk_size: Patches per vectorised chunk; default keeps each chunk array below
             32 MiB.
+        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError`) or ``"affine"``: use
+            the affine pull-back at the points where the deformed map of the other cell
+            could not be inverted (coarse meshes with large deformations) and warn.
 
     Returns:
         Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite.
@@ -481,7 +488,15 @@ def patch_penalty_matrices(
     if comm is not None:
         total = comm.allreduce(num_failed, op=MPI.SUM)
         if total > 0:
-            raise PatchNewtonError(total, comm.allreduce(max_residual, op=MPI.MAX))
+            worst = comm.allreduce(max_residual, op=MPI.MAX)
+            if on_newton_failure == "raise":
+                raise PatchNewtonError(total, worst)
+            if comm.rank == 0:
+                warnings.warn(
+                    f"deformed patch pull-back did not converge at {total} point(s) "
+                    f"(largest residual / h = {worst:.2e}); the affine pull-back is used there",
+                    stacklevel=2,
+                )
     return matrices
 
 

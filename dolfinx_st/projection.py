@@ -151,8 +151,10 @@ class SpaceTimeL2Projection:
         gamma: Ghost-penalty parameter :math:`\gamma` (paper: 0.05).
         dt_over_h_factor: Multiply the penalty by :math:`1 + \Delta t/h_F`.
         penalty_h_power: :math:`p` of the factor :math:`h_F^{-2p}` (0 for the L² projection).
-        deformed_penalty: Integrate the patch penalty on the deformed patch (else on the
-            background patch).
+        deformed_penalty: Integrate the patch penalty on the deformed patch (default; it
+            vanishes on :math:`V_h \circ \Theta_h^{-1}` functions that are polynomials on the
+            deformed patch, which the background-patch version does not), else on the
+            background patch.
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s + 2`).
         time_points: Gauss points per time piece (default :math:`k_t + q_t + 2`).
     """
@@ -166,7 +168,7 @@ class SpaceTimeL2Projection:
         gamma: float = 0.05,
         dt_over_h_factor: bool = True,
         penalty_h_power: float = 0.0,
-        deformed_penalty: bool = False,
+        deformed_penalty: bool = True,
         quadrature_degree: int | None = None,
         time_points: int | None = None,
     ):
@@ -438,7 +440,11 @@ class SpaceTimeL2Projection:
             for q in range(g.size):
                 d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
                 spatial = patch_penalty_matrices(
-                    self.space.element, mapping.space, pairs, deformation_values=d_q
+                    self.space.element,
+                    mapping.space,
+                    pairs,
+                    deformation_values=d_q,
+                    on_newton_failure="affine",
                 )
                 local = local + np.einsum("fab,j,l->fajbl", spatial, gw[q] * psi[:, q], psi[:, q])
         else:
