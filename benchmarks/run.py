@@ -1,0 +1,104 @@
+"""Benchmark entry point: seconds per stage, distance solves per second, dofs, memory peak.
+
+Examples::
+
+    python benchmarks/run.py --study project --case kite --k 2 --levels 3 4
+    python benchmarks/run.py --study geometry --case kite --k 4 --levels 4 --ranks 1 2
+
+With several ``--ranks`` each configuration runs under ``mpiexec -n R`` (a subprocess that
+writes JSON) and the figures are printed side by side with the speed-up.
+"""
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def _run_here(args: argparse.Namespace, out: Path) -> None:
+    from mpi4py import MPI
+
+    from dolfinx_st import load_case
+    from dolfinx_st.studies import geometry_study, make_blending, projection_study
+
+    comm = MPI.COMM_WORLD
+    case = load_case(args.case)
+    blending = make_blending(args.blending, args.wb, 4)
+    study = geometry_study if args.study == "geometry" else projection_study
+    info = study(case, args.k, args.levels, comm=comm, blending=blending)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    info["memory_peak_mb_per_rank"] = comm.allreduce(peak_mb, op=MPI.MAX)
+    if comm.rank == 0:
+        out.write_text(json.dumps(info))
+
+
+def _print(results: dict[int, dict]) -> None:
+    ranks = sorted(results)
+    first = results[ranks[0]]
+    print(f"{first['case']} {first.get('blending')} k={first['k']}")
+    for i, level in enumerate(first["levels"]):
+        stages = list(level["seconds"])
+        print(f" level {level['level']} (h={level['h']:.4g}, cells={level['n_cells']})")
+        header = "   stage" + "".join(f"{f'{r} rank(s)':>14}" for r in ranks)
+        print(header)
+        for stage in stages:
+            row = "".join(
+                f"{results[r]['levels'][i]['seconds'].get(stage, 0.0):>14.3f}" for r in ranks
+            )
+            print(f"   {stage:<16}{row}")
+        for key in (
+            "distance_solves_per_second",
+            "ndofs",
+            "n_active_cells",
+            "geometry_error",
+            "err_Q",
+        ):
+            if key in level:
+                row = "".join(f"{results[r]['levels'][i][key]:>14.4g}" for r in ranks)
+                print(f"   {key:<16}{row}")
+        if len(ranks) > 1:
+            base = results[ranks[0]]["levels"][i]["seconds"]["total"]
+            speed = "".join(
+                f"{base / results[r]['levels'][i]['seconds']['total']:>14.2f}" for r in ranks
+            )
+            print(f"   {'speed-up':<16}{speed}")
+    mem = "".join(f"{results[r]['memory_peak_mb_per_rank']:>14.0f}" for r in ranks)
+    print(f"   {'peak MB/rank':<16}{mem}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--study", choices=["geometry", "project"], default="project")
+    parser.add_argument("--case", default="kite")
+    parser.add_argument("--k", type=int, default=2)
+    parser.add_argument("--levels", type=int, nargs="+", default=[3])
+    parser.add_argument("--blending", choices=["fe", "smooth"], default="fe")
+    parser.add_argument("--wb", type=float, default=0.1)
+    parser.add_argument("--ranks", type=int, nargs="+", default=[1])
+    parser.add_argument("--child-output", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child_output:
+        _run_here(args, Path(args.child_output))
+        return
+    local = Path(sys.executable).parent / "mpiexec"
+    mpiexec = str(local) if local.exists() else shutil.which("mpiexec")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in args.ranks:
+            out = Path(tmp) / f"ranks{r}.json"
+            cmd = [sys.executable, __file__, *sys.argv[1:], "--child-output", str(out)]
+            if r > 1:
+                cmd = [mpiexec, "-n", str(r), *cmd]
+            env = {**os.environ, "OMP_NUM_THREADS": "1"}
+            subprocess.run(cmd, check=True, env=env)
+            results[r] = json.loads(out.read_text())
+    _print(results)
+
+
+if __name__ == "__main__":
+    main()
