@@ -5,36 +5,59 @@ Per cell :math:`T \times I_n`: the slab is split at the roots of the vertex poly
 gets a Gauss–Legendre rule in time, and at every time point the part of :math:`T` where the
 linear :math:`\phi^{lin}(\cdot, t) < 0` is subdivided into simplices (2D: up to 2 triangles,
 3D: up to 3 tetrahedra) with positive-weight Gauss rules. Cells with one sign over the whole
-slab use the plain tensor rule. On the mapped domain,
+slab use the plain tensor rule. The interface :math:`\partial\Omega^{lin}(t) \cap T` is a
+segment (2D) or one or two triangles (3D) with Gauss rules. On the mapped domain,
 
 .. math::
     \int_{I_n}\int_{\Omega_h(t)} f\,dy\,dt
-    = \int_{I_n}\int_{\Omega^{lin}(t)} f(\Theta_h(x,t), t)\,|\det\nabla\Theta_h(x,t)|\,dx\,dt.
+    = \int_{I_n}\int_{\Omega^{lin}(t)} f(\Theta_h(x,t), t)\,|\det\nabla\Theta_h(x,t)|\,dx\,dt,
+
+and on the mapped interface Nanson's formula
+:math:`ds_y = |\det\nabla\Theta_h|\,|\nabla\Theta_h^{-T} n^{lin}|\,ds_x`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from mpi4py import MPI
 
 import basix
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st.levelset import SpaceTimeLevelSet
+from dolfinx_st.levelset import SpaceTimeLevelSet, evaluate_levelset
+from dolfinx_st.reference_geometry import interface_pieces
 from dolfinx_st.slab import roots_in_unit_interval
 from dolfinx_st.space import BackgroundSpace
 
+if TYPE_CHECKING:
+    from dolfinx_st.mapping import SpaceTimeMapping
+
 __all__ = [
     "CellRule",
+    "InterfaceRule",
     "cut_cell_rule",
+    "domain_measure_at",
     "full_cell_rule",
+    "integrate_spacetime",
+    "interface_measure_at",
+    "interface_rule",
+    "interface_rule_at",
+    "map_interface_rule",
     "map_rule",
     "negative_part_simplices",
     "restrict_rule",
     "simplex_rule",
+    "spacetime_interface_measure",
+    "spacetime_volume",
     "spatial_rule_at",
     "time_pieces",
 ]
+
+SpaceTimeCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
 @dataclass(frozen=True)
@@ -61,6 +84,23 @@ class CellRule:
     def num_points(self) -> int:
         """Points per cell (padded)."""
         return int(self.weights.shape[1])
+
+
+@dataclass(frozen=True)
+class InterfaceRule(CellRule):
+    r"""A rule on the interface pieces :math:`\partial\Omega^{lin}(t) \cap T` of cells.
+
+    Same layout as :class:`CellRule`; ``weights`` are physical surface weights (segment
+    length or triangle area of the P1 piece, times the Gauss time weight including
+    :math:`\Delta t` for a space-time rule). Padding points have weight 0.
+
+    Attributes:
+        normals: Unit normal :math:`n^{lin} = \nabla\phi^{lin}/|\nabla\phi^{lin}|` of the
+            P1 piece in physical coordinates (towards :math:`\phi^{lin} > 0`), shape
+            ``(n, p, gdim)``.
+    """
+
+    normals: npt.NDArray[np.float64] | None = None
 
 
 def simplex_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -212,9 +252,9 @@ def cut_cell_rule(
     time_weights = length[:, :, None] * gw * slab.dt
     m = tau.shape[1] * tau.shape[2]
     tau = tau.reshape(n, m)
-    basis = slab.basis(tau.ravel()).reshape(-1, n, m)
+    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
     values = np.einsum("icm,icv->cmv", basis, vertex_values)  # (n, m, nv)
-    simplices, volumes = negative_part_simplices(-side * values.reshape(n * m, -1))
+    simplices, volumes = negative_part_simplices(-side * values.reshape(n * m, tdim + 1))
     xi, xw = simplex_rule(tdim, degree)
     ref_measure = xw.sum()
     K = simplices.shape[1]
@@ -223,15 +263,16 @@ def cut_cell_rule(
     weights = (volumes / ref_measure)[:, :, None] * xw  # (nm, K, nq)
     det = np.abs(np.linalg.det(space.jacobians[cells]))
     weights = (
-        weights.reshape(n, m, K, -1) * (time_weights.reshape(n, m) * det[:, None])[:, :, None, None]
+        weights.reshape(n, m, K, xw.size)
+        * (time_weights.reshape(n, m) * det[:, None])[:, :, None, None]
     )
     nq = xw.size
     tau_points = np.broadcast_to(tau[:, :, None, None], (n, m, K, nq))
     return CellRule(
         cells=cells,
-        tau=tau_points.reshape(n, -1).copy(),
+        tau=tau_points.reshape(n, m * K * nq).copy(),
         points=points.reshape(n, m * K * nq, tdim),
-        weights=weights.reshape(n, -1),
+        weights=weights.reshape(n, m * K * nq),
     )
 
 
@@ -263,11 +304,12 @@ def spatial_rule_at(
     det = np.abs(np.linalg.det(space.jacobians[cut_cells]))
     weights = (volumes / xw.sum())[:, :, None] * xw * det[:, None, None]
     n = cut_cells.size
+    p = weights.shape[1] * xw.size
     cut_rule = CellRule(
         cells=cut_cells,
-        tau=np.full((n, weights.shape[1] * xw.size), float(tau)),
-        points=points.reshape(n, -1, space.tdim),
-        weights=weights.reshape(n, -1),
+        tau=np.full((n, p), float(tau)),
+        points=points.reshape(n, p, space.tdim),
+        weights=weights.reshape(n, p),
     )
     full_cells = cells[inside]
     det = np.abs(np.linalg.det(space.jacobians[full_cells]))
@@ -319,7 +361,16 @@ def full_cell_rule(
 
 
 def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
-    """The rule on the cells ``rule.cells[keep]``."""
+    """The rule on the cells ``rule.cells[keep]`` (an :class:`InterfaceRule` stays one)."""
+    if isinstance(rule, InterfaceRule):
+        return InterfaceRule(
+            cells=rule.cells[keep],
+            tau=rule.tau[keep],
+            points=rule.points[keep],
+            weights=rule.weights[keep],
+            shared_points=rule.shared_points,
+            normals=None if rule.normals is None else rule.normals[keep],
+        )
     return CellRule(
         cells=rule.cells[keep],
         tau=rule.tau[keep],
@@ -327,6 +378,55 @@ def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
         weights=rule.weights[keep],
         shared_points=rule.shared_points,
     )
+
+
+def _mapped_jacobian(
+    space: BackgroundSpace,
+    rule: CellRule,
+    basis_in_time: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64],
+    *,
+    chunk: int = 1 << 15,
+) -> tuple[tuple[npt.NDArray[np.intp], ...], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r""":math:`D(x, t)` and :math:`\nabla\Theta_h = I + \nabla D` where they differ from 0, I.
+
+    Only cells with a nonzero :math:`D_i` dof are evaluated, and for per-cell points only
+    those with a nonzero weight (padding is skipped), in chunks of ``chunk`` points.
+
+    Returns:
+        ``(index, displacement, jacobian)``: ``index`` selects the evaluated entries of a
+        ``(n, p, ...)`` array (``(cells,)`` for shared points, ``(cells, points)``
+        otherwise); :math:`D` and :math:`\nabla\Theta_h` there, of shapes
+        ``(*selected, gdim)`` and ``(*selected, gdim, gdim)``.
+    """
+    tdim, gdim = space.tdim, space.gdim
+    local = deformation[:, space.cell_dofs[rule.cells]]  # (T, n, ndofs, gdim)
+    moved = np.any(local != 0.0, axis=(0, 2, 3))
+    inverse_jacobians = space.inverse_jacobians[rule.cells]
+    shared = rule.shared_points
+    if shared is not None:
+        c = np.flatnonzero(moved)
+        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
+        loc = local[:, c]
+        b = basis_in_time[:, c]  # (T, nc, p)
+        values = np.einsum("pa,tcag->tcpg", tab[0], loc, optimize=True)
+        grads = np.einsum("kpa,tcag->tcpgk", tab[1:], loc, optimize=True)
+        disp = np.einsum("tcp,tcpg->cpg", b, values)
+        grad_ref = np.einsum("tcp,tcpgk->cpgk", b, grads)
+        jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+        return (c,), disp, jac
+    cells, points = np.nonzero(moved[:, None] & (rule.weights != 0.0))
+    disp = np.empty((cells.size, gdim))
+    jac = np.empty((cells.size, gdim, gdim))
+    for start in range(0, cells.size, chunk):
+        part = slice(start, start + chunk)
+        c, q = cells[part], points[part]
+        tab = space.element.tabulate(1, rule.points[c, q].reshape(-1, tdim))[..., 0]
+        loc = np.einsum("tN,tNag->Nag", basis_in_time[:, c, q], local[:, c], optimize=True)
+        disp[part] = np.einsum("Na,Nag->Ng", tab[0], loc)
+        grad_ref = np.einsum("kNa,Nag->Ngk", tab[1:], loc)
+        jac[part] = np.einsum("Ngk,Nki->Ngi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+    return (cells, points), disp, jac
 
 
 def map_rule(
@@ -340,33 +440,378 @@ def map_rule(
     Args:
         space: Background space of the deformation.
         rule: Rule on reference cells.
-        basis_in_time: :math:`\ell_i(	au)` at the rule's times, shape ``(T, n, p)``.
+        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
         deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
             :math:`\Theta_h = \mathrm{id}`.
 
     Returns:
         ``(points, weights)``: physical points :math:`y = \Theta_h(x, t)` of shape
-        ``(n, p, gdim)`` and weights times :math:`|\det
-    abla\Theta_h|`, shape ``(n, p)``.
+        ``(n, p, gdim)`` and weights times :math:`|\det\nabla\Theta_h|`, shape ``(n, p)``.
+        Padding points (weight 0) stay at :math:`F_T(\hat x)`.
     """
     shared = rule.shared_points
     x = space.push_forward(rule.cells, rule.points if shared is None else shared)
     if deformation is None:
         return x, rule.weights
-    tdim = space.tdim
-    n, p = rule.weights.shape
-    local = deformation[:, space.cell_dofs[rule.cells]]  # (T, n, ndofs, gdim)
-    if shared is not None:
-        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
-        values = np.einsum("pa,tcag->tcpg", tab[0], local, optimize=True)
-        grads = np.einsum("kpa,tcag->tcpgk", tab[1:], local, optimize=True)
+    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
+    x[index] += disp
+    weights = np.array(rule.weights, dtype=np.float64)
+    weights[index] *= np.abs(np.linalg.det(jac))
+    return x, weights
+
+
+def map_interface_rule(
+    space: BackgroundSpace,
+    rule: CellRule,
+    basis_in_time: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64] | None,
+    normals: npt.NDArray[np.float64] | None = None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Push an interface rule to :math:`\partial\Omega_h(t) = \Theta_h(\partial\Omega^{lin}(t))`.
+
+    Nanson's formula for the surface measure:
+
+    .. math::
+        ds_y = |\det\nabla\Theta_h(x,t)|\,|\nabla\Theta_h(x,t)^{-T} n^{lin}(x,t)|\,ds_x,
+
+    with :math:`n^{lin}` the unit normal of the P1 interface piece (physical coordinates).
+
+    Args:
+        space: Background space of the deformation.
+        rule: Interface rule, e.g. from :func:`interface_rule` or :func:`interface_rule_at`.
+        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
+        deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
+            :math:`\Theta_h = \mathrm{id}`.
+        normals: :math:`n^{lin}`, shape ``(n, p, gdim)``; default ``rule.normals``.
+
+    Returns:
+        ``(points, weights)``: :math:`y = \Theta_h(x, t)`, shape ``(n, p, gdim)``, and the
+        weights times the Nanson factor, shape ``(n, p)``.
+
+    Raises:
+        ValueError: No normals given and the rule has none.
+    """
+    x = space.push_forward(rule.cells, rule.points)
+    if deformation is None:
+        return x, rule.weights
+    if normals is None:
+        normals = rule.normals if isinstance(rule, InterfaceRule) else None
+    if normals is None:
+        raise ValueError("map_interface_rule needs the unit normals n^lin of the P1 pieces")
+    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
+    x[index] += disp
+    n = np.broadcast_to(normals, (*rule.weights.shape, space.gdim))[index]
+    cofactor_normal = np.linalg.solve(np.swapaxes(jac, -1, -2), n[..., None])[..., 0]
+    weights = np.array(rule.weights, dtype=np.float64)
+    weights[index] *= np.abs(np.linalg.det(jac)) * np.linalg.norm(cofactor_normal, axis=-1)
+    return x, weights
+
+
+def _facet_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Positive rule on the reference interval (2D) or triangle (3D), weights summing to 1."""
+    if tdim == 2:
+        g, gw = np.polynomial.legendre.leggauss(max(degree, 0) // 2 + 1)
+        return 0.5 * (g[:, None] + 1.0), 0.5 * gw
+    xi, xw = simplex_rule(2, degree)
+    return xi, xw / xw.sum()
+
+
+def _interface_points(
+    space: BackgroundSpace,
+    cells: npt.NDArray[np.int32],
+    values: npt.NDArray[np.float64],
+    degree: int,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Interface quadrature for rows of linear vertex values, one row per (cell, time).
+
+    Args:
+        space: Background space.
+        cells: Local cell of each row, shape ``(r,)``.
+        values: :math:`\phi^{lin}` at the cell vertices, shape ``(r, tdim + 1)``.
+        degree: Polynomial degree of exactness on each piece.
+
+    Returns:
+        ``(points, weights, normals)``: reference points ``(r, K nq, tdim)``, physical
+        surface weights ``(r, K nq)`` (0 on absent pieces; K = 1 in 2D, 2 in 3D) and unit
+        physical normals ``(r, K nq, gdim)``.
+    """
+    tdim, gdim = space.tdim, space.gdim
+    r = values.shape[0]
+    K = 1 if tdim == 2 else 2
+    rows, pieces = interface_pieces(values)
+    order = np.argsort(rows, kind="stable")
+    rows, pieces = rows[order], pieces[order]
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    slot = np.arange(rows.size) - first[inverse]
+    padded = np.zeros((r, K, tdim, tdim))
+    padded[rows, slot] = pieces
+    jac = space.jacobians[cells]  # (r, gdim, tdim)
+    ref_edges = padded[:, :, 1:] - padded[:, :, :1]  # (r, K, tdim - 1, tdim)
+    edges = np.einsum("rgt,rkjt->rkjg", jac, ref_edges)
+    if tdim == 2:
+        measure = np.linalg.norm(edges[:, :, 0], axis=-1)
     else:
-        tab = space.element.tabulate(1, rule.points.reshape(-1, tdim))[..., 0]
-        tab = tab.reshape(1 + tdim, n, p, -1)
-        values = np.einsum("cpa,tcag->tcpg", tab[0], local, optimize=True)
-        grads = np.einsum("kcpa,tcag->tcpgk", tab[1:], local, optimize=True)
-    disp = np.einsum("tcp,tcpg->cpg", basis_in_time, values)
-    grad_ref = np.einsum("tcp,tcpgk->cpgk", basis_in_time, grads)
-    grad = np.einsum("cpgk,cki->cpgi", grad_ref, space.inverse_jacobians[rule.cells])
-    jac = grad + np.eye(space.gdim)
-    return x + disp, rule.weights * np.abs(np.linalg.det(jac))
+        measure = 0.5 * np.linalg.norm(np.cross(edges[:, :, 0], edges[:, :, 1]), axis=-1)
+    xi, xw = _facet_rule(tdim, degree)
+    points = padded[:, :, None, 0] + np.einsum("qj,rkjt->rkqt", xi, ref_edges)
+    weights = measure[:, :, None] * xw  # (r, K, nq)
+    grad_ref = values[:, 1:] - values[:, :1]
+    grad = np.einsum("rtg,rt->rg", space.inverse_jacobians[cells], grad_ref)
+    norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+    normal = grad / np.where(norm > 0.0, norm, 1.0)
+    nq = xw.size
+    normals = np.broadcast_to(normal[:, None, :], (r, K * nq, gdim))
+    return points.reshape(r, K * nq, tdim), weights.reshape(r, K * nq), normals
+
+
+def interface_rule(
+    levelset: SpaceTimeLevelSet,
+    cells: npt.NDArray[np.int32],
+    *,
+    degree: int,
+    time_points: int,
+) -> InterfaceRule:
+    r"""Space-time rule for :math:`\int_{I_n}\int_{\partial\Omega^{lin}(t)\cap T} f\,ds\,dt`.
+
+    Time pieces and Gauss–Legendre points as in :func:`cut_cell_rule`; at each time point
+    the interface pieces of :func:`~dolfinx_st.reference_geometry.interface_pieces`
+    (a segment in 2D, one or two triangles in 3D) with a Gauss rule of ``degree``; the
+    physical measure of a piece from the affine map :math:`F_T`: the length
+    :math:`|J_T(B - A)|` of a segment, the area :math:`\frac12|J_T(B-A)\times J_T(C-A)|`
+    of a triangle. All weights are non-negative.
+
+    Args:
+        levelset: The slab's discrete level set.
+        cells: Local cell indices, shape ``(n,)`` (usually the cut cells).
+        degree: Polynomial degree of exactness on each piece.
+        time_points: Gauss–Legendre points per time piece.
+
+    Returns:
+        The padded :class:`InterfaceRule` (weights include ``dt``), with
+        ``p = s * time_points * K * nq`` points per cell.
+    """
+    space = levelset.space
+    slab = levelset.slab
+    tdim = space.tdim
+    vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
+    n = cells.size
+    start, length = time_pieces(vertex_values, slab.tau)
+    g, gw = np.polynomial.legendre.leggauss(time_points)
+    g, gw = 0.5 * (g + 1.0), 0.5 * gw
+    m = start.shape[1] * time_points
+    tau = (start[:, :, None] + length[:, :, None] * g).reshape(n, m)
+    time_weights = (length[:, :, None] * gw * slab.dt).reshape(n, m)
+    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
+    values = np.einsum("icm,icv->cmv", basis, vertex_values).reshape(n * m, tdim + 1)
+    points, weights, normals = _interface_points(space, np.repeat(cells, m), values, degree)
+    p = weights.shape[1]
+    weights = weights.reshape(n, m, p) * time_weights[:, :, None]
+    return InterfaceRule(
+        cells=cells,
+        tau=np.repeat(tau, p, axis=1),
+        points=points.reshape(n, m * p, tdim),
+        weights=weights.reshape(n, m * p),
+        normals=normals.reshape(n, m * p, space.gdim),
+    )
+
+
+def interface_rule_at(
+    levelset: SpaceTimeLevelSet, tau: float, *, degree: int, cells: npt.NDArray[np.int32]
+) -> InterfaceRule:
+    r"""Rule for :math:`\int_{\partial\Omega^{lin}(t)} f\,ds` at one reference time ``tau``.
+
+    Args:
+        levelset: The slab's discrete level set.
+        tau: Reference time in [0, 1].
+        degree: Polynomial degree of exactness on each piece.
+        cells: Candidate local cells; those with vertex values of both signs at ``tau``
+            (a zero counts as positive) are kept.
+
+    Returns:
+        The :class:`InterfaceRule` (weights are lengths/areas, no time weight).
+    """
+    space = levelset.space
+    values = levelset.vertex_values_at([tau])[0][cells]
+    negative = values < 0.0
+    keep = np.any(negative, axis=1) & ~np.all(negative, axis=1)
+    kept = cells[keep]
+    points, weights, normals = _interface_points(space, kept, values[keep], degree)
+    return InterfaceRule(
+        cells=kept,
+        tau=np.full(weights.shape, float(tau)),
+        points=points,
+        weights=weights,
+        normals=np.ascontiguousarray(normals),
+    )
+
+
+def _evaluate(
+    f: SpaceTimeCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """``f(x, t)`` at points ``(..., gdim)`` with times ``t`` of shape ``points.shape[:-1]``.
+
+    ``t`` is first passed as an array of shape ``(n,)``; if that raises or gives the wrong
+    shape, ``f`` is called once per distinct time with a float.
+    """
+    flat = points.reshape(-1, points.shape[-1])
+    times = np.ascontiguousarray(t).ravel()
+    x = np.zeros((3, flat.shape[0]))
+    x[: flat.shape[1]] = flat.T
+    try:
+        values = np.asarray(f(x, times), dtype=np.float64)  # type: ignore[arg-type]
+        if values.shape != (flat.shape[0],):
+            raise ValueError("shape")
+    except (TypeError, ValueError):
+        values = np.empty(times.size)
+        for tval in np.unique(times):
+            sel = times == tval
+            values[sel] = evaluate_levelset(f, flat[sel], float(tval), name="f")
+    return values.reshape(t.shape)
+
+
+def _state(
+    mapping: SpaceTimeMapping,
+) -> tuple[SpaceTimeLevelSet, npt.NDArray[np.float64] | None, npt.NDArray[np.int32]]:
+    """Level set, :math:`D_i` dofs ``(T, num_dofs, gdim)`` (None if zero) and owned cells."""
+    phi = mapping.levelset
+    if phi is None:
+        raise ValueError("call mapping.update(levelset, slab) before integrating")
+    space = mapping.space
+    deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+    owned = np.arange(space.num_owned_cells, dtype=np.int32)
+    return phi, (deformation if np.any(deformation) else None), owned
+
+
+def _basis(levelset: SpaceTimeLevelSet, rule: CellRule) -> npt.NDArray[np.float64]:
+    tau = np.asarray(rule.tau)
+    return levelset.slab.basis(tau.ravel()).reshape(levelset.slab.num_nodes, *tau.shape)
+
+
+def integrate_spacetime(
+    mapping: SpaceTimeMapping,
+    f: SpaceTimeCallable | None,
+    *,
+    degree: int | None = None,
+    time_points: int | None = None,
+) -> float:
+    r""":math:`\int_{I_n}\int_{\Omega_h(t)} f(y, t)\,dy\,dt` on the mapping's current slab.
+
+    Computed as :math:`\int_{Q^{lin}} f(\Theta_h)\,|\det\nabla\Theta_h|`: cut cells with
+    :func:`cut_cell_rule`, cells inside for the whole slab with :func:`full_cell_rule`,
+    pushed by :func:`map_rule`; summed over owned cells and over ranks (collective).
+
+    Args:
+        mapping: A :class:`~dolfinx_st.mapping.SpaceTimeMapping` (or ``IdentityMapping``)
+            after ``update``.
+        f: ``f(x, t)`` with ``x`` of shape ``(3, n)`` and physical ``t`` (an array of shape
+            ``(n,)``, or a float if the array call fails); None integrates 1.
+        degree: Spatial degree of the rules (default :math:`2 q_s + 2`).
+        time_points: Gauss–Legendre points per time piece (default
+            :math:`\lfloor d\,q_t / 2\rfloor + 2`, exact for :math:`\det\nabla\Theta_h`
+            of degree :math:`d\,q_t` times a cubic in time).
+
+    Returns:
+        The integral (same value on every rank).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    slab = phi.slab
+    degree = 2 * space.degree + 2 if degree is None else degree
+    if time_points is None:
+        time_points = space.gdim * slab.time_degree // 2 + 2
+    nown = space.num_owned_cells
+    cut = owned[mapping.cut_cells[:nown]]
+    full = owned[(mapping.inside_cells & ~mapping.cut_cells)[:nown]]
+    rules = [
+        cut_cell_rule(phi, cut, degree=degree, time_points=time_points),
+        full_cell_rule(space, full, slab.dt, degree=degree, time_points=time_points),
+    ]
+    total = 0.0
+    for rule in rules:
+        if rule.cells.size == 0:
+            continue
+        y, w = map_rule(space, rule, _basis(phi, rule), deformation)
+        if f is None:
+            total += float(np.sum(w))
+        else:
+            tau = np.broadcast_to(rule.tau, w.shape)
+            total += float(np.sum(w * _evaluate(f, y, slab.to_physical(tau))))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def spacetime_volume(
+    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
+) -> float:
+    r"""The space-time volume :math:`|Q_h^n| = \int_{I_n} |\Omega_h(t)|\,dt` (collective).
+
+    See :func:`integrate_spacetime` for the arguments.
+    """
+    return integrate_spacetime(mapping, None, degree=degree, time_points=time_points)
+
+
+def domain_measure_at(mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None) -> float:
+    r"""The area/volume :math:`|\Omega_h(t)|` at reference time ``tau`` in [0, 1] (collective).
+
+    :math:`\int_{\Omega^{lin}(t)} |\det\nabla\Theta_h(x, t)|\,dx` with
+    :func:`spatial_rule_at` on the owned cells that meet :math:`\Omega^{lin}` in the slab.
+
+    Args:
+        mapping: The mapping after ``update``.
+        tau: Reference time; the physical time is :math:`t_{n-1} + \tau\Delta t`.
+        degree: Spatial degree of the rule (default :math:`2 q_s + 2`).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    nown = space.num_owned_cells
+    cells = owned[(mapping.inside_cells | mapping.cut_cells)[:nown]]
+    total = 0.0
+    for rule in spatial_rule_at(phi, tau, degree=degree, cells=cells):
+        if rule.cells.size:
+            total += float(np.sum(map_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def interface_measure_at(
+    mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None
+) -> float:
+    r"""The length/area :math:`|\partial\Omega_h(t)|` at reference time ``tau`` (collective).
+
+    :func:`interface_rule_at` on the owned cut cells, mapped with Nanson's formula
+    (:func:`map_interface_rule`).
+
+    Args:
+        mapping: The mapping after ``update``.
+        tau: Reference time in [0, 1].
+        degree: Degree of the rule on each P1 piece (default :math:`2 q_s + 2`).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
+    rule = interface_rule_at(phi, tau, degree=degree, cells=cells)
+    total = 0.0
+    if rule.cells.size:
+        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def spacetime_interface_measure(
+    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
+) -> float:
+    r""":math:`\int_{I_n} |\partial\Omega_h(t)|\,dt` (collective).
+
+    :func:`interface_rule` on the owned cut cells, mapped by :func:`map_interface_rule`.
+    Defaults as in :func:`integrate_spacetime`.
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    if time_points is None:
+        time_points = space.gdim * phi.slab.time_degree // 2 + 2
+    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
+    rule = interface_rule(phi, cells, degree=degree, time_points=time_points)
+    total = 0.0
+    if rule.cells.size:
+        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))

@@ -86,6 +86,9 @@ class BackgroundSpace:
         )
         geometry_dofs = mesh.geometry.dofmaps[0][: self.num_cells]
         self.cell_vertices = mesh.geometry.x[geometry_dofs][:, :, :gdim].copy()
+        # vertex dofs take the mesh coordinates themselves: the pushed-forward reference
+        # vertices carry rounding noise that depends on the partition
+        self.dof_coordinates[self.vertex_dofs.ravel()] = self.cell_vertices.reshape(-1, gdim)
         self.jacobians = np.swapaxes(self.cell_vertices[:, 1:] - self.cell_vertices[:, :1], 1, 2)
         self.inverse_jacobians = np.linalg.inv(self.jacobians)
         edges = self.cell_vertices[:, :, None, :] - self.cell_vertices[:, None, :, :]
