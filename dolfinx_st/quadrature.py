@@ -268,11 +268,28 @@ def cut_cell_rule(
     )
     nq = xw.size
     tau_points = np.broadcast_to(tau[:, :, None, None], (n, m, K, nq))
+    return _compress(
+        CellRule(
+            cells=cells,
+            tau=tau_points.reshape(n, m * K * nq),
+            points=points.reshape(n, m * K * nq, tdim),
+            weights=weights.reshape(n, m * K * nq),
+        )
+    )
+
+
+def _compress(rule: CellRule) -> CellRule:
+    """Move the points of nonzero weight first in every cell and drop common padding."""
+    if rule.cells.size == 0:
+        return rule
+    order = np.argsort(rule.weights == 0.0, axis=1, kind="stable")
+    keep = max(int(np.max(np.count_nonzero(rule.weights, axis=1))), 1)
+    order = order[:, :keep]
     return CellRule(
-        cells=cells,
-        tau=tau_points.reshape(n, m * K * nq).copy(),
-        points=points.reshape(n, m * K * nq, tdim),
-        weights=weights.reshape(n, m * K * nq),
+        cells=rule.cells,
+        tau=np.take_along_axis(rule.tau, order, axis=1),
+        points=np.take_along_axis(rule.points, order[:, :, None], axis=1),
+        weights=np.take_along_axis(rule.weights, order, axis=1),
     )
 
 

@@ -16,6 +16,7 @@ from dolfinx_st.cases import Case
 from dolfinx_st.errors import eoc, geometry_error, mapping_errors
 from dolfinx_st.mapping import SpaceTimeMapping
 from dolfinx_st.meshes import create_box_mesh
+from dolfinx_st.quadrature import domain_measure_at, interface_measure_at, spacetime_volume
 from dolfinx_st.slab import time_slabs
 
 __all__ = ["geometry_study", "make_blending", "projection_study"]
@@ -47,7 +48,9 @@ def geometry_study(
     it records :math:`\max_t \mathrm{dist}^*` (``geometry_error``),
     :math:`\|\Theta_h - \Psi\|_\infty` (``mapping_error``),
     :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`, :math:`\|\partial_t\Theta_h\|_\infty`,
-    seconds per stage and distance solves per second.
+    the measures :math:`|Q_h|` (``spacetime_volume``), :math:`|\Omega_h(T)|` (``final_area``,
+    a volume in 3D) and :math:`|\partial\Omega_h(T)|` (``interface_measure_final``), seconds per
+    stage and distance solves per second.
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
@@ -73,6 +76,7 @@ def geometry_study(
         }
         solves = 0
         active = 0
+        volume = 0.0
         wall = time.perf_counter()
         for slab in time_slabs(case.t_end, n_slabs, degree):
             mapping.update(case.levelset, slab)
@@ -89,8 +93,15 @@ def geometry_study(
             slab_measures = mapping_errors(mapping, case.levelset, case.levelset_gradient)
             measures = {key: max(measures[key], slab_measures[key]) for key in measures}
             seconds["mapping_error"] = seconds.get("mapping_error", 0.0) + time.perf_counter() - tic
+            tic = time.perf_counter()
+            volume += spacetime_volume(mapping)
+            seconds["measures"] = seconds.get("measures", 0.0) + time.perf_counter() - tic
             if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
                 print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
+        tic = time.perf_counter()
+        final_area = domain_measure_at(mapping, 1.0)
+        final_interface = interface_measure_at(mapping, 1.0)
+        seconds["measures"] += time.perf_counter() - tic
         seconds["total"] = time.perf_counter() - wall + seconds["mesh"]
         solves = comm.allreduce(solves, op=MPI.SUM)
         num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
@@ -105,6 +116,9 @@ def geometry_study(
                 "n_active_cells": int(active),
                 "geometry_error": geom,
                 **measures,
+                "spacetime_volume": volume,
+                "final_area": final_area,
+                "interface_measure_final": final_interface,
                 "distance_solves": int(solves),
                 "distance_solves_per_second": solves / max(distance_seconds, 1e-300),
                 "ranks": comm.size,
