@@ -17,6 +17,7 @@ from dolfinx_st.distance import (
     raise_on_failure,
     solve_line_polynomials,
 )
+from dolfinx_st.extension import extend_into_neighbour_layer
 from dolfinx_st.levelset import LevelSetCallable, SpaceTimeLevelSet
 from dolfinx_st.reference_geometry import classify_cells
 from dolfinx_st.slab import TimeSlab
@@ -35,7 +36,10 @@ class SpaceTimeMapping:
     Oswald average :math:`\Theta^\Gamma_{h,i} = P_h^\Gamma\Psi^\Gamma_{h,i}`
     (``eq:def:ThehG``); and the extension (``E2_intro_eq``, ``eq:intro_Psi_FE_blend``): the
     displacement :math:`D_i = \Theta_{h,i} - \mathrm{id}` keeps its values on dofs of active
-    cells and is zero elsewhere. Each :math:`D_i` is a vector P^{q_s} dolfinx Function.
+    cells; for FE blending it is extended into the neighbour layer by
+    :func:`~dolfinx_st.extension.extend_into_neighbour_layer` (Bernstein–Bézier coefficients
+    off the shared sub-simplices set to zero) and is zero beyond. Each :math:`D_i` is a
+    vector P^{q_s} dolfinx Function.
 
     Args:
         mesh: Affine simplicial background mesh.
@@ -147,7 +151,11 @@ class SpaceTimeMapping:
         tic = time.perf_counter()
         nt, nc, nn, gdim = displacement.shape
         stacked = displacement.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
-        averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[owned_active], stacked)
+        averaged, count = oswald_average(
+            space.dof_index_map, space.cell_dofs[owned_active], stacked
+        )
+        if isinstance(self.blending, FEBlending):
+            averaged = extend_into_neighbour_layer(space, averaged, count > 0, active)
         averaged = averaged.reshape(-1, nt, gdim)
         self.deformation = []
         for i in range(nt):

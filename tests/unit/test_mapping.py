@@ -73,6 +73,10 @@ def test_identity_outside_active_cells(comm, blending, dim: int, qs: int, qt: in
         b = blending(mapping.levelset.cell_values)
         assert np.array_equal(mapping.active_cells, mapping.cut_cells | np.any(b < 1, axis=(0, 2)))
     touched = _touched_by(space, mapping.owned_active_cells)
+    if isinstance(blending, FEBlending):
+        # E_1 extends into the cells sharing a dof with the active ones (one layer)
+        layer = np.flatnonzero(np.any(touched[space.cell_dofs], axis=1))
+        touched = _touched_by(space, layer[layer < nown].astype(np.int32))
     D = _deformation(mapping)
     assert D.shape == (qt + 1, space.num_dofs, dim)
     assert comm.allreduce(int(np.count_nonzero(D[:, ~touched])), op=MPI.SUM) == 0
