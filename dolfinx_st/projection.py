@@ -28,11 +28,11 @@ import numpy.typing as npt
 import scipy.sparse
 
 from dolfinx_st.ghost_penalty import band_facets, patch_penalty_matrices
-from dolfinx_st.levelset import evaluate_levelset
 from dolfinx_st.mapping import SpaceTimeMapping
 from dolfinx_st.quadrature import (
     CellRule,
     cut_cell_rule,
+    evaluate_at_points,
     full_cell_rule,
     map_rule,
     restrict_rule,
@@ -100,45 +100,6 @@ def _sum_duplicates(
     merged.sum_duplicates()
     coo = merged.tocoo()
     return coo.row, coo.col, coo.data
-
-
-def evaluate_solution(
-    solution: SolutionCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
-    """Evaluate ``u(x, t)`` at points with per-point times.
-
-    The callable is first given ``t`` as an array of shape ``(n,)`` (numpy broadcasting,
-    as the built-in cases allow); if that fails or gives the wrong shape, it is called
-    once per distinct time with a float ``t``.
-
-    Args:
-        solution: ``u(x, t)``, ``x`` of shape ``(3, n)``.
-        points: Shape ``(..., gdim)``.
-        t: Physical times, shape ``points.shape[:-1]``.
-
-    Returns:
-        Values of shape ``t.shape``.
-
-    Raises:
-        ValueError: Non-finite values.
-    """
-    shape = t.shape
-    flat = points.reshape(-1, points.shape[-1])
-    times = t.ravel()
-    x = np.zeros((3, flat.shape[0]))
-    x[: flat.shape[1]] = flat.T
-    try:
-        values = np.asarray(solution(x, times), dtype=np.float64)
-        if values.shape != (flat.shape[0],):
-            raise ValueError("shape")
-    except (TypeError, ValueError):
-        values = np.empty(times.size)
-        for tval in np.unique(times):
-            sel = times == tval
-            values[sel] = evaluate_levelset(solution, flat[sel], float(tval), name="u")
-    if not np.all(np.isfinite(values)):
-        raise ValueError("u(x, t) returned NaN or inf; check the callable")
-    return values.reshape(shape)
 
 
 class SpaceTimeL2Projection:
@@ -285,7 +246,7 @@ class SpaceTimeL2Projection:
             if rule.cells.size == 0:
                 continue
             y, w = self._geometry(rule, deformation)
-            u = evaluate_solution(solution, y, slab.to_physical(rule.tau))
+            u = evaluate_at_points(solution, y, slab.to_physical(rule.tau))
             basis = self._products(rule, slab)
             if basis.ndim == 2:  # same points on every cell
                 outer = (basis[:, :, None] * basis[:, None, :]).reshape(basis.shape[0], -1)
@@ -395,7 +356,7 @@ class SpaceTimeL2Projection:
                 )
                 c = coefficients[st]
                 uh = c @ basis.T if basis.ndim == 2 else np.einsum("cpa,ca->cp", basis, c)
-                u = evaluate_solution(solution, y, np.full(w.shape, slab.t_end))
+                u = evaluate_at_points(solution, y, np.full(w.shape, slab.t_end))
                 error += float(np.sum(w * (u - uh) ** 2))
         return error
 

@@ -41,6 +41,7 @@ __all__ = [
     "InterfaceRule",
     "cut_cell_rule",
     "domain_measure_at",
+    "evaluate_at_points",
     "full_cell_rule",
     "integrate_spacetime",
     "interface_measure_at",
@@ -662,7 +663,7 @@ def interface_rule_at(
     )
 
 
-def _evaluate(
+def evaluate_at_points(
     f: SpaceTimeCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
 ) -> npt.NDArray[np.float64]:
     """``f(x, t)`` at points ``(..., gdim)`` with times ``t`` of shape ``points.shape[:-1]``.
@@ -683,6 +684,8 @@ def _evaluate(
         for tval in np.unique(times):
             sel = times == tval
             values[sel] = evaluate_levelset(f, flat[sel], float(tval), name="f")
+    if not np.all(np.isfinite(values)):
+        raise ValueError("the integrand f(x, t) returned NaN or inf; check the callable")
     return values.reshape(t.shape)
 
 
@@ -752,7 +755,7 @@ def integrate_spacetime(
             total += float(np.sum(w))
         else:
             tau = np.broadcast_to(rule.tau, w.shape)
-            total += float(np.sum(w * _evaluate(f, y, slab.to_physical(tau))))
+            total += float(np.sum(w * evaluate_at_points(f, y, slab.to_physical(tau))))
     return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
 
 
