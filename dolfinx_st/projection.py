@@ -193,21 +193,71 @@ class SpaceTimeL2Projection:
             ),
         ]
 
-    def _products(self, rule: CellRule, slab: TimeSlab) -> npt.NDArray[np.float64]:
-        r"""Space-time basis :math:`N_a(x)\psi_j(\tau)`, index ``a * (k_t + 1) + j``.
+    def _tensor_basis(
+        self, rule: CellRule, slab: TimeSlab
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], bool]:
+        r"""Spatial basis per time block and time basis per block (space-time tensor form).
+
+        The rule's points come in blocks of ``points_per_time`` points sharing one time.
 
         Returns:
-            ``(p, nb)`` for a rule with shared points, else ``(n, p, nb)``.
+            ``(spatial, temporal, shared)``: :math:`N_a` of shape ``(m, q, nd)`` (shared
+            points) or ``(n, m, q, nd)``, :math:`\psi_j(\tau_m)` of shape ``(n, m, nt)``.
         """
+        n, p = rule.weights.shape
+        q = rule.points_per_time or 1
+        m = p // q
         element = self.space.element
+        temporal = np.moveaxis(self._time_basis(slab, rule.tau[:, ::q]), 0, -1)  # (n, m, nt)
         if rule.shared_points is not None:
-            spatial = element.tabulate(0, rule.shared_points)[0, :, :, 0]  # (p, ndofs)
-            temporal = self._time_basis(slab, rule.tau[0])  # (nt, p)
-            return (spatial[:, :, None] * temporal.T[:, None, :]).reshape(spatial.shape[0], -1)
-        n, p, tdim = rule.points.shape
-        spatial = element.tabulate(0, rule.points.reshape(-1, tdim))[0, :, :, 0].reshape(n, p, -1)
-        temporal = np.moveaxis(self._time_basis(slab, rule.tau), 0, -1)  # (n, p, nt)
-        return (spatial[:, :, :, None] * temporal[:, :, None, :]).reshape(n, p, -1)
+            spatial = element.tabulate(0, rule.shared_points)[0, :, :, 0]
+            return spatial.reshape(m, q, -1), temporal, True
+        tdim = rule.points.shape[2]
+        spatial = element.tabulate(0, rule.points.reshape(-1, tdim))[0, :, :, 0]
+        return spatial.reshape(n, m, q, -1), temporal, False
+
+    @staticmethod
+    def _local_system(
+        weights: npt.NDArray[np.float64],
+        values: npt.NDArray[np.float64],
+        spatial: npt.NDArray[np.float64],
+        temporal: npt.NDArray[np.float64],
+        shared: bool,
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Local mass matrices and load vectors, ``(n, nb, nb)`` and ``(n, nb)``.
+
+        The spatial mass is formed per time block first, then the time basis is applied,
+        so the cost is ``m q nd^2 + m nd^2 nt^2`` per cell instead of ``m q nd^2 nt^2``.
+        """
+        n, m, nt = temporal.shape
+        w = weights.reshape(n, m, -1)
+        wu = (weights * values).reshape(n, m, -1)
+        if shared:
+            outer = np.einsum("mqa,mqb->mqab", spatial, spatial)
+            mass = np.einsum("cmq,mqab->cmab", w, outer, optimize=True)
+            load = np.einsum("cmq,mqa->cma", wu, spatial, optimize=True)
+        else:
+            mass = np.einsum("cmq,cmqa,cmqb->cmab", w, spatial, spatial, optimize=True)
+            load = np.einsum("cmq,cmqa->cma", wu, spatial, optimize=True)
+        nd = mass.shape[-1]
+        local = np.einsum("cmab,cmj,cml->cajbl", mass, temporal, temporal, optimize=True)
+        rhs = np.einsum("cma,cmj->caj", load, temporal, optimize=True)
+        return local.reshape(n, nd * nt, nd * nt), rhs.reshape(n, nd * nt)
+
+    @staticmethod
+    def _evaluate_uh(
+        coefficients: npt.NDArray[np.float64],
+        spatial: npt.NDArray[np.float64],
+        temporal: npt.NDArray[np.float64],
+        shared: bool,
+    ) -> npt.NDArray[np.float64]:
+        """:math:`u_h` at the rule points from per-cell coefficients ``(n, nd * nt)``."""
+        n, _, nt = temporal.shape
+        c = coefficients.reshape(n, -1, nt)
+        in_time = np.einsum("caj,cmj->cma", c, temporal)
+        if shared:
+            return np.einsum("mqa,cma->cmq", spatial, in_time).reshape(n, -1)
+        return np.einsum("cmqa,cma->cmq", spatial, in_time).reshape(n, -1)
 
     def solve(self, solution: SolutionCallable) -> ProjectionResult:
         r"""Assemble and solve on the mapping's current slab; return the errors.
@@ -247,14 +297,8 @@ class SpaceTimeL2Projection:
                 continue
             y, w = self._geometry(rule, deformation)
             u = evaluate_at_points(solution, y, slab.to_physical(rule.tau))
-            basis = self._products(rule, slab)
-            if basis.ndim == 2:  # same points on every cell
-                outer = (basis[:, :, None] * basis[:, None, :]).reshape(basis.shape[0], -1)
-                local = w @ outer
-                local_rhs = (w * u) @ basis
-            else:
-                local = np.matmul(np.swapaxes(basis, 1, 2) * w[:, None, :], basis)
-                local_rhs = np.einsum("cp,cpa->ca", w * u, basis)
+            spatial, temporal, shared = self._tensor_basis(rule, slab)
+            local, local_rhs = self._local_system(w, u, spatial, temporal, shared)
             gdofs = numbers[space.cell_dofs[rule.cells]]  # (n, ndofs)
             st = (gdofs[:, :, None] * nt + np.arange(nt)).reshape(gdofs.shape[0], -1)
             rows.append(np.repeat(st, st.shape[1], axis=1).ravel())
@@ -265,7 +309,7 @@ class SpaceTimeL2Projection:
             local_st = (space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
                 rule.cells.size, -1
             )
-            cache.append((u, w, basis, local_st))
+            cache.append((u, w, (spatial, temporal, shared), local_st))
         seconds["assembly"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -316,8 +360,7 @@ class SpaceTimeL2Projection:
         coefficients = self._distribute(x.getArray(readonly=True), numbers, n_owned)
         err_q = 0.0
         for u, w, basis, local_st in cache:
-            c = coefficients[local_st]
-            uh = c @ basis.T if basis.ndim == 2 else np.einsum("cpa,ca->cp", basis, c)
+            uh = self._evaluate_uh(coefficients[local_st], *basis)
             err_q += float(np.sum(w * (u - uh) ** 2))
         err_t = self._final_error(solution, coefficients, deformation)
         seconds["errors"] = time.perf_counter() - tic
@@ -350,12 +393,11 @@ class SpaceTimeL2Projection:
                 if rule.cells.size == 0:
                     continue
                 y, w = self._geometry(rule, deformation)
-                basis = self._products(rule, slab)
+                basis = self._tensor_basis(rule, slab)
                 st = (self.space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
                     rule.cells.size, -1
                 )
-                c = coefficients[st]
-                uh = c @ basis.T if basis.ndim == 2 else np.einsum("cpa,ca->cp", basis, c)
+                uh = self._evaluate_uh(coefficients[st], *basis)
                 u = evaluate_at_points(solution, y, np.full(w.shape, slab.t_end))
                 error += float(np.sum(w * (u - uh) ** 2))
         return error

@@ -73,6 +73,8 @@ class CellRule:
             shape ``(n, p)``.
         shared_points: The reference points ``(p, tdim)`` if they are the same for every
             cell (plain rules), else None.
+        points_per_time: If set, the points of each cell come in consecutive blocks of
+            this size that share one time (space-time tensor structure), else None.
     """
 
     cells: npt.NDArray[np.int32]
@@ -80,6 +82,7 @@ class CellRule:
     points: npt.NDArray[np.float64]
     weights: npt.NDArray[np.float64]
     shared_points: npt.NDArray[np.float64] | None = None
+    points_per_time: int | None = None
 
     @property
     def num_points(self) -> int:
@@ -269,28 +272,44 @@ def cut_cell_rule(
     )
     nq = xw.size
     tau_points = np.broadcast_to(tau[:, :, None, None], (n, m, K, nq))
-    return _compress(
+    return _compress_blocks(
         CellRule(
             cells=cells,
             tau=tau_points.reshape(n, m * K * nq),
             points=points.reshape(n, m * K * nq, tdim),
             weights=weights.reshape(n, m * K * nq),
+            points_per_time=K * nq,
         )
     )
 
 
-def _compress(rule: CellRule) -> CellRule:
-    """Move the points of nonzero weight first in every cell and drop common padding."""
-    if rule.cells.size == 0:
+def _compress_blocks(rule: CellRule) -> CellRule:
+    """Drop the time blocks of zero weight (empty time pieces) common to all cells.
+
+    Per cell the blocks with a nonzero weight are moved first (order kept), then the
+    trailing blocks that are empty in every cell are dropped.
+    """
+    size = rule.points_per_time
+    if rule.cells.size == 0 or size is None:
         return rule
-    order = np.argsort(rule.weights == 0.0, axis=1, kind="stable")
-    keep = max(int(np.max(np.count_nonzero(rule.weights, axis=1))), 1)
+    n, p = rule.weights.shape
+    blocks = rule.weights.reshape(n, p // size, size)
+    empty = ~np.any(blocks != 0.0, axis=2)  # (n, m)
+    order = np.argsort(empty, axis=1, kind="stable")
+    keep = max(int(np.max(np.sum(~empty, axis=1))), 1)
     order = order[:, :keep]
+
+    def take(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        shaped = a.reshape(n, p // size, size, *a.shape[2:])
+        index = order.reshape(n, keep, *([1] * (shaped.ndim - 2)))
+        return np.take_along_axis(shaped, index, axis=1).reshape(n, keep * size, *a.shape[2:])
+
     return CellRule(
         cells=rule.cells,
-        tau=np.take_along_axis(rule.tau, order, axis=1),
-        points=np.take_along_axis(rule.points, order[:, :, None], axis=1),
-        weights=np.take_along_axis(rule.weights, order, axis=1),
+        tau=take(rule.tau),
+        points=take(rule.points),
+        weights=take(rule.weights),
+        points_per_time=size,
     )
 
 
@@ -328,6 +347,7 @@ def spatial_rule_at(
         tau=np.full((n, p), float(tau)),
         points=points.reshape(n, p, space.tdim),
         weights=weights.reshape(n, p),
+        points_per_time=p,
     )
     full_cells = cells[inside]
     det = np.abs(np.linalg.det(space.jacobians[full_cells]))
@@ -337,6 +357,7 @@ def spatial_rule_at(
         points=np.broadcast_to(xi, (full_cells.size, *xi.shape)),
         weights=det[:, None] * xw[None, :],
         shared_points=xi,
+        points_per_time=xw.size,
     )
     return cut_rule, full_rule
 
@@ -375,6 +396,7 @@ def full_cell_rule(
         points=np.broadcast_to(points, (n, *points.shape)),
         weights=det[:, None] * ref_weights[None, :],
         shared_points=points,
+        points_per_time=xw.size,
     )
 
 
@@ -395,6 +417,7 @@ def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
         points=rule.points[keep],
         weights=rule.weights[keep],
         shared_points=rule.shared_points,
+        points_per_time=rule.points_per_time,
     )
 
 
