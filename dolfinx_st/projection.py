@@ -25,7 +25,6 @@ from petsc4py import PETSc
 import dolfinx
 import numpy as np
 import numpy.typing as npt
-import scipy.sparse
 
 from dolfinx_st.ghost_penalty import band_facets, patch_penalty_matrices
 from dolfinx_st.mapping import SpaceTimeMapping
@@ -89,17 +88,41 @@ def _band_numbering(
     return np.rint(numbers.array).astype(np.int64), n_owned, total
 
 
-def _sum_duplicates(
-    rows: npt.NDArray[np.int64],
-    cols: npt.NDArray[np.int64],
-    values: npt.NDArray[np.float64],
-    size: int,
+def _block_coo(
+    dofs: list[npt.NDArray[np.int64]],
+    matrices: list[npt.NDArray[np.float64]],
+    nt: int,
+    num_dofs: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Merge repeated (row, col) entries locally before handing the COO triplets to PETSc."""
-    merged = scipy.sparse.coo_matrix((values, (rows, cols)), shape=(size, size)).tocsr()
-    merged.sum_duplicates()
-    coo = merged.tocoo()
-    return coo.row, coo.col, coo.data
+    """Sum element matrices block-wise (``nt x nt`` time blocks per dof pair) into COO.
+
+    Args:
+        dofs: Per group, global spatial dof numbers of each element, shape ``(n, L)``.
+        matrices: Per group, element matrices of shape ``(n, L, nt, L, nt)``.
+        nt: Number of time basis functions.
+        num_dofs: Global number of spatial dofs (for the pair keys).
+
+    Returns:
+        ``(rows, cols, values)`` with every (row, col) once; space-time index
+        ``dof * nt + j``.
+    """
+    keys, blocks = [], []
+    for d, m in zip(dofs, matrices, strict=True):
+        n, L = d.shape
+        keys.append((d[:, :, None] * num_dofs + d[:, None, :]).ravel())
+        blocks.append(m.transpose(0, 1, 3, 2, 4).reshape(n * L * L, nt * nt))
+    key = np.concatenate(keys)
+    block = np.concatenate(blocks)
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    summed = np.add.reduceat(block[order], starts, axis=0)
+    unique = key[starts]
+    row_dof, col_dof = unique // num_dofs, unique % num_dofs
+    j = np.arange(nt)
+    rows = np.broadcast_to(row_dof[:, None, None] * nt + j[:, None], (unique.size, nt, nt))
+    cols = np.broadcast_to(col_dof[:, None, None] * nt + j[None, :], (unique.size, nt, nt))
+    return rows.ravel(), cols.ravel(), summed.ravel()
 
 
 class SpaceTimeL2Projection:
@@ -289,7 +312,8 @@ class SpaceTimeL2Projection:
         seconds["quadrature"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
-        rows, cols, vals = [], [], []
+        element_dofs: list[npt.NDArray[np.int64]] = []
+        element_matrices: list[npt.NDArray[np.float64]] = []
         rhs_rows, rhs_vals = [], []
         cache = []
         for rule in rules:
@@ -301,9 +325,8 @@ class SpaceTimeL2Projection:
             local, local_rhs = self._local_system(w, u, spatial, temporal, shared)
             gdofs = numbers[space.cell_dofs[rule.cells]]  # (n, ndofs)
             st = (gdofs[:, :, None] * nt + np.arange(nt)).reshape(gdofs.shape[0], -1)
-            rows.append(np.repeat(st, st.shape[1], axis=1).ravel())
-            cols.append(np.tile(st, (1, st.shape[1])).ravel())
-            vals.append(local.ravel())
+            element_dofs.append(gdofs)
+            element_matrices.append(local.reshape(gdofs.shape[0], gdofs.shape[1], nt, -1, nt))
             rhs_rows.append(st.ravel())
             rhs_vals.append(local_rhs.ravel())
             local_st = (space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
@@ -315,9 +338,8 @@ class SpaceTimeL2Projection:
         tic = time.perf_counter()
         penalty = self._penalty(cut, band, numbers, deformation)
         if penalty is not None:
-            rows.append(penalty[0])
-            cols.append(penalty[1])
-            vals.append(penalty[2])
+            element_dofs.append(penalty[0])
+            element_matrices.append(penalty[1])
         seconds["ghost_penalty"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -325,9 +347,7 @@ class SpaceTimeL2Projection:
         matrix = PETSc.Mat().create(comm=comm)
         matrix.setSizes((size, size))
         matrix.setType(PETSc.Mat.Type.AIJ)
-        r, c, v = _sum_duplicates(
-            np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), n_global * nt
-        )
+        r, c, v = _block_coo(element_dofs, element_matrices, nt, n_global)
         matrix.setPreallocationCOO(r.astype(PETSc.IntType), c.astype(PETSc.IntType))
         matrix.setValuesCOO(v, addv=PETSc.InsertMode.ADD_VALUES)
         matrix.assemble()
@@ -427,8 +447,8 @@ class SpaceTimeL2Projection:
         band: npt.NDArray[np.bool_],
         numbers: npt.NDArray[np.int64],
         deformation: npt.NDArray[np.float64],
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
-        """COO triplets of :math:`J` in space-time global numbering."""
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
+        """Patch dofs ``(n, 2 nd)`` and matrices ``(n, 2 nd, nt, 2 nd, nt)`` of :math:`J`."""
         mapping = self.mapping
         slab = mapping._require_slab()
         _, pairs = band_facets(mapping.mesh, cut, band)
@@ -458,16 +478,10 @@ class SpaceTimeL2Projection:
         scale = self.gamma * h ** (-2.0 * self.penalty_h_power)
         if self.dt_over_h_factor:
             scale = scale * (1.0 + slab.dt / h)
-        nt = self.time_degree + 1
-        nf = pairs.shape[0]
-        matrices = np.asarray(local).reshape(nf, -1, nt, np.shape(local)[3], nt)
-        matrices = scale[:, None, None] * matrices.reshape(nf, matrices.shape[1] * nt, -1)
+        matrices = scale[:, None, None, None, None] * np.asarray(local)
         patch_dofs = numbers[
             np.concatenate(
                 [self.space.cell_dofs[pairs[:, 0]], self.space.cell_dofs[pairs[:, 1]]], axis=1
             )
         ]
-        st = (patch_dofs[:, :, None] * nt + np.arange(nt)).reshape(nf, -1)
-        rows = np.repeat(st, st.shape[1], axis=1).ravel()
-        cols = np.tile(st, (1, st.shape[1])).ravel()
-        return rows, cols, matrices.ravel()
+        return patch_dofs, matrices
