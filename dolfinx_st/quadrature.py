@@ -122,6 +122,23 @@ def simplex_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.N
     return basix.make_quadrature(cell, max(degree, 1), rule=basix.QuadratureType.gauss_jacobi)
 
 
+def _rule_on_simplices(
+    simplices: npt.NDArray[np.float64],
+    volumes: npt.NDArray[np.float64],
+    points: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """A reference-simplex rule pushed to sub-simplices ``(n, K, tdim + 1, tdim)``.
+
+    Returns:
+        Points ``(n, K, nq, tdim)`` (reference coordinates of the cell) and weights
+        ``(n, K, nq)`` (reference-cell measure).
+    """
+    edges = simplices[:, :, 1:] - simplices[:, :, :1]
+    mapped = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", points, edges)
+    return mapped, (volumes / weights.sum())[:, :, None] * weights
+
+
 def negative_part_simplices(
     vertex_values: npt.NDArray[np.float64],
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -260,11 +277,8 @@ def cut_cell_rule(
     values = np.einsum("icm,icv->cmv", basis, vertex_values)  # (n, m, nv)
     simplices, volumes = negative_part_simplices(-side * values.reshape(n * m, tdim + 1))
     xi, xw = simplex_rule(tdim, degree)
-    ref_measure = xw.sum()
     K = simplices.shape[1]
-    edges = simplices[:, :, 1:] - simplices[:, :, :1]  # (nm, K, tdim, tdim)
-    points = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", xi, edges)
-    weights = (volumes / ref_measure)[:, :, None] * xw  # (nm, K, nq)
+    points, weights = _rule_on_simplices(simplices, volumes, xi, xw)  # (nm, K, nq, ...)
     det = np.abs(np.linalg.det(space.jacobians[cells]))
     weights = (
         weights.reshape(n, m, K, xw.size)
@@ -336,10 +350,9 @@ def spatial_rule_at(
     cut_cells = cells[cut]
     simplices, volumes = negative_part_simplices(values[cut])
     xi, xw = simplex_rule(space.tdim, degree)
-    edges = simplices[:, :, 1:] - simplices[:, :, :1]
-    points = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", xi, edges)
+    points, weights = _rule_on_simplices(simplices, volumes, xi, xw)
     det = np.abs(np.linalg.det(space.jacobians[cut_cells]))
-    weights = (volumes / xw.sum())[:, :, None] * xw * det[:, None, None]
+    weights = weights * det[:, None, None]
     n = cut_cells.size
     p = weights.shape[1] * xw.size
     cut_rule = CellRule(
