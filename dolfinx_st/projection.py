@@ -141,6 +141,9 @@ class SpaceTimeL2Projection:
             background patch.
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s + 2`).
         time_points: Gauss points per time piece (default :math:`k_t + q_t + 2`).
+        penalty_time_points: Gauss points in time for :math:`J` (default :math:`k_t + 1`,
+            exact for :math:`\psi_j\psi_l` on a fixed patch; each point costs one deformed
+            patch assembly).
     """
 
     def __init__(
@@ -155,6 +158,7 @@ class SpaceTimeL2Projection:
         deformed_penalty: bool = True,
         quadrature_degree: int | None = None,
         time_points: int | None = None,
+        penalty_time_points: int | None = None,
     ):
         """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
         if int(time_degree) != time_degree or time_degree < 0:
@@ -170,6 +174,7 @@ class SpaceTimeL2Projection:
         self.deformed_penalty = deformed_penalty
         self.quadrature_degree = quadrature_degree or 2 * self.space.degree + 2
         self.time_points = time_points or self.time_degree + mapping.time_degree + 2
+        self.penalty_time_points = penalty_time_points or self.time_degree + 1
         self.solution: npt.NDArray[np.float64] | None = None
 
     def _time_basis(self, slab: TimeSlab, tau: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -454,7 +459,7 @@ class SpaceTimeL2Projection:
         _, pairs = band_facets(mapping.mesh, cut, band)
         if pairs.shape[0] == 0:
             return None
-        g, gw = np.polynomial.legendre.leggauss(self.time_points)
+        g, gw = np.polynomial.legendre.leggauss(self.penalty_time_points)
         g, gw = 0.5 * (g + 1.0), 0.5 * gw * slab.dt
         psi = self._time_basis(slab, g)  # (nt, q)
         geometry_basis = slab.basis(g)  # (T, q)
