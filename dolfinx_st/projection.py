@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 from mpi4py import MPI
 from petsc4py import PETSc
@@ -144,6 +145,9 @@ class SpaceTimeL2Projection:
         penalty_time_points: Gauss points in time for :math:`J` (default :math:`k_t + 1`,
             exact for :math:`\psi_j\psi_l` on a fixed patch; each point costs one deformed
             patch assembly).
+        solver: ``"mumps"`` (direct Cholesky) or ``"cg"`` (conjugate gradients with
+            Jacobi preconditioning, relative residual ``solver_rtol``).
+        solver_rtol: Relative residual tolerance of ``"cg"``.
     """
 
     def __init__(
@@ -159,8 +163,14 @@ class SpaceTimeL2Projection:
         quadrature_degree: int | None = None,
         time_points: int | None = None,
         penalty_time_points: int | None = None,
+        solver: Literal["mumps", "cg"] = "mumps",
+        solver_rtol: float = 1e-13,
     ):
         """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
+        if solver not in ("mumps", "cg"):
+            raise ValueError(f"solver must be 'mumps' or 'cg', got {solver!r}")
+        self.solver = solver
+        self.solver_rtol = float(solver_rtol)
         if int(time_degree) != time_degree or time_degree < 0:
             raise ValueError(f"time degree k_t must be an integer >= 0, got {time_degree}")
         if not gamma > 0:
@@ -365,15 +375,23 @@ class SpaceTimeL2Projection:
                 addv=PETSc.InsertMode.ADD_VALUES,
             )
         rhs.assemble()
-        seconds["assembly"] += time.perf_counter() - tic
+        seconds["petsc_matrix"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
         ksp = PETSc.KSP().create(comm)
         ksp.setOperators(matrix)
-        ksp.setType("preonly")
         pc = ksp.getPC()
-        pc.setType("lu")
-        pc.setFactorSolverType("mumps")
+        if self.solver == "mumps":
+            # the system is symmetric positive definite: Cholesky halves the factorisation
+            matrix.setOption(PETSc.Mat.Option.SPD, True)
+            ksp.setType("preonly")
+            pc.setType("cholesky")
+            pc.setFactorSolverType("mumps")
+        else:
+            # SPD and well conditioned (mass + ghost penalty): CG to a tight tolerance
+            ksp.setType("cg")
+            pc.setType("jacobi")
+            ksp.setTolerances(rtol=self.solver_rtol, atol=0.0, max_it=10000)
         x = matrix.createVecRight()
         ksp.solve(rhs, x)
         reason = ksp.getConvergedReason()
