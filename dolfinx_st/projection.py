@@ -89,13 +89,13 @@ def _band_numbering(
     return np.rint(numbers.array).astype(np.int64), n_owned, total
 
 
-def _block_coo(
+def _sum_blocks(
     dofs: list[npt.NDArray[np.int64]],
     matrices: list[npt.NDArray[np.float64]],
     nt: int,
     num_dofs: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Sum element matrices block-wise (``nt x nt`` time blocks per dof pair) into COO.
+    """Sum element matrices block-wise (one ``nt x nt`` time block per dof pair).
 
     Args:
         dofs: Per group, global spatial dof numbers of each element, shape ``(n, L)``.
@@ -104,8 +104,8 @@ def _block_coo(
         num_dofs: Global number of spatial dofs (for the pair keys).
 
     Returns:
-        ``(rows, cols, values)`` with every (row, col) once; space-time index
-        ``dof * nt + j``.
+        ``(row_dofs, col_dofs, blocks)``: every dof pair once, sorted by (row, col), with
+        blocks of shape ``(m, nt, nt)``.
     """
     keys, blocks = [], []
     for d, m in zip(dofs, matrices, strict=True):
@@ -117,13 +117,57 @@ def _block_coo(
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    summed = np.add.reduceat(block[order], starts, axis=0)
+    summed = np.add.reduceat(block[order], starts, axis=0).reshape(-1, nt, nt)
     unique = key[starts]
-    row_dof, col_dof = unique // num_dofs, unique % num_dofs
+    return unique // num_dofs, unique % num_dofs, summed
+
+
+def _blocks_to_coo(
+    row_dofs: npt.NDArray[np.int64],
+    col_dofs: npt.NDArray[np.int64],
+    blocks: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """COO triplets of summed blocks; space-time index ``dof * nt + j``."""
+    m, nt, _ = blocks.shape
     j = np.arange(nt)
-    rows = np.broadcast_to(row_dof[:, None, None] * nt + j[:, None], (unique.size, nt, nt))
-    cols = np.broadcast_to(col_dof[:, None, None] * nt + j[None, :], (unique.size, nt, nt))
-    return rows.ravel(), cols.ravel(), summed.ravel()
+    rows = np.broadcast_to(row_dofs[:, None, None] * nt + j[:, None], (m, nt, nt))
+    cols = np.broadcast_to(col_dofs[:, None, None] * nt + j[None, :], (m, nt, nt))
+    return rows.ravel(), cols.ravel(), blocks.ravel()
+
+
+def _blocks_to_csr(
+    row_dofs: npt.NDArray[np.int64],
+    col_dofs: npt.NDArray[np.int64],
+    blocks: npt.NDArray[np.float64],
+    num_dofs: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """CSR arrays of summed blocks sorted by (row, col), without a sort (serial path).
+
+    Row ``(r, j)`` holds, for each block ``(r, c)`` in column order, the entries
+    ``(c, l)``; its position follows from the block counts per row dof.
+    """
+    m, nt, _ = blocks.shape
+    count = np.bincount(row_dofs, minlength=num_dofs)  # blocks per row dof
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])  # first block of each row dof
+    within = np.arange(m) - first[row_dofs]  # block rank inside its row dof
+    width = count[row_dofs] * nt  # entries per space-time row of that row dof
+    base = first[row_dofs] * nt * nt
+    j = np.arange(nt)
+    position = (
+        base[:, None, None]
+        + j[None, :, None] * width[:, None, None]
+        + within[:, None, None] * nt
+        + j[None, None, :]
+    )
+    indices = np.empty(m * nt * nt, dtype=np.int64)
+    data = np.empty(m * nt * nt)
+    indices[position.ravel()] = np.broadcast_to(
+        col_dofs[:, None, None] * nt + j[None, None, :], (m, nt, nt)
+    ).ravel()
+    data[position.ravel()] = blocks.ravel()
+    row_width = np.repeat(count * nt, nt)
+    indptr = np.concatenate([[0], np.cumsum(row_width)])
+    return indptr, indices, data
 
 
 class SpaceTimeL2Projection:
@@ -359,12 +403,21 @@ class SpaceTimeL2Projection:
 
         tic = time.perf_counter()
         size = (n_owned * nt, n_global * nt)
-        matrix = PETSc.Mat().create(comm=comm)
-        matrix.setSizes((size, size))
-        matrix.setType(PETSc.Mat.Type.AIJ)
-        r, c, v = _block_coo(element_dofs, element_matrices, nt, n_global)
-        matrix.setPreallocationCOO(r.astype(PETSc.IntType), c.astype(PETSc.IntType))
-        matrix.setValuesCOO(v, addv=PETSc.InsertMode.ADD_VALUES)
+        row_dofs, col_dofs, blocks = _sum_blocks(element_dofs, element_matrices, nt, n_global)
+        if comm.size == 1:
+            indptr, indices, data = _blocks_to_csr(row_dofs, col_dofs, blocks, n_global)
+            matrix = PETSc.Mat().createAIJ(
+                size=size,
+                csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType), data),
+                comm=comm,
+            )
+        else:
+            matrix = PETSc.Mat().create(comm=comm)
+            matrix.setSizes((size, size))
+            matrix.setType(PETSc.Mat.Type.AIJ)
+            r, c, v = _blocks_to_coo(row_dofs, col_dofs, blocks)
+            matrix.setPreallocationCOO(r.astype(PETSc.IntType), c.astype(PETSc.IntType))
+            matrix.setValuesCOO(v, addv=PETSc.InsertMode.ADD_VALUES)
         matrix.assemble()
         rhs = matrix.createVecLeft()
         rhs.set(0.0)
