@@ -20,8 +20,8 @@ test-slow: setup
 	$(PY) $(PYTEST) -m slow
 
 demo: setup
-	DOLFINX_ST_DEMO_ORDERS=2 $(PY) demos/demo_geometry_convergence.py
-	$(PY) demos/demo_l2_projection.py
+	DOLFINX_ST_DEMO_ORDERS=2 DOLFINX_ST_DEMO_LEVELS=5 $(PY) demos/demo_geometry_convergence.py
+	DOLFINX_ST_DEMO_ORDERS=2 DOLFINX_ST_DEMO_LEVELS=5 $(PY) demos/demo_l2_projection.py
 
 lint: setup
 	$(PY) -m ruff --version >/dev/null 2>&1 || $(PY) -m pip install -q ruff

@@ -38,10 +38,10 @@ blendings = (
 )
 # -
 
-# The paper's numbers, for the comparison column.
+# The paper's numbers (`tests/data/paper_results.json`), for the comparison column.
 
 # +
-paper_file = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_results.json"
+paper_file = Path(__file__).resolve().parents[1] / "tests" / "data" / "paper_results.json"
 paper = {}
 if paper_file.exists():
     import json
