@@ -101,7 +101,7 @@ def _geometry_error_local(
 ) -> float:
     """Rank-local part of :func:`geometry_error`."""
     space = mapping.space
-    slab = mapping._require_slab()
+    slab = mapping.current_slab()
     phi_h = mapping.levelset
     assert phi_h is not None
     taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
@@ -201,7 +201,7 @@ def _mapping_errors_local(
 ) -> dict[str, float]:
     """Rank-local part of :func:`mapping_errors`."""
     space = mapping.space
-    slab = mapping._require_slab()
+    slab = mapping.current_slab()
     phi_h = mapping.levelset
     assert phi_h is not None
     taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)

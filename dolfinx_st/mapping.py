@@ -100,7 +100,8 @@ class SpaceTimeMapping:
         r"""Spatial order :math:`q_s`."""
         return self.space.degree
 
-    def _require_slab(self) -> TimeSlab:
+    def current_slab(self) -> TimeSlab:
+        """The slab of the last :meth:`update` (RuntimeError before the first one)."""
         if self.slab is None:
             raise RuntimeError("call SpaceTimeMapping.update(levelset, slab) first")
         return self.slab
@@ -241,12 +242,12 @@ class SpaceTimeMapping:
 
     def deformation_at(self, t: float) -> fem.Function:
         r""":math:`\Theta_h(\cdot, t) - \mathrm{id} = \sum_i \ell_i(t) D_i` (``t`` physical)."""
-        slab = self._require_slab()
+        slab = self.current_slab()
         return self._combine(slab.basis(slab.to_reference(t)), "deformation")
 
     def deformation_time_derivative_at(self, t: float) -> fem.Function:
         r""":math:`\partial_t\Theta_h(\cdot, t) = \sum_i \ell_i'(t) D_i` (physical time)."""
-        slab = self._require_slab()
+        slab = self.current_slab()
         return self._combine(slab.basis_derivative(slab.to_reference(t)), "deformation_dt")
 
     def mapping_at(self, t: float) -> fem.Function:
@@ -258,7 +259,7 @@ class SpaceTimeMapping:
 
     def deformation_values_at(self, tau: npt.ArrayLike) -> npt.NDArray[np.float64]:
         r"""Dof values of :math:`D` at reference times ``tau``, shape ``(m, num_dofs, gdim)``."""
-        slab = self._require_slab()
+        slab = self.current_slab()
         basis = slab.basis(np.atleast_1d(np.asarray(tau, dtype=np.float64)))
         stacked = np.stack([d.x.array.reshape(-1, self.space.gdim) for d in self.deformation])
         return np.einsum("im,idg->mdg", basis, stacked)

@@ -220,7 +220,8 @@ class SpaceTimeL2Projection:
         if not gamma > 0:
             raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
         self.mapping = mapping
-        self.space = BackgroundSpace(mapping.mesh, degree)
+        same = int(degree) == mapping.degree
+        self.space = mapping.space if same else BackgroundSpace(mapping.mesh, degree)
         self.time_degree = int(time_degree)
         self.gamma = float(gamma)
         self.dt_over_h_factor = dt_over_h_factor
@@ -239,7 +240,7 @@ class SpaceTimeL2Projection:
         return unknown_slab.basis(tau.ravel()).reshape(-1, *tau.shape)
 
     def _geometry(self, rule: CellRule, deformation: npt.NDArray[np.float64]):
-        slab = self.mapping._require_slab()
+        slab = self.mapping.current_slab()
         basis = slab.basis(rule.tau.ravel()).reshape(-1, *rule.tau.shape)
         moved = None if self._undeformed(rule.cells, deformation).all() else deformation
         return map_rule(self.mapping.space, rule, basis, moved)
@@ -352,7 +353,7 @@ class SpaceTimeL2Projection:
             :math:`\Omega_h(t_n)`.
         """
         mapping = self.mapping
-        slab = mapping._require_slab()
+        slab = mapping.current_slab()
         space = self.space
         comm = space.mesh.comm
         seconds: dict[str, float] = {}
@@ -526,7 +527,7 @@ class SpaceTimeL2Projection:
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
         """Patch dofs ``(n, 2 nd)`` and matrices ``(n, 2 nd, nt, 2 nd, nt)`` of :math:`J`."""
         mapping = self.mapping
-        slab = mapping._require_slab()
+        slab = mapping.current_slab()
         _, pairs = band_facets(mapping.mesh, cut, band)
         if pairs.shape[0] == 0:
             return None

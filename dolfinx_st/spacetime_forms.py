@@ -136,7 +136,7 @@ class SpaceTimeIntegrator:
     def update(self) -> SpaceTimeIntegrator:
         """Fit the weights of the mapping's current slab (after ``mapping.update``)."""
         mapping = self.mapping
-        slab = mapping._require_slab()
+        slab = mapping.current_slab()
         space = mapping.space
         owned = np.arange(space.num_owned_cells, dtype=np.int32)
         cut = owned[mapping.cut_cells[owned]]
@@ -166,7 +166,7 @@ class SpaceTimeIntegrator:
     def time_point(self, j: int) -> TimePoint:
         """Set ``W``, ``D`` and ``t`` to time point ``j`` and describe it."""
         mapping = self.mapping
-        slab = mapping._require_slab()
+        slab = mapping.current_slab()
         self.weight.x.array[:] = self.weights[j].x.array
         self.deformation.x.array[:] = mapping.deformation_values_at([self.tau[j]])[0].ravel()
         self.time.value = float(slab.to_physical(self.tau[j]))
