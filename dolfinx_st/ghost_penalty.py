@@ -24,6 +24,7 @@ dense ``(n, 2 ndofs, 2 ndofs)`` array and turned into COO triplets by
 from __future__ import annotations
 
 import warnings
+import weakref
 from typing import Literal, Protocol
 
 from mpi4py import MPI
@@ -94,7 +95,8 @@ def band_facets(
     cells are in ``band_cells`` and at least one is in ``cut_cells``. Only facets owned
     by this rank are returned, so that each facet is counted once over all ranks; with
     ``GhostMode.shared_facet`` both cells of an owned facet are local (one may be a
-    ghost). Exterior facets are skipped. Collective (checks the ghost mode on every rank).
+    ghost). Exterior facets are skipped. Collective (checks the ghost mode on every rank
+    the first time a mesh is seen; the facet list is cached per mesh).
 
     Args:
         mesh: The background mesh (``GhostMode.shared_facet`` under MPI).
@@ -119,13 +121,32 @@ def band_facets(
             f"cut_cells and band_cells must be masks over the {num_cells} local cells "
             f"(owned and ghost); got shapes {cut.shape} and {band.shape}"
         )
+    facets, c1, c2 = _owned_interior_facets(mesh)
+    keep = band[c1] & band[c2] & (cut[c1] | cut[c2])
+    pairs = np.column_stack([c1[keep], c2[keep]]).astype(np.int32)
+    return facets[keep], pairs.reshape(-1, 2)
+
+
+_INTERIOR_FACETS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _owned_interior_facets(
+    mesh: dolfinx.mesh.Mesh,
+) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+    """Owned interior facets and their two local cells, computed once per mesh.
+
+    Collective on the first call for a mesh (checks the ghost mode on every rank).
+    """
+    cached = _INTERIOR_FACETS.get(mesh)
+    if cached is not None:
+        return cached
+    tdim = mesh.topology.dim
     mesh.topology.create_connectivity(tdim - 1, tdim)
     f2c = mesh.topology.connectivity(tdim - 1, tdim)
     offsets = np.asarray(f2c.offsets)
     links = np.asarray(f2c.array)
     num_owned = mesh.topology.index_map(tdim - 1).size_local
     counts = np.diff(offsets[: num_owned + 1])
-
     one_cell = np.zeros(num_owned, dtype=np.bool_)
     one_cell[counts == 1] = True
     exterior = np.asarray(dolfinx.mesh.exterior_facet_indices(mesh.topology))
@@ -136,14 +157,11 @@ def band_facets(
             f"{missing} owned interior facet(s) have only one local cell: create the mesh "
             "with ghost_mode=dolfinx.mesh.GhostMode.shared_facet for the ghost penalty"
         )
-
     facets = np.flatnonzero(counts == 2).astype(np.int32)
     first = offsets[facets]
-    c1 = links[first]
-    c2 = links[first + 1]
-    keep = band[c1] & band[c2] & (cut[c1] | cut[c2])
-    pairs = np.column_stack([c1[keep], c2[keep]]).astype(np.int32)
-    return facets[keep], pairs.reshape(-1, 2)
+    result = (facets, links[first].astype(np.int32), links[first + 1].astype(np.int32))
+    _INTERIOR_FACETS[mesh] = result
+    return result
 
 
 def _affine_maps(
@@ -198,7 +216,9 @@ def _pull_back(
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
     r"""Newton for :math:`J X + D(X) = y` (coordinates relative to the cell origin).
 
-    All ``nq`` points of a cell are iterated together; converged points are frozen.
+    Vectorised over all points; each iteration works on the points that have not yet
+    converged only (an active set), so a few points that cannot be inverted do not make
+    every point pay ``max_iterations`` steps.
 
     Args:
         geometry_element: Element of the deformation :math:`D` (degree :math:`q_s`).
@@ -213,10 +233,12 @@ def _pull_back(
     Returns:
         ``(X, failed, residual_over_h)``, shapes ``(c, nq, tdim)``, ``(c, nq)``, ``(c, nq)``.
     """
-    x_ref = start.copy()
-    c, nq, tdim = x_ref.shape
+    c, nq, tdim = start.shape
     gdim = deformation.shape[2]
-    jac_t = jac.transpose(0, 2, 1)
+    x_ref = start.reshape(-1, tdim).copy()
+    targets = target.reshape(-1, gdim)
+    cell_of = np.repeat(np.arange(c), nq)
+    h_of = h[cell_of]
     # The reference gradient of D is a P^{q_s - 1} polynomial: interpolate it once per cell
     # and evaluate it with values only (basix derivative tables cost ~8x a value table).
     degree = geometry_element.degree
@@ -232,23 +254,37 @@ def _pull_back(
         gradient_nodes = np.zeros((1, tdim))
     node_tab = geometry_element.tabulate(1, gradient_nodes)[1:, :, :, 0]  # (tdim, na, ngdofs)
     gradient_dofs = np.einsum("tab,cbg->cagt", node_tab, deformation).reshape(c, -1, gdim * tdim)
+    residual_over_h = np.zeros(c * nq)
+    active = np.arange(c * nq)
     for iteration in range(max_iterations + 1):
-        flat = x_ref.reshape(-1, tdim)
-        values = geometry_element.tabulate(0, flat)[0, :, :, 0].reshape(c, nq, -1)
-        residual = x_ref @ jac_t + values @ deformation - target  # (c, nq, gdim)
-        residual_over_h = np.linalg.norm(residual, axis=-1) / h[:, None]
-        done = residual_over_h <= tolerance
-        if iteration == max_iterations or np.all(done):
+        cells = cell_of[active]
+        x_active = x_ref[active]
+        values = geometry_element.tabulate(0, x_active)[0, :, :, 0]  # (p, ngdofs)
+        residual = (
+            np.einsum("pt,pgt->pg", x_active, jac[cells])
+            + np.einsum("pb,pbg->pg", values, deformation[cells])
+            - targets[active]
+        )
+        ratio = np.linalg.norm(residual, axis=-1) / h_of[active]
+        residual_over_h[active] = ratio
+        going = ratio > tolerance
+        active, cells, x_active, residual = (
+            active[going],
+            cells[going],
+            x_active[going],
+            residual[going],
+        )
+        if iteration == max_iterations or active.size == 0:
             break
         if degree > 1:
-            gtab = gradient_element.tabulate(0, flat)[0, :, :, 0].reshape(c, nq, -1)
-            grad = (gtab @ gradient_dofs).reshape(c, nq, gdim, tdim)
+            gtab = gradient_element.tabulate(0, x_active)[0, :, :, 0]  # (p, na)
+            grad = np.einsum("pa,pak->pk", gtab, gradient_dofs[cells]).reshape(-1, gdim, tdim)
         else:
-            grad = np.broadcast_to(gradient_dofs.reshape(c, 1, gdim, tdim), (c, nq, gdim, tdim))
-        step = _solve_small(jac[:, None] + grad, residual)
-        step[done] = 0.0
-        x_ref -= step
-    return x_ref, ~done, residual_over_h
+            grad = gradient_dofs[cells].reshape(-1, gdim, tdim)
+        x_ref[active] -= _solve_small(jac[cells] + grad, residual)
+    failed = np.zeros(c * nq, dtype=np.bool_)
+    failed[active] = True
+    return x_ref.reshape(c, nq, tdim), failed.reshape(c, nq), residual_over_h.reshape(c, nq)
 
 
 def _positive_quadrature(
@@ -306,6 +342,10 @@ def _patch_matrices_chunk(
     # Physical points x = F_j(X_q) and weights on T_j.
     x = origin[:, :, None, :] + points @ jac.swapaxes(-1, -2)  # (n, 2, nq, g)
     w = np.broadcast_to(weights[None, None, :] * det[:, :, None], (n, 2, nq))
+    other = [1, 0]
+    # affine correspondence F_o^{-1}(F_j(X_q)): the Newton start on the deformed patch
+    # (D is continuous across F, so Phi_o^{-1}(Phi_j(X_q)) is close to it)
+    x_affine_other = (x - origin[:, other, None, :]) @ inv_jac[:, other].swapaxes(-1, -2)
     if deformation is not None:
         assert geometry_element is not None
         gtab = geometry_element.tabulate(1, points)[..., 0]  # (tdim+1, nq, ngdofs)
@@ -314,7 +354,6 @@ def _patch_matrices_chunk(
         w = weights[None, None, :] * np.abs(_det_small(jac[:, :, None] + grad))
 
     # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
-    other = [1, 0]
     rel = x - origin[:, other, None, :]
     x_other = rel @ inv_jac[:, other].swapaxes(-1, -2)  # (n, 2, nq, t)
     num_failed = 0
@@ -326,7 +365,7 @@ def _patch_matrices_chunk(
             jac[:, other].reshape(n * 2, *jac.shape[2:]),
             deformation[:, other].reshape(n * 2, *deformation.shape[2:]),
             rel.reshape(n * 2, nq, -1),
-            x_other.reshape(n * 2, nq, tdim),
+            x_affine_other.reshape(n * 2, nq, tdim),
             h[:, other].reshape(n * 2),
             tolerance=tolerance,
             max_iterations=max_iterations,

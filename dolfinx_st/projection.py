@@ -10,7 +10,8 @@ some :math:`t \in I_n` times P^{k_t} in time, and the direct ghost penalty
 :math:`J(u, v) = \gamma (1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_F \int_{\omega_F}
 (\mathcal{E}_1 u - \mathcal{E}_2 u)(\mathcal{E}_1 v - \mathcal{E}_2 v)` on the facets of the
 band with a cut cell on one side, on the deformed patch. Dofs outside the band are not
-unknowns. Assembled with PETSc (COO, global indices) and solved with MUMPS.
+unknowns. Assembled into PETSc AIJ (block sums, rows sent to their owning rank, CSR per rank) and
+solved with MUMPS.
 """
 
 from __future__ import annotations
@@ -43,6 +44,9 @@ from dolfinx_st.space import BackgroundSpace
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
 
+# MUMPS ICNTL(7): sequential fill-reducing orderings
+_MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}
+
 SolutionCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
@@ -65,11 +69,13 @@ class ProjectionResult:
 
 def _band_numbering(
     space: BackgroundSpace, band_cells: npt.NDArray[np.int32]
-) -> tuple[npt.NDArray[np.int64], int, int]:
+) -> tuple[npt.NDArray[np.int64], int, int, int]:
     """Global numbers of the dofs of ``band_cells`` (local, owned and ghost): -1 elsewhere.
 
+    Each rank numbers its owned selected dofs contiguously from ``offset``.
+
     Returns:
-        ``(numbers, num_owned_selected, num_global_selected)``.
+        ``(numbers, offset, num_owned_selected, num_global_selected)``.
     """
     index_map = space.dof_index_map
     size_local = index_map.size_local
@@ -86,7 +92,7 @@ def _band_numbering(
     numbers.array[:] = -1.0
     numbers.array[owned_selected] = offset + np.arange(n_owned, dtype=np.float64)
     numbers.scatter_forward()
-    return np.rint(numbers.array).astype(np.int64), n_owned, total
+    return np.rint(numbers.array).astype(np.int64), offset, n_owned, total
 
 
 def _sum_blocks(
@@ -112,9 +118,14 @@ def _sum_blocks(
         n, L = d.shape
         keys.append((d[:, :, None] * num_dofs + d[:, None, :]).ravel())
         blocks.append(m.transpose(0, 1, 3, 2, 4).reshape(n * L * L, nt * nt))
-    key = np.concatenate(keys)
-    block = np.concatenate(blocks)
-    order = np.argsort(key, kind="stable")
+    return _sum_keyed(np.concatenate(keys), np.concatenate(blocks), nt, num_dofs)
+
+
+def _sum_keyed(
+    key: npt.NDArray[np.int64], block: npt.NDArray[np.float64], nt: int, num_dofs: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Sum blocks ``(m, nt * nt)`` with equal keys ``row * num_dofs + col``; sorted output."""
+    order = np.argsort(key)  # quicksort: 1.5x faster than stable here, sums are order-free
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     summed = np.add.reduceat(block[order], starts, axis=0).reshape(-1, nt, nt)
@@ -122,17 +133,49 @@ def _sum_blocks(
     return unique // num_dofs, unique % num_dofs, summed
 
 
-def _blocks_to_coo(
+def _rows_to_owners(
+    comm: MPI.Comm,
     row_dofs: npt.NDArray[np.int64],
     col_dofs: npt.NDArray[np.int64],
     blocks: npt.NDArray[np.float64],
+    offset: int,
+    num_dofs: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """COO triplets of summed blocks; space-time index ``dof * nt + j``."""
-    m, nt, _ = blocks.shape
-    j = np.arange(nt)
-    rows = np.broadcast_to(row_dofs[:, None, None] * nt + j[:, None], (m, nt, nt))
-    cols = np.broadcast_to(col_dofs[:, None, None] * nt + j[None, :], (m, nt, nt))
-    return rows.ravel(), cols.ravel(), blocks.ravel()
+    """Send summed blocks of rows owned by other ranks to their owners and add them up.
+
+    The band numbering gives each rank a contiguous range of global rows starting at its
+    ``offset``; blocks from ghost cells and ghost-penalty patches can fall in another
+    rank's range. One all-to-all of the counts and three of the data (rows, columns,
+    blocks; only the interface rows travel).
+
+    Returns:
+        The blocks of this rank's rows only, summed and sorted by ``(row, col)``.
+    """
+    nt = blocks.shape[1]
+    starts = np.asarray(comm.allgather(offset), dtype=np.int64)
+    owner = np.searchsorted(starts, row_dofs, side="right") - 1
+    mine = owner == comm.rank
+    away = np.flatnonzero(~mine)
+    away = away[np.argsort(owner[away], kind="stable")]
+    send_counts = np.bincount(owner[away], minlength=comm.size).astype(np.int64)
+    recv_counts = np.empty_like(send_counts)
+    comm.Alltoall(send_counts, recv_counts)
+
+    def exchange(values: npt.NDArray, width: int, mpi_type: MPI.Datatype) -> npt.NDArray:
+        send = np.ascontiguousarray(values)
+        recv = np.empty((int(recv_counts.sum()), *values.shape[1:]), dtype=values.dtype)
+        sc, rc = send_counts * width, recv_counts * width
+        sd = np.concatenate([[0], np.cumsum(sc)[:-1]])
+        rd = np.concatenate([[0], np.cumsum(rc)[:-1]])
+        comm.Alltoallv([send, (sc, sd), mpi_type], [recv, (rc, rd), mpi_type])
+        return recv
+
+    rows = exchange(row_dofs[away], 1, MPI.INT64_T)
+    cols = exchange(col_dofs[away], 1, MPI.INT64_T)
+    vals = exchange(blocks[away].reshape(-1, nt * nt), nt * nt, MPI.DOUBLE)
+    key = np.concatenate([row_dofs[mine], rows]) * num_dofs + np.concatenate([col_dofs[mine], cols])
+    block = np.concatenate([blocks[mine].reshape(-1, nt * nt), vals])
+    return _sum_keyed(key, block, nt, num_dofs)
 
 
 def _blocks_to_csr(
@@ -141,7 +184,9 @@ def _blocks_to_csr(
     blocks: npt.NDArray[np.float64],
     num_dofs: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """CSR arrays of summed blocks sorted by (row, col), without a sort (serial path).
+    """CSR arrays of summed blocks sorted by (row, col), without a sort.
+
+    ``row_dofs`` are local row numbers in ``[0, num_dofs)``, ``col_dofs`` global ones.
 
     Row ``(r, j)`` holds, for each block ``(r, c)`` in column order, the entries
     ``(c, l)``; its position follows from the block counts per row dof.
@@ -192,6 +237,10 @@ class SpaceTimeL2Projection:
         solver: ``"mumps"`` (direct Cholesky) or ``"cg"`` (conjugate gradients with
             Jacobi preconditioning, relative residual ``solver_rtol``).
         solver_rtol: Relative residual tolerance of ``"cg"``.
+        mumps_ordering: Fill-reducing ordering of the MUMPS Cholesky factorisation (its
+            ``ICNTL(7)``): ``"auto"`` takes ``"qamd"`` in 2D and ``"metis"`` in 3D, which
+            measured fastest on the kite and sphere slabs (``benchmarks/solvers.py``);
+            or one of ``"amd"``, ``"amf"``, ``"scotch"``, ``"pord"``, ``"metis"``, ``"qamd"``.
     """
 
     def __init__(
@@ -209,10 +258,19 @@ class SpaceTimeL2Projection:
         penalty_time_points: int | None = None,
         solver: Literal["mumps", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
+        mumps_ordering: str = "auto",
     ):
         """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
         if solver not in ("mumps", "cg"):
             raise ValueError(f"solver must be 'mumps' or 'cg', got {solver!r}")
+        if mumps_ordering != "auto" and mumps_ordering not in _MUMPS_ORDERINGS:
+            raise ValueError(
+                f"mumps_ordering must be 'auto' or one of {sorted(_MUMPS_ORDERINGS)}, "
+                f"got {mumps_ordering!r}"
+            )
+        if mumps_ordering == "auto":
+            mumps_ordering = "qamd" if mapping.mesh.geometry.dim == 2 else "metis"
+        self.mumps_ordering = mumps_ordering
         self.solver = solver
         self.solver_rtol = float(solver_rtol)
         if int(time_degree) != time_degree or time_degree < 0:
@@ -364,7 +422,7 @@ class SpaceTimeL2Projection:
         owned = np.arange(num_owned, dtype=np.int32)
         cells_cut = owned[cut[:num_owned]]
         cells_full = owned[(band & ~cut)[:num_owned]]
-        numbers, n_owned, n_global = _band_numbering(space, np.flatnonzero(band))
+        numbers, offset, n_owned, n_global = _band_numbering(space, np.flatnonzero(band))
         nt = self.time_degree + 1
         deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
         cut_rule, full_rule = self._rules(cells_cut, cells_full)
@@ -405,20 +463,16 @@ class SpaceTimeL2Projection:
         tic = time.perf_counter()
         size = (n_owned * nt, n_global * nt)
         row_dofs, col_dofs, blocks = _sum_blocks(element_dofs, element_matrices, nt, n_global)
-        if comm.size == 1:
-            indptr, indices, data = _blocks_to_csr(row_dofs, col_dofs, blocks, n_global)
-            matrix = PETSc.Mat().createAIJ(
-                size=size,
-                csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType), data),
-                comm=comm,
+        if comm.size > 1:
+            row_dofs, col_dofs, blocks = _rows_to_owners(
+                comm, row_dofs, col_dofs, blocks, offset, n_global
             )
-        else:
-            matrix = PETSc.Mat().create(comm=comm)
-            matrix.setSizes((size, size))
-            matrix.setType(PETSc.Mat.Type.AIJ)
-            r, c, v = _blocks_to_coo(row_dofs, col_dofs, blocks)
-            matrix.setPreallocationCOO(r.astype(PETSc.IntType), c.astype(PETSc.IntType))
-            matrix.setValuesCOO(v, addv=PETSc.InsertMode.ADD_VALUES)
+        indptr, indices, data = _blocks_to_csr(row_dofs - offset, col_dofs, blocks, n_owned)
+        matrix = PETSc.Mat().createAIJ(
+            size=(size, size),
+            csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType), data),
+            comm=comm,
+        )
         matrix.assemble()
         rhs = matrix.createVecLeft()
         rhs.set(0.0)
@@ -441,6 +495,8 @@ class SpaceTimeL2Projection:
             ksp.setType("preonly")
             pc.setType("cholesky")
             pc.setFactorSolverType("mumps")
+            pc.setFactorSetUpSolverType()
+            pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
         else:
             # SPD and well conditioned (mass + ghost penalty): CG to a tight tolerance
             ksp.setType("cg")

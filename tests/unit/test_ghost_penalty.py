@@ -385,6 +385,22 @@ def test_global_polynomial_deformation_keeps_kernel(comm, dim: int, qs: int, k: 
     assert np.all(np.sum(eigenvalues > 1e-10 * eigenvalues[:, -1:], axis=1) == element.dim)
 
 
+@pytest.mark.parametrize(("dim", "qs"), [(2, 2), (3, 2)])
+def test_newton_start_exact_for_global_polynomial_deformation(comm, dim: int, qs: int) -> None:
+    """D one polynomial on both cells: Phi_o^{-1}(Phi_j(X)) = F_o^{-1}(F_j(X)), the start.
+
+    So zero Newton steps give the same matrices as the converged pull-back.
+    """
+    space, pairs = _deformed_setup(comm, dim, qs)
+    element = _element(dim, 2)
+    D = _quadratic_deformation(space.dof_coordinates)
+    A = patch_penalty_matrices(element, space, pairs, deformation_values=D)
+    A0 = patch_penalty_matrices(
+        element, space, pairs, deformation_values=D, max_newton_iterations=0
+    )
+    assert np.max(np.abs(A - A0), initial=0.0) <= 1e-13 * np.max(np.abs(A), initial=1.0)
+
+
 @pytest.mark.parametrize(("dim", "qs", "k"), [(2, 2, 2), (2, 3, 3), (3, 2, 2)])
 def test_general_deformation_psd_and_constants(comm, dim: int, qs: int, k: int) -> None:
     """A non-polynomial continuous D: A_F stays symmetric PSD, constants stay in the kernel."""
@@ -409,5 +425,10 @@ def test_newton_failure_raises_everywhere(comm) -> None:
     D = _quadratic_deformation(space.dof_coordinates)
     with pytest.raises(ValueError, match="deformation_values"):
         patch_penalty_matrices(element, space, pairs, deformation_values=D[:-1])
+    # A global polynomial D is inverted exactly by the start F_o^{-1}(F_j(X)); a piecewise
+    # one (the nodal values perturbed) needs Newton steps, and none are allowed here.
+    bumps = 1e-3 * np.sin(37.0 * space.dof_coordinates[:, :1] + 11.0 * space.dof_coordinates[:, 1:2])
     with pytest.raises(PatchNewtonError):
-        patch_penalty_matrices(element, space, pairs, deformation_values=D, max_newton_iterations=0)
+        patch_penalty_matrices(
+            element, space, pairs, deformation_values=D + bumps, max_newton_iterations=0
+        )
