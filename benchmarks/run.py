@@ -55,12 +55,22 @@ def _print(results: dict[int, dict]) -> None:
             "distance_solves_per_second",
             "ndofs",
             "n_active_cells",
+            "active_cell_slabs",
+            "penalty_affine_points",
             "geometry_error",
             "err_Q",
         ):
             if key in level:
                 row = "".join(f"{results[r]['levels'][i][key]:>14.4g}" for r in ranks)
                 print(f"   {key:<16}{row}")
+        if "active_cell_slabs" in level:
+            # cost per active cell and slab: flat over levels means linear in the band
+            per_cell = [
+                1e6 * results[r]["levels"][i]["seconds"]["total"] / level["active_cell_slabs"]
+                for r in ranks
+            ]
+            row = "".join(f"{value:>14.1f}" for value in per_cell)
+            print(f"   {'us/active cell':<16}{row}")
         if len(ranks) > 1:
             base = results[ranks[0]]["levels"][i]["seconds"]["total"]
             speed = "".join(

@@ -216,9 +216,9 @@ def _pull_back(
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
     r"""Newton for :math:`J X + D(X) = y` (coordinates relative to the cell origin).
 
-    Vectorised over all points; each iteration works on the points that have not yet
-    converged only (an active set), so a few points that cannot be inverted do not make
-    every point pay ``max_iterations`` steps.
+    Vectorised over cells; each iteration works only on the cells that still have a
+    point that has not converged (an active set), so a few points that cannot be
+    inverted do not make every cell pay ``max_iterations`` steps.
 
     Args:
         geometry_element: Element of the deformation :math:`D` (degree :math:`q_s`).
@@ -235,10 +235,7 @@ def _pull_back(
     """
     c, nq, tdim = start.shape
     gdim = deformation.shape[2]
-    x_ref = start.reshape(-1, tdim).copy()
-    targets = target.reshape(-1, gdim)
-    cell_of = np.repeat(np.arange(c), nq)
-    h_of = h[cell_of]
+    x_ref = start.copy()
     # The reference gradient of D is a P^{q_s - 1} polynomial: interpolate it once per cell
     # and evaluate it with values only (basix derivative tables cost ~8x a value table).
     degree = geometry_element.degree
@@ -254,36 +251,39 @@ def _pull_back(
         gradient_nodes = np.zeros((1, tdim))
     node_tab = geometry_element.tabulate(1, gradient_nodes)[1:, :, :, 0]  # (tdim, na, ngdofs)
     gradient_dofs = np.einsum("tab,cbg->cagt", node_tab, deformation).reshape(c, -1, gdim * tdim)
-    residual_over_h = np.zeros(c * nq)
-    active = np.arange(c * nq)
+    x_ref = x_ref.reshape(c, nq, tdim)
+    jac_t = jac.transpose(0, 2, 1)
+    residual_over_h = np.zeros((c, nq))
+    done = np.zeros((c, nq), dtype=np.bool_)
+    active = np.arange(c)  # cells with a point still iterating
     for iteration in range(max_iterations + 1):
-        cells = cell_of[active]
         x_active = x_ref[active]
-        values = geometry_element.tabulate(0, x_active)[0, :, :, 0]  # (p, ngdofs)
+        values = geometry_element.tabulate(0, x_active.reshape(-1, tdim))[0, :, :, 0]
         residual = (
-            np.einsum("pt,pgt->pg", x_active, jac[cells])
-            + np.einsum("pb,pbg->pg", values, deformation[cells])
-            - targets[active]
-        )
-        ratio = np.linalg.norm(residual, axis=-1) / h_of[active]
+            x_active @ jac_t[active]
+            + values.reshape(active.size, nq, -1) @ deformation[active]
+            - target[active]
+        )  # (a, nq, gdim)
+        ratio = np.linalg.norm(residual, axis=-1) / h[active, None]
         residual_over_h[active] = ratio
-        going = ratio > tolerance
-        active, cells, x_active, residual = (
-            active[going],
-            cells[going],
-            x_active[going],
-            residual[going],
-        )
-        if iteration == max_iterations or active.size == 0:
+        converged = ratio <= tolerance
+        done[active] = converged
+        going = ~np.all(converged, axis=1)
+        if iteration == max_iterations or not going.any():
             break
+        active, x_active = active[going], x_active[going]
+        residual, converged = residual[going], converged[going]
         if degree > 1:
-            gtab = gradient_element.tabulate(0, x_active)[0, :, :, 0]  # (p, na)
-            grad = np.einsum("pa,pak->pk", gtab, gradient_dofs[cells]).reshape(-1, gdim, tdim)
+            gtab = gradient_element.tabulate(0, x_active.reshape(-1, tdim))[0, :, :, 0]
+            grad = (gtab.reshape(active.size, nq, -1) @ gradient_dofs[active]).reshape(
+                active.size, nq, gdim, tdim
+            )
         else:
-            grad = gradient_dofs[cells].reshape(-1, gdim, tdim)
-        x_ref[active] -= _solve_small(jac[cells] + grad, residual)
-    failed = np.zeros(c * nq, dtype=np.bool_)
-    failed[active] = True
+            grad = gradient_dofs[active].reshape(active.size, 1, gdim, tdim)
+        step = _solve_small(jac[active, None] + grad, residual)
+        step[converged] = 0.0  # converged points stay where they are
+        x_ref[active] = x_active - step
+    failed = ~done
     return x_ref.reshape(c, nq, tdim), failed.reshape(c, nq), residual_over_h.reshape(c, nq)
 
 
@@ -400,7 +400,8 @@ def patch_penalty_matrices(
     max_newton_iterations: int = 20,
     newton_tolerance: float = 1e-13,
     chunk_size: int | None = None,
-    on_newton_failure: Literal["raise", "affine"] = "raise",
+    on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
+    report: dict[str, float] | None = None,
 ) -> npt.NDArray[np.float64]:
     r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches (SPEC §8).
 
@@ -444,7 +445,10 @@ def patch_penalty_matrices(
             32 MiB.
         on_newton_failure: ``"raise"`` (:class:`PatchNewtonError`) or ``"affine"``: use
             the affine pull-back at the points where the deformed map of the other cell
-            could not be inverted (coarse meshes with large deformations) and warn.
+            could not be inverted (coarse meshes with large deformations) and warn, or
+            ``"affine_quiet"``: the same without the warning (the caller reads ``report``).
+        report: If given, filled with ``"failed_points"`` (over all ranks) and
+            ``"max_residual_over_h"`` of the deformed pull-back (the call is then collective).
 
     Returns:
         Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite.
@@ -524,13 +528,24 @@ def patch_penalty_matrices(
         matrices[start:stop] = chunk
         num_failed += failed
         max_residual = max(max_residual, residual)
+    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
+        raise ValueError(
+            f"on_newton_failure must be 'raise', 'affine' or 'affine_quiet', "
+            f"got {on_newton_failure!r}"
+        )
+    if report is not None:
+        report["failed_points"] = 0
+        report["max_residual_over_h"] = 0.0
     if comm is not None:
         total = comm.allreduce(num_failed, op=MPI.SUM)
         if total > 0:
             worst = comm.allreduce(max_residual, op=MPI.MAX)
+            if report is not None:
+                report["failed_points"] = total
+                report["max_residual_over_h"] = worst
             if on_newton_failure == "raise":
                 raise PatchNewtonError(total, worst)
-            if comm.rank == 0:
+            if on_newton_failure == "affine" and comm.rank == 0:
                 warnings.warn(
                     f"deformed patch pull-back did not converge at {total} point(s) "
                     f"(largest residual / h = {worst:.2e}); the affine pull-back is used there",

@@ -59,12 +59,15 @@ class ProjectionResult:
         final_error_squared: :math:`\|u - u_h\|^2_{L^2(\Omega_h(t_n))}` (all ranks).
         num_dofs: Global number of space-time unknowns.
         seconds: Wall time per stage on this rank.
+        penalty_affine_points: Quadrature points (all ranks, all penalty time points) where
+            the deformed-patch pull-back did not converge and the affine one was used.
     """
 
     error_squared: float
     final_error_squared: float
     num_dofs: int
     seconds: dict[str, float] = field(default_factory=dict)
+    penalty_affine_points: int = 0
 
 
 def _band_numbering(
@@ -455,9 +458,11 @@ class SpaceTimeL2Projection:
 
         tic = time.perf_counter()
         penalty = self._penalty(cut, band, numbers, deformation)
+        affine_points = 0
         if penalty is not None:
             element_dofs.append(penalty[0])
             element_matrices.append(penalty[1])
+            affine_points = penalty[2]
         seconds["ghost_penalty"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -525,6 +530,7 @@ class SpaceTimeL2Projection:
             final_error_squared=comm.allreduce(err_t, op=MPI.SUM),
             num_dofs=n_global * nt,
             seconds=seconds,
+            penalty_affine_points=affine_points,
         )
 
     def _final_error(
@@ -580,19 +586,26 @@ class SpaceTimeL2Projection:
         band: npt.NDArray[np.bool_],
         numbers: npt.NDArray[np.int64],
         deformation: npt.NDArray[np.float64],
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
-        """Patch dofs ``(n, 2 nd)`` and matrices ``(n, 2 nd, nt, 2 nd, nt)`` of :math:`J`."""
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], int] | None:
+        """Patch dofs, matrices and affine-fallback count of :math:`J` (collective).
+
+        Returns:
+            ``(dofs, matrices, num_affine_points)``: dofs ``(n, 2 nd)``, matrices
+            ``(n, 2 nd, nt, 2 nd, nt)``, or ``None`` when no rank has a band facet.
+        """
         mapping = self.mapping
         slab = mapping.current_slab()
         _, pairs = band_facets(mapping.mesh, cut, band)
-        if pairs.shape[0] == 0:
+        if mapping.mesh.comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
             return None
         g, gw = np.polynomial.legendre.leggauss(self.penalty_time_points)
         g, gw = 0.5 * (g + 1.0), 0.5 * gw * slab.dt
         psi = self._time_basis(slab, g)  # (nt, q)
         geometry_basis = slab.basis(g)  # (T, q)
+        affine_points = 0
         if self.deformed_penalty:
             local = 0.0
+            report: dict[str, float] = {}
             for q in range(g.size):
                 d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
                 spatial = patch_penalty_matrices(
@@ -600,8 +613,10 @@ class SpaceTimeL2Projection:
                     mapping.space,
                     pairs,
                     deformation_values=d_q,
-                    on_newton_failure="affine",
+                    on_newton_failure="affine_quiet",
+                    report=report,
                 )
+                affine_points += int(report["failed_points"])
                 local = local + np.einsum("fab,j,l->fajbl", spatial, gw[q] * psi[:, q], psi[:, q])
         else:
             spatial = patch_penalty_matrices(self.space.element, mapping.space, pairs)
@@ -617,4 +632,4 @@ class SpaceTimeL2Projection:
                 [self.space.cell_dofs[pairs[:, 0]], self.space.cell_dofs[pairs[:, 1]]], axis=1
             )
         ]
-        return patch_dofs, matrices
+        return patch_dofs, matrices, affine_points

@@ -460,8 +460,28 @@ def _mapped_jacobian(
     shared = rule.shared_points
     if shared is not None:
         c = np.flatnonzero(moved)
-        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
         loc = local[:, c]
+        q = rule.points_per_time
+        p = shared.shape[0]
+        if (
+            q
+            and p % q == 0
+            and np.array_equal(
+                shared.reshape(-1, q, tdim), np.broadcast_to(shared[:q], (p // q, q, tdim))
+            )
+        ):
+            # space-time tensor rule: the same q spatial points at every time, so D_i and
+            # its gradient are tabulated at q points, not p = m q
+            m = p // q
+            tab = space.element.tabulate(1, shared[:q])[..., 0]  # (1+tdim, q, ndofs)
+            values = np.einsum("qa,tcag->tcqg", tab[0], loc, optimize=True)
+            grads = np.einsum("kqa,tcag->tcqgk", tab[1:], loc, optimize=True)
+            b = basis_in_time[:, c].reshape(basis_in_time.shape[0], c.size, m, q)[..., 0]
+            disp = np.einsum("tcm,tcqg->cmqg", b, values).reshape(c.size, p, gdim)
+            grad_ref = np.einsum("tcm,tcqgk->cmqgk", b, grads).reshape(c.size, p, gdim, tdim)
+            jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+            return (c,), disp, jac
+        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
         b = basis_in_time[:, c]  # (T, nc, p)
         values = np.einsum("pa,tcag->tcpg", tab[0], loc, optimize=True)
         grads = np.einsum("kpa,tcag->tcpgk", tab[1:], loc, optimize=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -76,6 +77,7 @@ def geometry_study(
         }
         solves = 0
         active = 0
+        active_cell_slabs = 0
         volume = 0.0
         wall = time.perf_counter()
         for slab in time_slabs(case.t_end, n_slabs, degree):
@@ -83,7 +85,9 @@ def geometry_study(
             for key, value in mapping.timings.items():
                 seconds[key] = seconds.get(key, 0.0) + value
             solves += mapping.num_distance_solves
-            active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
+            slab_active = comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM)
+            active = max(active, slab_active)
+            active_cell_slabs += slab_active
             tic = time.perf_counter()
             geom = max(geom, geometry_error(mapping, case.levelset))
             seconds["geometry_error"] = (
@@ -114,6 +118,7 @@ def geometry_study(
                 "n_slabs": n_slabs,
                 "n_cells": int(num_cells),
                 "n_active_cells": int(active),
+                "active_cell_slabs": int(active_cell_slabs),
                 "geometry_error": geom,
                 **measures,
                 "spacetime_volume": volume,
@@ -183,6 +188,8 @@ def projection_study(
         )
         err_q = 0.0
         max_dofs = 0
+        affine_points = 0
+        active_cell_slabs = 0
         for slab in time_slabs(case.t_end, n_slabs, degree):
             tic = time.perf_counter()
             mapping.update(case.levelset, slab)
@@ -192,9 +199,20 @@ def projection_study(
                 seconds[key] = seconds.get(key, 0.0) + value
             err_q += result.error_squared
             max_dofs = max(max_dofs, result.num_dofs)
+            affine_points += result.penalty_affine_points
+            owned = mapping.space.num_owned_cells
+            band = (mapping.cut_cells | mapping.inside_cells)[:owned]
+            active_cell_slabs += comm.allreduce(int(band.sum()), op=MPI.SUM)
             if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
                 print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
         seconds["total"] = time.perf_counter() - wall
+        if affine_points and comm.rank == 0:
+            warnings.warn(
+                f"level {level}: the deformed-patch pull-back of the ghost penalty did not "
+                f"converge at {affine_points} quadrature point(s) over all slabs; the affine "
+                "pull-back was used there (coarse mesh, large deformation)",
+                stacklevel=2,
+            )
         results.append(
             {
                 "level": int(level),
@@ -205,6 +223,8 @@ def projection_study(
                 "err_T": float(np.sqrt(result.final_error_squared)),
                 "err_Q": float(np.sqrt(err_q)),
                 "ndofs": int(max_dofs),
+                "active_cell_slabs": int(active_cell_slabs),
+                "penalty_affine_points": int(affine_points),
                 "ranks": comm.size,
                 "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
             }

@@ -427,7 +427,9 @@ def test_newton_failure_raises_everywhere(comm) -> None:
         patch_penalty_matrices(element, space, pairs, deformation_values=D[:-1])
     # A global polynomial D is inverted exactly by the start F_o^{-1}(F_j(X)); a piecewise
     # one (the nodal values perturbed) needs Newton steps, and none are allowed here.
-    bumps = 1e-3 * np.sin(37.0 * space.dof_coordinates[:, :1] + 11.0 * space.dof_coordinates[:, 1:2])
+    bumps = 1e-3 * np.sin(
+        37.0 * space.dof_coordinates[:, :1] + 11.0 * space.dof_coordinates[:, 1:2]
+    )
     with pytest.raises(PatchNewtonError):
         patch_penalty_matrices(
             element, space, pairs, deformation_values=D + bumps, max_newton_iterations=0
