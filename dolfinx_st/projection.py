@@ -101,39 +101,65 @@ def _band_numbering(
 def _sum_blocks(
     dofs: list[npt.NDArray[np.int64]],
     matrices: list[npt.NDArray[np.float64]],
-    nt: int,
     num_dofs: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Sum element matrices block-wise (one ``nt x nt`` time block per dof pair).
+    """Sum element matrices per spatial dof pair (one block of ``W`` numbers per pair).
 
     Args:
         dofs: Per group, global spatial dof numbers of each element, shape ``(n, L)``.
-        matrices: Per group, element matrices of shape ``(n, L, nt, L, nt)``.
-        nt: Number of time basis functions.
+        matrices: Per group, element matrices of shape ``(n, L, L, W)``: for each pair
+            of local dofs its time block (``W = nt * nt``) or any other fixed-width data.
         num_dofs: Global number of spatial dofs (for the pair keys).
 
     Returns:
         ``(row_dofs, col_dofs, blocks)``: every dof pair once, sorted by (row, col), with
-        blocks of shape ``(m, nt, nt)``.
+        blocks of shape ``(m, W)``.
     """
     keys, blocks = [], []
     for d, m in zip(dofs, matrices, strict=True):
         n, L = d.shape
         keys.append((d[:, :, None] * num_dofs + d[:, None, :]).ravel())
-        blocks.append(m.transpose(0, 1, 3, 2, 4).reshape(n * L * L, nt * nt))
-    return _sum_keyed(np.concatenate(keys), np.concatenate(blocks), nt, num_dofs)
+        blocks.append(m.reshape(n * L * L, -1))
+    return _sum_keyed(np.concatenate(keys), np.concatenate(blocks), num_dofs)
 
 
 def _sum_keyed(
-    key: npt.NDArray[np.int64], block: npt.NDArray[np.float64], nt: int, num_dofs: int
+    key: npt.NDArray[np.int64], block: npt.NDArray[np.float64], num_dofs: int
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Sum blocks ``(m, nt * nt)`` with equal keys ``row * num_dofs + col``; sorted output."""
+    """Sum blocks ``(m, W)`` with equal keys ``row * num_dofs + col``; sorted output."""
     order = np.argsort(key)  # quicksort: 1.5x faster than stable here, sums are order-free
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    summed = np.add.reduceat(block[order], starts, axis=0).reshape(-1, nt, nt)
+    summed = np.add.reduceat(block[order], starts, axis=0)
     unique = key[starts]
     return unique // num_dofs, unique % num_dofs, summed
+
+
+def _merge_sorted(
+    rows_a: npt.NDArray[np.int64],
+    cols_a: npt.NDArray[np.int64],
+    blocks_a: npt.NDArray[np.float64],
+    rows_b: npt.NDArray[np.int64],
+    cols_b: npt.NDArray[np.int64],
+    blocks_b: npt.NDArray[np.float64],
+    num_dofs: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Sum two block lists that are each sorted by (row, col) with unique pairs.
+
+    Pairs of ``b`` found in ``a`` are added in place, the others inserted at their sorted
+    positions: linear in the sizes, where a sort of the concatenation is not.
+    """
+    key_a = rows_a * num_dofs + cols_a
+    key_b = rows_b * num_dofs + cols_b
+    position = np.searchsorted(key_a, key_b)
+    found = position < key_a.size
+    found[found] = key_a[position[found]] == key_b[found]
+    blocks_a = blocks_a.copy()
+    blocks_a[position[found]] += blocks_b[found]
+    new = ~found
+    key = np.insert(key_a, position[new], key_b[new])
+    blocks = np.insert(blocks_a, position[new], blocks_b[new], axis=0)
+    return key // num_dofs, key % num_dofs, blocks
 
 
 def _rows_to_owners(
@@ -152,9 +178,9 @@ def _rows_to_owners(
     blocks; only the interface rows travel).
 
     Returns:
-        The blocks of this rank's rows only, summed and sorted by ``(row, col)``.
+        The blocks ``(m, W)`` of this rank's rows only, summed and sorted by ``(row, col)``.
     """
-    nt = blocks.shape[1]
+    width = blocks.shape[1]
     starts = np.asarray(comm.allgather(offset), dtype=np.int64)
     owner = np.searchsorted(starts, row_dofs, side="right") - 1
     mine = owner == comm.rank
@@ -175,10 +201,9 @@ def _rows_to_owners(
 
     rows = exchange(row_dofs[away], 1, MPI.INT64_T)
     cols = exchange(col_dofs[away], 1, MPI.INT64_T)
-    vals = exchange(blocks[away].reshape(-1, nt * nt), nt * nt, MPI.DOUBLE)
+    vals = exchange(blocks[away], width, MPI.DOUBLE)
     key = np.concatenate([row_dofs[mine], rows]) * num_dofs + np.concatenate([col_dofs[mine], cols])
-    block = np.concatenate([blocks[mine].reshape(-1, nt * nt), vals])
-    return _sum_keyed(key, block, nt, num_dofs)
+    return _sum_keyed(key, np.concatenate([blocks[mine], vals]), num_dofs)
 
 
 def _blocks_to_csr(
@@ -186,15 +211,17 @@ def _blocks_to_csr(
     col_dofs: npt.NDArray[np.int64],
     blocks: npt.NDArray[np.float64],
     num_dofs: int,
+    nt: int,
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
     """CSR arrays of summed blocks sorted by (row, col), without a sort.
 
-    ``row_dofs`` are local row numbers in ``[0, num_dofs)``, ``col_dofs`` global ones.
+    ``row_dofs`` are local row numbers in ``[0, num_dofs)``, ``col_dofs`` global ones,
+    ``blocks`` the time blocks, shape ``(m, nt * nt)``.
 
     Row ``(r, j)`` holds, for each block ``(r, c)`` in column order, the entries
     ``(c, l)``; its position follows from the block counts per row dof.
     """
-    m, nt, _ = blocks.shape
+    m = blocks.shape[0]
     count = np.bincount(row_dofs, minlength=num_dofs)  # blocks per row dof
     first = np.concatenate([[0], np.cumsum(count)[:-1]])  # first block of each row dof
     within = np.arange(m) - first[row_dofs]  # block rank inside its row dof
@@ -244,6 +271,9 @@ class SpaceTimeL2Projection:
             ``ICNTL(7)``): ``"auto"`` takes ``"qamd"`` in 2D and ``"metis"`` in 3D, which
             measured fastest on the kite and sphere slabs (``benchmarks/solvers.py``);
             or one of ``"amd"``, ``"amf"``, ``"scotch"``, ``"pord"``, ``"metis"``, ``"qamd"``.
+        matrix_type: PETSc format of the system: ``"sbaij"`` (default; block size
+            :math:`k_t + 1`, upper blocks only: the summed time blocks are its data without
+            reordering) or ``"aij"`` (full scalar CSR, for solvers that need it).
     """
 
     def __init__(
@@ -262,6 +292,7 @@ class SpaceTimeL2Projection:
         solver: Literal["mumps", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",
+        matrix_type: Literal["sbaij", "aij"] = "sbaij",
     ):
         """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
         if solver not in ("mumps", "cg"):
@@ -274,6 +305,9 @@ class SpaceTimeL2Projection:
         if mumps_ordering == "auto":
             mumps_ordering = "qamd" if mapping.mesh.geometry.dim == 2 else "metis"
         self.mumps_ordering = mumps_ordering
+        if matrix_type not in ("sbaij", "aij"):
+            raise ValueError(f"matrix_type must be 'sbaij' or 'aij', got {matrix_type!r}")
+        self.matrix_type = matrix_type
         self.solver = solver
         self.solver_rtol = float(solver_rtol)
         if int(time_degree) != time_degree or time_degree < 0:
@@ -368,7 +402,9 @@ class SpaceTimeL2Projection:
         temporal: npt.NDArray[np.float64],
         shared: bool,
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Local mass matrices and load vectors, ``(n, nb, nb)`` and ``(n, nb)``.
+        """Local mass matrices ``(n, nd, nd, nt * nt)`` and load vectors ``(n, nd * nt)``.
+
+        Each local dof pair gets its ``nt x nt`` time block.
 
         The spatial mass is formed per time block first, then the time basis is applied,
         so the cost is ``m q nd^2 + m nd^2 nt^2`` per cell instead of ``m q nd^2 nt^2``.
@@ -384,9 +420,9 @@ class SpaceTimeL2Projection:
             mass = np.einsum("cmq,cmqa,cmqb->cmab", w, spatial, spatial, optimize=True)
             load = np.einsum("cmq,cmqa->cma", wu, spatial, optimize=True)
         nd = mass.shape[-1]
-        local = np.einsum("cmab,cmj,cml->cajbl", mass, temporal, temporal, optimize=True)
+        local = np.einsum("cmab,cmj,cml->cabjl", mass, temporal, temporal, optimize=True)
         rhs = np.einsum("cma,cmj->caj", load, temporal, optimize=True)
-        return local.reshape(n, nd * nt, nd * nt), rhs.reshape(n, nd * nt)
+        return local.reshape(n, nd, nd, nt * nt), rhs.reshape(n, nd * nt)
 
     @staticmethod
     def _evaluate_uh(
@@ -447,7 +483,7 @@ class SpaceTimeL2Projection:
             gdofs = numbers[space.cell_dofs[rule.cells]]  # (n, ndofs)
             st = (gdofs[:, :, None] * nt + np.arange(nt)).reshape(gdofs.shape[0], -1)
             element_dofs.append(gdofs)
-            element_matrices.append(local.reshape(gdofs.shape[0], gdofs.shape[1], nt, -1, nt))
+            element_matrices.append(local)
             rhs_rows.append(st.ravel())
             rhs_vals.append(local_rhs.ravel())
             local_st = (space.cell_dofs[rule.cells][:, :, None] * nt + np.arange(nt)).reshape(
@@ -458,26 +494,46 @@ class SpaceTimeL2Projection:
 
         tic = time.perf_counter()
         penalty = self._penalty(cut, band, numbers, deformation)
-        affine_points = 0
-        if penalty is not None:
-            element_dofs.append(penalty[0])
-            element_matrices.append(penalty[1])
-            affine_points = penalty[2]
+        affine_points = 0 if penalty is None else penalty[3]
         seconds["ghost_penalty"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
         size = (n_owned * nt, n_global * nt)
-        row_dofs, col_dofs, blocks = _sum_blocks(element_dofs, element_matrices, nt, n_global)
+        row_dofs, col_dofs, blocks = _sum_blocks(element_dofs, element_matrices, n_global)
+        if penalty is not None:
+            # the penalty is summed with one number per time point and dof pair, and only
+            # then expanded to time blocks: ~nt^2 / (k_t + 1) less data through the sort
+            patch_dofs, spatial, time_factors = penalty[:3]
+            p_rows, p_cols, p_sums = _sum_blocks([patch_dofs], [spatial], n_global)
+            row_dofs, col_dofs, blocks = _merge_sorted(
+                row_dofs, col_dofs, blocks, p_rows, p_cols, p_sums @ time_factors, n_global
+            )
         if comm.size > 1:
             row_dofs, col_dofs, blocks = _rows_to_owners(
                 comm, row_dofs, col_dofs, blocks, offset, n_global
             )
-        indptr, indices, data = _blocks_to_csr(row_dofs - offset, col_dofs, blocks, n_owned)
-        matrix = PETSc.Mat().createAIJ(
-            size=(size, size),
-            csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType), data),
-            comm=comm,
-        )
+        if self.matrix_type == "sbaij":
+            # symmetric block CSR: the upper time blocks are the data as they are
+            upper = col_dofs >= row_dofs
+            local_rows = row_dofs[upper] - offset
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(local_rows, minlength=n_owned))])
+            matrix = PETSc.Mat().createSBAIJ(
+                size=(size, size),
+                bsize=nt,
+                csr=(
+                    indptr.astype(PETSc.IntType),
+                    col_dofs[upper].astype(PETSc.IntType),
+                    blocks[upper].ravel(),
+                ),
+                comm=comm,
+            )
+        else:
+            indptr, indices, data = _blocks_to_csr(row_dofs - offset, col_dofs, blocks, n_owned, nt)
+            matrix = PETSc.Mat().createAIJ(
+                size=(size, size),
+                csr=(indptr.astype(PETSc.IntType), indices.astype(PETSc.IntType), data),
+                comm=comm,
+            )
         matrix.assemble()
         rhs = matrix.createVecLeft()
         rhs.set(0.0)
@@ -586,12 +642,17 @@ class SpaceTimeL2Projection:
         band: npt.NDArray[np.bool_],
         numbers: npt.NDArray[np.int64],
         deformation: npt.NDArray[np.float64],
-    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], int] | None:
-        """Patch dofs, matrices and affine-fallback count of :math:`J` (collective).
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.float64], int] | None:
+        r"""Patch dofs and the factors of :math:`J` per penalty time point (collective).
+
+        :math:`J` on a patch is :math:`\sum_q S_q \otimes (w_q \psi(g_q) \psi(g_q)^T)`, the
+        spatial patch matrix :math:`S_q` at the Gauss time :math:`g_q` (deformed patch at
+        that time) times a rank-one time block.
 
         Returns:
-            ``(dofs, matrices, num_affine_points)``: dofs ``(n, 2 nd)``, matrices
-            ``(n, 2 nd, nt, 2 nd, nt)``, or ``None`` when no rank has a band facet.
+            ``(dofs, spatial, time_factors, num_affine_points)``: dofs ``(n, 2 nd)``,
+            :math:`S_q` scaled by the penalty factor, ``(n, 2 nd, 2 nd, Q)``, time blocks
+            ``(Q, nt * nt)``, or ``None`` when no rank has a band facet.
         """
         mapping = self.mapping
         slab = mapping.current_slab()
@@ -600,36 +661,38 @@ class SpaceTimeL2Projection:
             return None
         g, gw = np.polynomial.legendre.leggauss(self.penalty_time_points)
         g, gw = 0.5 * (g + 1.0), 0.5 * gw * slab.dt
-        psi = self._time_basis(slab, g)  # (nt, q)
-        geometry_basis = slab.basis(g)  # (T, q)
+        psi = self._time_basis(slab, g)  # (nt, Q)
         affine_points = 0
         if self.deformed_penalty:
-            local = 0.0
+            geometry_basis = slab.basis(g)  # (T, Q)
             report: dict[str, float] = {}
+            spatial = []
             for q in range(g.size):
                 d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
-                spatial = patch_penalty_matrices(
-                    self.space.element,
-                    mapping.space,
-                    pairs,
-                    deformation_values=d_q,
-                    on_newton_failure="affine_quiet",
-                    report=report,
+                spatial.append(
+                    patch_penalty_matrices(
+                        self.space.element,
+                        mapping.space,
+                        pairs,
+                        deformation_values=d_q,
+                        on_newton_failure="affine_quiet",
+                        report=report,
+                    )
                 )
                 affine_points += int(report["failed_points"])
-                local = local + np.einsum("fab,j,l->fajbl", spatial, gw[q] * psi[:, q], psi[:, q])
+            matrices = np.stack(spatial, axis=-1)  # (n, 2nd, 2nd, Q)
+            time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi).reshape(g.size, -1)
         else:
-            spatial = patch_penalty_matrices(self.space.element, mapping.space, pairs)
-            time_mass = np.einsum("q,jq,lq->jl", gw, psi, psi)
-            local = np.einsum("fab,jl->fajbl", spatial, time_mass)
+            matrices = patch_penalty_matrices(self.space.element, mapping.space, pairs)[..., None]
+            time_factors = np.einsum("q,jq,lq->jl", gw, psi, psi).reshape(1, -1)
         h = np.max(mapping.space.cell_diameters[pairs], axis=1)
         scale = self.gamma * h ** (-2.0 * self.penalty_h_power)
         if self.dt_over_h_factor:
             scale = scale * (1.0 + slab.dt / h)
-        matrices = scale[:, None, None, None, None] * np.asarray(local)
+        matrices *= scale[:, None, None, None]
         patch_dofs = numbers[
             np.concatenate(
                 [self.space.cell_dofs[pairs[:, 0]], self.space.cell_dofs[pairs[:, 1]]], axis=1
             )
         ]
-        return patch_dofs, matrices, affine_points
+        return patch_dofs, matrices, time_factors, affine_points

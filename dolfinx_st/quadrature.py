@@ -18,6 +18,7 @@ and on the mapped interface Nanson's formula
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -798,11 +799,19 @@ def integrate_spacetime(
     nown = space.num_owned_cells
     cut = owned[mapping.cut_cells[:nown]]
     full = owned[(mapping.inside_cells & ~mapping.cut_cells)[:nown]]
+    total = 0.0
+    if f is None:
+        # cells inside for the whole slab with Theta_h = id there: exactly dt |T|
+        fixed = np.ones(full.size, dtype=np.bool_)
+        if deformation is not None:
+            fixed = ~np.any(deformation[:, space.cell_dofs[full]] != 0.0, axis=(0, 2, 3))
+        volumes = np.abs(np.linalg.det(space.jacobians[full[fixed]])) / math.factorial(space.tdim)
+        total += slab.dt * float(np.sum(volumes))
+        full = full[~fixed]
     rules = [
         cut_cell_rule(phi, cut, degree=degree, time_points=time_points),
         full_cell_rule(space, full, slab.dt, degree=degree, time_points=time_points),
     ]
-    total = 0.0
     for rule in rules:
         if rule.cells.size == 0:
             continue

@@ -221,11 +221,16 @@ def test_parallel_equals_serial(blending, deformed_penalty):
     ids=["identity", "fe", "smooth", "fe-deformed"],
 )
 def test_matrix_is_symmetric_positive_definite(captured, blending, deformed_penalty):
+    # the full (AIJ) matrix: the default SBAIJ keeps the upper blocks only
     if blending is None:
-        projection = _identity_projection(MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2)
+        projection = _identity_projection(
+            MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2, matrix_type="aij"
+        )
     else:
         mapping = _kite_mapping(MPI.COMM_SELF, 1, blending=blending)
-        projection = SpaceTimeL2Projection(mapping, 2, 2, deformed_penalty=deformed_penalty)
+        projection = SpaceTimeL2Projection(
+            mapping, 2, 2, deformed_penalty=deformed_penalty, matrix_type="aij"
+        )
     projection.solve(KITE.solution)
     matrix = captured[-1]["A"]
     dense = _dense(matrix.duplicate(copy=True))
@@ -359,3 +364,47 @@ def test_iterative_solver_matches_direct() -> None:
     assert abs(iterative.error_squared - direct.error_squared) <= 1e-8 * direct.error_squared
     with pytest.raises(ValueError):
         SpaceTimeL2Projection(mapping, 2, 2, solver="lu")
+
+
+def test_fill_reducing_ordering_does_not_change_the_solution() -> None:
+    # a direct Cholesky solve is exact up to rounding whatever the elimination order
+    case = load_case("kite")
+    mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, case.mesh_size(2), kind="structured")
+    solutions = []
+    for ordering in ("auto", "amd", "metis", "qamd"):
+        mapping = SpaceTimeMapping(mesh, 2, 2)
+        projection = SpaceTimeL2Projection(mapping, 2, 2, mumps_ordering=ordering)
+        slab = next(iter(time_slabs(case.t_end, case.num_slabs(2), 2)))
+        mapping.update(case.levelset, slab)
+        projection.solve(case.solution)
+        solutions.append(projection.solution)
+    assert SpaceTimeL2Projection(mapping, 2, 2).mumps_ordering == "qamd"  # auto in 2D
+    scale = np.max(np.abs(solutions[0]))
+    for other in solutions[1:]:
+        assert np.max(np.abs(other - solutions[0])) <= 1e-12 * scale
+    with pytest.raises(ValueError, match="mumps_ordering"):
+        SpaceTimeL2Projection(mapping, 2, 2, mumps_ordering="rcm")
+
+
+@pytest.mark.parametrize("blending", [FEBlending(), SmoothBlending(0.1, 4)], ids=["fe", "smooth"])
+def test_symmetric_block_format_equals_full_format(captured, blending) -> None:
+    # SBAIJ (upper time blocks) and AIJ (all entries) are the same operator and solution
+    solutions, mappings = [], []  # the mappings keep the matrices' communicators alive
+    for matrix_type in ("sbaij", "aij"):
+        mapping = _kite_mapping(MPI.COMM_WORLD, 2, blending=blending)
+        mappings.append(mapping)
+        projection = SpaceTimeL2Projection(mapping, 2, 2, matrix_type=matrix_type)
+        projection.solve(KITE.solution)
+        solutions.append(projection.solution)
+    sbaij, aij = captured[-2]["A"], captured[-1]["A"]
+    x = aij.createVecRight()
+    x.setArray(np.sin(np.arange(x.getOwnershipRange()[0], x.getOwnershipRange()[1])))
+    y_sbaij, y_aij = sbaij.createVecLeft(), aij.createVecLeft()
+    sbaij.mult(x, y_sbaij)
+    aij.mult(x, y_aij)
+    y_sbaij.axpy(-1.0, y_aij)
+    assert y_sbaij.norm() <= 1e-13 * y_aij.norm()
+    scale = np.max(np.abs(solutions[1]))
+    assert np.max(np.abs(solutions[0] - solutions[1])) <= 1e-11 * scale
+    with pytest.raises(ValueError, match="matrix_type"):
+        SpaceTimeL2Projection(mapping, 2, 2, matrix_type="dense")
