@@ -29,8 +29,12 @@ def _run_here(args: argparse.Namespace, out: Path) -> None:
     comm = MPI.COMM_WORLD
     case = load_case(args.case)
     blending = make_blending(args.blending, args.wb, 4)
-    study = geometry_study if args.study == "geometry" else projection_study
-    info = study(case, args.k, args.levels, comm=comm, blending=blending)
+    if args.study == "geometry":
+        info = geometry_study(case, args.k, args.levels, comm=comm, blending=blending)
+    else:
+        info = projection_study(
+            case, args.k, args.levels, comm=comm, blending=blending, solver=args.solver
+        )
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     info["memory_peak_mb_per_rank"] = comm.allreduce(peak_mb, op=MPI.MAX)
     if comm.rank == 0:
@@ -90,6 +94,7 @@ def main() -> None:
     parser.add_argument("--blending", choices=["fe", "smooth"], default="fe")
     parser.add_argument("--wb", type=float, default=0.1)
     parser.add_argument("--ranks", type=int, nargs="+", default=[1])
+    parser.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
     parser.add_argument("--child-output", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_output:

@@ -264,9 +264,11 @@ class SpaceTimeL2Projection:
         penalty_time_points: Gauss points in time for :math:`J` (default :math:`k_t + 1`,
             exact for :math:`\psi_j\psi_l` on a fixed patch; each point costs one deformed
             patch assembly).
-        solver: ``"mumps"`` (direct Cholesky) or ``"cg"`` (conjugate gradients with
-            Jacobi preconditioning, relative residual ``solver_rtol``).
-        solver_rtol: Relative residual tolerance of ``"cg"``.
+        solver: ``"mumps"`` (direct Cholesky, default), ``"asm"`` (conjugate gradients
+            preconditioned by additive Schwarz with overlap 1 and a sequential MUMPS
+            Cholesky per rank; measured as fast as ``"mumps"`` on 2 ranks, 14 iterations on
+            the 3D sphere) or ``"cg"`` (conjugate gradients with Jacobi preconditioning).
+        solver_rtol: Relative residual tolerance of ``"asm"`` and ``"cg"``.
         mumps_ordering: Fill-reducing ordering of the MUMPS Cholesky factorisation (its
             ``ICNTL(7)``): ``"auto"`` takes ``"qamd"`` in 2D and ``"metis"`` in 3D, which
             measured fastest on the kite and sphere slabs (``benchmarks/solvers.py``);
@@ -289,14 +291,14 @@ class SpaceTimeL2Projection:
         quadrature_degree: int | None = None,
         time_points: int | None = None,
         penalty_time_points: int | None = None,
-        solver: Literal["mumps", "cg"] = "mumps",
+        solver: Literal["mumps", "asm", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",
         matrix_type: Literal["sbaij", "aij"] = "sbaij",
     ):
         """Create the unknowns' space; nothing is assembled before :meth:`solve`."""
-        if solver not in ("mumps", "cg"):
-            raise ValueError(f"solver must be 'mumps' or 'cg', got {solver!r}")
+        if solver not in ("mumps", "asm", "cg"):
+            raise ValueError(f"solver must be 'mumps', 'asm' or 'cg', got {solver!r}")
         if mumps_ordering != "auto" and mumps_ordering not in _MUMPS_ORDERINGS:
             raise ValueError(
                 f"mumps_ordering must be 'auto' or one of {sorted(_MUMPS_ORDERINGS)}, "
@@ -558,6 +560,23 @@ class SpaceTimeL2Projection:
             pc.setFactorSolverType("mumps")
             pc.setFactorSetUpSolverType()
             pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
+        elif self.solver == "asm":
+            # CG with additive Schwarz (overlap 1, the symmetric "basic" variant) and a
+            # sequential MUMPS Cholesky of each rank's overlapping block
+            matrix.setOption(PETSc.Mat.Option.SPD, True)
+            ksp.setType("cg")
+            pc.setType("asm")
+            pc.setASMOverlap(1)
+            pc.setASMType(PETSc.PC.ASMType.BASIC)
+            ksp.setTolerances(rtol=self.solver_rtol, atol=0.0, max_it=1000)
+            ksp.setUp()
+            for sub in pc.getASMSubKSP():
+                sub.setType("preonly")
+                sub_pc = sub.getPC()
+                sub_pc.setType("cholesky")
+                sub_pc.setFactorSolverType("mumps")
+                sub_pc.setFactorSetUpSolverType()
+                sub_pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
         else:
             # SPD and well conditioned (mass + ghost penalty): CG to a tight tolerance
             ksp.setType("cg")

@@ -159,12 +159,14 @@ def projection_study(
     mesh_kind: Literal["unstructured", "structured"] = "unstructured",
     quadrature_degree: int | None = None,
     progress: bool = False,
+    solver: Literal["mumps", "asm", "cg"] = "mumps",
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
     :math:`k = k_s = k_t = q_s = q_t`; per level the errors
     :math:`\|u - u_h\|_{L^2(\Omega_h(T))}` (``err_T``) and :math:`\|u - u_h\|_{L^2(Q_h)}`
     (``err_Q``), the number of space-time unknowns of the last slab and seconds per stage.
+    ``solver`` is that of :class:`~dolfinx_st.projection.SpaceTimeL2Projection`.
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
@@ -184,7 +186,12 @@ def projection_study(
         seconds["mesh"] = time.perf_counter() - wall
         mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
         projection = SpaceTimeL2Projection(
-            mapping, degree, degree, gamma=gamma, quadrature_degree=quadrature_degree
+            mapping,
+            degree,
+            degree,
+            gamma=gamma,
+            quadrature_degree=quadrature_degree,
+            solver=solver,
         )
         err_q = 0.0
         max_dofs = 0

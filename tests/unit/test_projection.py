@@ -354,14 +354,15 @@ def test_iterative_solver_matches_direct() -> None:
     case = load_case("kite")
     mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, case.mesh_size(2), kind="structured")
     results = []
-    for solver in ("mumps", "cg"):
+    for solver in ("mumps", "cg", "asm"):
         mapping = SpaceTimeMapping(mesh, 2, 2)
         projection = SpaceTimeL2Projection(mapping, 2, 2, solver=solver)
         slab = next(iter(time_slabs(case.t_end, case.num_slabs(2), 2)))
         mapping.update(case.levelset, slab)
         results.append(projection.solve(case.solution))
-    direct, iterative = results
-    assert abs(iterative.error_squared - direct.error_squared) <= 1e-8 * direct.error_squared
+    direct, *iterative = results
+    for result in iterative:
+        assert abs(result.error_squared - direct.error_squared) <= 1e-8 * direct.error_squared
     with pytest.raises(ValueError):
         SpaceTimeL2Projection(mapping, 2, 2, solver="lu")
 
