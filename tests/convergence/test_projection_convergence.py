@@ -31,3 +31,14 @@ def test_kite_projection_k2(blending, key) -> None:
         for norm in ("err_T", "err_Q"):
             ratio = r[norm] / paper[norm][r["level"]]
             assert 0.75 <= ratio <= 1.25, (norm, r["level"], ratio)
+
+
+@pytest.mark.slow
+def test_sphere3d_projection_k1_rate() -> None:
+    # 3D: L2(Q_h) of the k = 1 projection on levels 0-2 (23 129 tets), expected O(h^2)
+    info = projection_study(load_case("sphere3d"), 1, [0, 1, 2], comm=MPI.COMM_WORLD)
+    h = np.array([r["h"] for r in info["levels"]])
+    err_q = np.array([r["err_Q"] for r in info["levels"]])
+    assert np.all(np.diff(err_q) < 0)
+    last = np.log(err_q[-2] / err_q[-1]) / np.log(h[-2] / h[-1])
+    assert last >= 2 - 0.2, last

@@ -409,3 +409,47 @@ def test_symmetric_block_format_equals_full_format(captured, blending) -> None:
     assert np.max(np.abs(solutions[0] - solutions[1])) <= 1e-11 * scale
     with pytest.raises(ValueError, match="matrix_type"):
         SpaceTimeL2Projection(mapping, 2, 2, matrix_type="dense")
+
+
+def test_block_sums_merge_equals_one_sort() -> None:
+    # summing two sorted, unique block lists by merging equals summing their concatenation
+    rng = np.random.default_rng(3)
+    num_dofs = 50
+    parts = []
+    for size in (400, 300):
+        rows, cols = rng.integers(0, num_dofs, size), rng.integers(0, num_dofs, size)
+        blocks = rng.random((size, 4))
+        parts.append((rows, cols, blocks))
+    summed = [projection_module._sum_keyed(r * num_dofs + c, b, num_dofs) for r, c, b in parts]
+    merged = projection_module._merge_sorted(*summed[0], *summed[1], num_dofs)
+    rows = np.concatenate([p[0] for p in parts])
+    cols = np.concatenate([p[1] for p in parts])
+    blocks = np.concatenate([p[2] for p in parts])
+    reference = projection_module._sum_keyed(rows * num_dofs + cols, blocks, num_dofs)
+    for got, want in zip(merged, reference, strict=True):
+        assert got.shape == want.shape
+        assert np.allclose(got, want, rtol=1e-14, atol=1e-14)
+    keys = merged[0] * num_dofs + merged[1]
+    assert np.all(np.diff(keys) > 0)  # sorted, each pair once
+
+
+def test_rows_sent_to_owners_sum_like_serial() -> None:
+    # every rank contributes blocks to rows of every rank; after the exchange each rank
+    # holds exactly the serial sums of its own rows
+    comm = MPI.COMM_WORLD
+    num_dofs, width = 40, 3
+    bounds = np.linspace(0, num_dofs, comm.size + 1).astype(np.int64)
+    offset = int(bounds[comm.rank])
+    rng = np.random.default_rng(10 + comm.rank)
+    rows, cols = rng.integers(0, num_dofs, 200), rng.integers(0, num_dofs, 200)
+    summed = projection_module._sum_keyed(
+        rows * num_dofs + cols, rng.random((200, width)), num_dofs
+    )
+    mine = projection_module._rows_to_owners(comm, *summed, offset, num_dofs)
+    everything = [np.concatenate(part) for part in zip(*comm.allgather(summed), strict=True)]
+    keys = everything[0] * num_dofs + everything[1]
+    reference = projection_module._sum_keyed(keys, everything[2], num_dofs)
+    own = (reference[0] >= offset) & (reference[0] < bounds[comm.rank + 1])
+    assert np.array_equal(mine[0], reference[0][own])
+    assert np.array_equal(mine[1], reference[1][own])
+    assert np.allclose(mine[2], reference[2][own], rtol=1e-14, atol=1e-14)
