@@ -178,7 +178,8 @@ def _rows_to_owners(
     blocks; only the interface rows travel).
 
     Returns:
-        The blocks ``(m, W)`` of this rank's rows only, summed and sorted by ``(row, col)``.
+        The blocks ``(m, W)`` of this rank's rows only, summed and sorted by ``(row, col)``
+        (the input must be sorted by ``(row, col)`` with each pair once).
     """
     width = blocks.shape[1]
     starts = np.asarray(comm.allgather(offset), dtype=np.int64)
@@ -202,8 +203,9 @@ def _rows_to_owners(
     rows = exchange(row_dofs[away], 1, MPI.INT64_T)
     cols = exchange(col_dofs[away], 1, MPI.INT64_T)
     vals = exchange(blocks[away], width, MPI.DOUBLE)
-    key = np.concatenate([row_dofs[mine], rows]) * num_dofs + np.concatenate([col_dofs[mine], cols])
-    return _sum_keyed(key, np.concatenate([blocks[mine], vals]), num_dofs)
+    # this rank's blocks are sorted and unique already: sum what came in, then merge
+    received = _sum_keyed(rows * num_dofs + cols, vals, num_dofs)
+    return _merge_sorted(row_dofs[mine], col_dofs[mine], blocks[mine], *received, num_dofs)
 
 
 def _blocks_to_csr(
