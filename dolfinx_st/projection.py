@@ -127,6 +127,8 @@ def _sum_keyed(
     key: npt.NDArray[np.int64], block: npt.NDArray[np.float64], num_dofs: int
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
     """Sum blocks ``(m, W)`` with equal keys ``row * num_dofs + col``; sorted output."""
+    if key.size == 0:
+        return key.copy(), key.copy(), block.reshape(0, *block.shape[1:])
     order = np.argsort(key)  # quicksort: 1.5x faster than stable here, sums are order-free
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])

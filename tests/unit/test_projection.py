@@ -453,3 +453,12 @@ def test_rows_sent_to_owners_sum_like_serial() -> None:
     assert np.array_equal(mine[0], reference[0][own])
     assert np.array_equal(mine[1], reference[1][own])
     assert np.allclose(mine[2], reference[2][own], rtol=1e-14, atol=1e-14)
+
+
+def test_block_sums_of_nothing_are_empty() -> None:
+    # a rank with no blocks (or that receives none) gets empty, well-shaped arrays
+    rows, cols, blocks = projection_module._sum_keyed(
+        np.zeros(0, dtype=np.int64), np.zeros((0, 9)), 10
+    )
+    assert rows.shape == cols.shape == (0,)
+    assert blocks.shape == (0, 9)
