@@ -88,6 +88,7 @@ class SpaceTimeMapping:
         self.levelset: SpaceTimeLevelSet | None = None
         self.deformation: list[fem.Function] = []
         self.timings: dict[str, float] = {}
+        self._search_direction_seconds = 0.0
         self.num_distance_solves = 0
 
     @property
@@ -147,7 +148,10 @@ class SpaceTimeMapping:
 
         tic = time.perf_counter()
         displacement, search = self._cell_displacements(phi, owned_active, dof_blending)
-        timings["distance"] = time.perf_counter() - tic
+        # the Oswald average of the gradients (G_{h,i}) is O(dofs of the mesh) per slab;
+        # "distance" is the kernel: Taylor coefficients along G and the Newton solves
+        timings["search_direction"] = self._search_direction_seconds
+        timings["distance"] = time.perf_counter() - tic - self._search_direction_seconds
 
         tic = time.perf_counter()
         nt, nc, nn, gdim = displacement.shape
@@ -195,6 +199,7 @@ class SpaceTimeMapping:
         inv_jac = space.inverse_jacobians[cells]  # (nc, tdim, gdim)
         grad_ref = derivs[..., 1 : tdim + 1]
         gradient = np.einsum("ckg,tcjk->tcjg", inv_jac, grad_ref)  # J^{-T} grad_ref
+        tic = time.perf_counter()
         if self.search_direction == "averaged":
             stacked = gradient.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
             averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[cells], stacked)
@@ -203,6 +208,7 @@ class SpaceTimeMapping:
             )
         else:
             search = gradient
+        self._search_direction_seconds = time.perf_counter() - tic
         direction_ref = np.einsum("ckg,tcjg->tcjk", inv_jac, search)
         vertex_values = phi.vertex_values[:, cells, :]  # (T, nc, tdim+1)
         linear = np.einsum("jv,tcv->tcj", space.node_barycentric, vertex_values)
