@@ -159,7 +159,16 @@ def _owned_interior_facets(
         )
     facets = np.flatnonzero(counts == 2).astype(np.int32)
     first = offsets[facets]
-    result = (facets, links[first].astype(np.int32), links[first + 1].astype(np.int32))
+    c1, c2 = links[first].astype(np.int32), links[first + 1].astype(np.int32)
+    # T_1 = the cell of smaller global index: the patch computation (its origin, the
+    # Newton pull-backs, and so which points fall back to the affine one) is then the
+    # same operation sequence on every partition
+    cell_map = mesh.topology.index_map(tdim)
+    global_1 = cell_map.local_to_global(c1)
+    global_2 = cell_map.local_to_global(c2)
+    swap = global_2 < global_1
+    c1[swap], c2[swap] = c2[swap], c1[swap]
+    result = (facets, c1, c2)
     _INTERIOR_FACETS[mesh] = result
     return result
 
