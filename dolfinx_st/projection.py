@@ -10,8 +10,10 @@ some :math:`t \in I_n` times P^{k_t} in time, and the direct ghost penalty
 :math:`J(u, v) = \gamma (1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_F \int_{\omega_F}
 (\mathcal{E}_1 u - \mathcal{E}_2 u)(\mathcal{E}_1 v - \mathcal{E}_2 v)` on the facets of the
 band with a cut cell on one side, on the deformed patch. Dofs outside the band are not
-unknowns. Assembled into PETSc AIJ (block sums, rows sent to their owning rank, CSR per rank) and
-solved with MUMPS.
+unknowns. The element and patch matrices are summed per spatial dof pair (one
+``(k_t+1) x (k_t+1)`` time block each), rows owned by another rank are sent there, and
+each rank builds its rows of a PETSc SBAIJ matrix of block size ``k_t + 1`` (or AIJ);
+solved with MUMPS Cholesky (or CG).
 """
 
 from __future__ import annotations
