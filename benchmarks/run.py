@@ -67,6 +67,14 @@ def _print(results: dict[int, dict]) -> None:
             if key in level:
                 row = "".join(f"{results[r]['levels'][i][key]:>14.4g}" for r in ranks)
                 print(f"   {key:<16}{row}")
+        for key in ("active_cell_slabs_per_rank", "cut_cell_slabs_per_rank"):
+            if key in level:
+                # partition balance: max over mean of the per-rank counts (1 = balanced)
+                row = "".join(
+                    f"{max(c) / (sum(c) / len(c)) if sum(c) else 1.0:>14.3f}"
+                    for c in (results[r]["levels"][i][key] for r in ranks)
+                )
+                print(f"   {key.replace('_slabs_per_rank', ' max/mean'):<16}{row}")
         if "active_cell_slabs" in level:
             # cost per active cell and slab: flat over levels means linear in the band
             per_cell = [

@@ -51,7 +51,8 @@ def geometry_study(
     :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`, :math:`\|\partial_t\Theta_h\|_\infty`,
     the measures :math:`|Q_h|` (``spacetime_volume``), :math:`|\Omega_h(T)|` (``final_area``,
     a volume in 3D) and :math:`|\partial\Omega_h(T)|` (``interface_measure_final``), seconds per
-    stage and distance solves per second.
+    stage and distance solves per second; ``active_cell_slabs_per_rank`` (owned active
+    cells summed over the slabs, one entry per rank) measures the partition balance.
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
@@ -78,6 +79,7 @@ def geometry_study(
         solves = 0
         active = 0
         active_cell_slabs = 0
+        local_active = 0  # this rank's owned active cells, summed over slabs
         volume = 0.0
         wall = time.perf_counter()
         for slab in time_slabs(case.t_end, n_slabs, degree):
@@ -85,6 +87,7 @@ def geometry_study(
             for key, value in mapping.timings.items():
                 seconds[key] = seconds.get(key, 0.0) + value
             solves += mapping.num_distance_solves
+            local_active += mapping.owned_active_cells.size
             slab_active = comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM)
             active = max(active, slab_active)
             active_cell_slabs += slab_active
@@ -119,6 +122,7 @@ def geometry_study(
                 "n_cells": int(num_cells),
                 "n_active_cells": int(active),
                 "active_cell_slabs": int(active_cell_slabs),
+                "active_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_active)],
                 "geometry_error": geom,
                 **measures,
                 "spacetime_volume": volume,
@@ -166,7 +170,9 @@ def projection_study(
     :math:`k = k_s = k_t = q_s = q_t`; per level the errors
     :math:`\|u - u_h\|_{L^2(\Omega_h(T))}` (``err_T``) and :math:`\|u - u_h\|_{L^2(Q_h)}`
     (``err_Q``), the number of space-time unknowns of the last slab and seconds per stage.
-    ``solver`` is that of :class:`~dolfinx_st.projection.SpaceTimeL2Projection`.
+    ``solver`` is that of :class:`~dolfinx_st.projection.SpaceTimeL2Projection`;
+    ``active_cell_slabs_per_rank`` and ``cut_cell_slabs_per_rank`` (owned band and cut cells
+    summed over the slabs, one entry per rank) measure the partition balance.
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
@@ -197,6 +203,7 @@ def projection_study(
         max_dofs = 0
         affine_points = 0
         active_cell_slabs = 0
+        local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
         for slab in time_slabs(case.t_end, n_slabs, degree):
             tic = time.perf_counter()
             mapping.update(case.levelset, slab)
@@ -210,6 +217,8 @@ def projection_study(
             owned = mapping.space.num_owned_cells
             band = (mapping.cut_cells | mapping.inside_cells)[:owned]
             active_cell_slabs += comm.allreduce(int(band.sum()), op=MPI.SUM)
+            local_band += int(band.sum())
+            local_cut += int(mapping.cut_cells[:owned].sum())
             if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
                 print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
         seconds["total"] = time.perf_counter() - wall
@@ -231,6 +240,8 @@ def projection_study(
                 "err_Q": float(np.sqrt(err_q)),
                 "ndofs": int(max_dofs),
                 "active_cell_slabs": int(active_cell_slabs),
+                "active_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_band)],
+                "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
                 "penalty_affine_points": int(affine_points),
                 "ranks": comm.size,
                 "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
