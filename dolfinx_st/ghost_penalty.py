@@ -23,6 +23,7 @@ dense ``(n, 2 ndofs, 2 ndofs)`` array and turned into COO triplets by
 
 from __future__ import annotations
 
+import functools
 import warnings
 import weakref
 from typing import Literal, Protocol
@@ -249,18 +250,12 @@ def _pull_back(
     # and evaluate it with values only (basix derivative tables cost ~8x a value table).
     degree = geometry_element.degree
     if degree > 1:
-        gradient_element = basix.create_element(
-            basix.ElementFamily.P,
-            geometry_element.cell_type,
-            degree - 1,
-            basix.LagrangeVariant.gll_warped,
-        )
+        gradient_element = _gradient_element(geometry_element.cell_type, degree - 1)
         gradient_nodes = np.asarray(gradient_element.points)
     else:
         gradient_nodes = np.zeros((1, tdim))
     node_tab = geometry_element.tabulate(1, gradient_nodes)[1:, :, :, 0]  # (tdim, na, ngdofs)
     gradient_dofs = np.einsum("tab,cbg->cagt", node_tab, deformation).reshape(c, -1, gdim * tdim)
-    x_ref = x_ref.reshape(c, nq, tdim)
     jac_t = jac.transpose(0, 2, 1)
     residual_over_h = np.zeros((c, nq))
     done = np.zeros((c, nq), dtype=np.bool_)
@@ -292,8 +287,15 @@ def _pull_back(
         step = _solve_small(jac[active, None] + grad, residual)
         step[converged] = 0.0  # converged points stay where they are
         x_ref[active] = x_active - step
-    failed = ~done
-    return x_ref.reshape(c, nq, tdim), failed.reshape(c, nq), residual_over_h.reshape(c, nq)
+    return x_ref, ~done, residual_over_h
+
+
+@functools.cache
+def _gradient_element(cell: basix.CellType, degree: int) -> basix.finite_element.FiniteElement:
+    """The P^degree Lagrange element that holds the reference gradient of D (created once)."""
+    return basix.create_element(
+        basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.gll_warped
+    )
 
 
 def _positive_quadrature(
