@@ -104,57 +104,51 @@ def _sum_blocks(
     dofs: list[npt.NDArray[np.int64]],
     matrices: list[npt.NDArray[np.float64]],
     num_dofs: int,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
     """Sum element matrices per spatial dof pair (one block of ``W`` numbers per pair).
+
+    A pair ``(row, col)`` of global spatial dofs is the key ``row * num_dofs + col``.
 
     Args:
         dofs: Per group, global spatial dof numbers of each element, shape ``(n, L)``.
         matrices: Per group, element matrices of shape ``(n, L, L, W)``: for each pair
             of local dofs its time block (``W = nt * nt``) or any other fixed-width data.
-        num_dofs: Global number of spatial dofs (for the pair keys).
+        num_dofs: Global number of spatial dofs.
 
     Returns:
-        ``(row_dofs, col_dofs, blocks)``: every dof pair once, sorted by (row, col), with
-        blocks of shape ``(m, W)``.
+        ``(keys, blocks)``: every pair once, keys sorted, blocks of shape ``(m, W)``.
     """
     keys, blocks = [], []
     for d, m in zip(dofs, matrices, strict=True):
         n, L = d.shape
         keys.append((d[:, :, None] * num_dofs + d[:, None, :]).ravel())
         blocks.append(m.reshape(n * L * L, -1))
-    return _sum_keyed(np.concatenate(keys), np.concatenate(blocks), num_dofs)
+    return _sum_keyed(np.concatenate(keys), np.concatenate(blocks))
 
 
 def _sum_keyed(
-    key: npt.NDArray[np.int64], block: npt.NDArray[np.float64], num_dofs: int
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Sum blocks ``(m, W)`` with equal keys ``row * num_dofs + col``; sorted output."""
+    key: npt.NDArray[np.int64], block: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Sum blocks ``(m, W)`` with equal keys; keys sorted and unique on output."""
     if key.size == 0:
-        return key.copy(), key.copy(), block.reshape(0, *block.shape[1:])
+        return key.copy(), block.reshape(0, *block.shape[1:])
     order = np.argsort(key)  # quicksort: 1.5x faster than stable here, sums are order-free
     key = key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    summed = np.add.reduceat(block[order], starts, axis=0)
-    unique = key[starts]
-    return unique // num_dofs, unique % num_dofs, summed
+    return key[starts], np.add.reduceat(block[order], starts, axis=0)
 
 
 def _merge_sorted(
-    rows_a: npt.NDArray[np.int64],
-    cols_a: npt.NDArray[np.int64],
+    key_a: npt.NDArray[np.int64],
     blocks_a: npt.NDArray[np.float64],
-    rows_b: npt.NDArray[np.int64],
-    cols_b: npt.NDArray[np.int64],
+    key_b: npt.NDArray[np.int64],
     blocks_b: npt.NDArray[np.float64],
-    num_dofs: int,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """Sum two block lists that are each sorted by (row, col) with unique pairs.
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Sum two block lists whose keys are each sorted and unique.
 
-    Pairs of ``b`` found in ``a`` are added in place, the others inserted at their sorted
+    Keys of ``b`` found in ``a`` are added in place, the others inserted at their sorted
     positions: linear in the sizes, where a sort of the concatenation is not.
     """
-    key_a = rows_a * num_dofs + cols_a
-    key_b = rows_b * num_dofs + cols_b
     position = np.searchsorted(key_a, key_b)
     found = position < key_a.size
     found[found] = key_a[position[found]] == key_b[found]
@@ -162,32 +156,36 @@ def _merge_sorted(
     blocks_a[position[found]] += blocks_b[found]
     new = ~found
     key = np.insert(key_a, position[new], key_b[new])
-    blocks = np.insert(blocks_a, position[new], blocks_b[new], axis=0)
-    return key // num_dofs, key % num_dofs, blocks
+    return key, np.insert(blocks_a, position[new], blocks_b[new], axis=0)
 
 
 def _rows_to_owners(
     comm: MPI.Comm,
-    row_dofs: npt.NDArray[np.int64],
-    col_dofs: npt.NDArray[np.int64],
+    keys: npt.NDArray[np.int64],
     blocks: npt.NDArray[np.float64],
     offset: int,
     num_dofs: int,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
     """Send summed blocks of rows owned by other ranks to their owners and add them up.
 
     The band numbering gives each rank a contiguous range of global rows starting at its
     ``offset``; blocks from ghost cells and ghost-penalty patches can fall in another
-    rank's range. One all-to-all of the counts and three of the data (rows, columns,
-    blocks; only the interface rows travel).
+    rank's range. One all-to-all of the counts and two of the data (keys, blocks; only
+    the interface rows travel).
+
+    Args:
+        comm: The mesh communicator.
+        keys: Sorted unique pair keys ``row * num_dofs + col``, shape ``(m,)``.
+        blocks: Their blocks, shape ``(m, W)``.
+        offset: First global row of this rank.
+        num_dofs: Global number of spatial dofs.
 
     Returns:
-        The blocks ``(m, W)`` of this rank's rows only, summed and sorted by ``(row, col)``
-        (the input must be sorted by ``(row, col)`` with each pair once).
+        The keys and blocks of this rank's rows only, summed, keys sorted.
     """
     width = blocks.shape[1]
     starts = np.asarray(comm.allgather(offset), dtype=np.int64)
-    owner = np.searchsorted(starts, row_dofs, side="right") - 1
+    owner = np.searchsorted(starts, keys // num_dofs, side="right") - 1
     mine = owner == comm.rank
     away = np.flatnonzero(~mine)
     away = away[np.argsort(owner[away], kind="stable")]
@@ -204,12 +202,11 @@ def _rows_to_owners(
         comm.Alltoallv([send, (sc, sd), mpi_type], [recv, (rc, rd), mpi_type])
         return recv
 
-    rows = exchange(row_dofs[away], 1, MPI.INT64_T)
-    cols = exchange(col_dofs[away], 1, MPI.INT64_T)
-    vals = exchange(blocks[away], width, MPI.DOUBLE)
-    # this rank's blocks are sorted and unique already: sum what came in, then merge
-    received = _sum_keyed(rows * num_dofs + cols, vals, num_dofs)
-    return _merge_sorted(row_dofs[mine], col_dofs[mine], blocks[mine], *received, num_dofs)
+    received = _sum_keyed(
+        exchange(keys[away], 1, MPI.INT64_T), exchange(blocks[away], width, MPI.DOUBLE)
+    )
+    # this rank's blocks are sorted and unique already: merge what came in
+    return _merge_sorted(keys[mine], blocks[mine], *received)
 
 
 def _blocks_to_csr(
@@ -507,19 +504,16 @@ class SpaceTimeL2Projection:
 
         tic = time.perf_counter()
         size = (n_owned * nt, n_global * nt)
-        row_dofs, col_dofs, blocks = _sum_blocks(element_dofs, element_matrices, n_global)
+        keys, blocks = _sum_blocks(element_dofs, element_matrices, n_global)
         if penalty is not None:
             # the penalty is summed with one number per time point and dof pair, and only
             # then expanded to time blocks: ~nt^2 / (k_t + 1) less data through the sort
             patch_dofs, spatial, time_factors = penalty[:3]
-            p_rows, p_cols, p_sums = _sum_blocks([patch_dofs], [spatial], n_global)
-            row_dofs, col_dofs, blocks = _merge_sorted(
-                row_dofs, col_dofs, blocks, p_rows, p_cols, p_sums @ time_factors, n_global
-            )
+            penalty_keys, penalty_sums = _sum_blocks([patch_dofs], [spatial], n_global)
+            keys, blocks = _merge_sorted(keys, blocks, penalty_keys, penalty_sums @ time_factors)
         if comm.size > 1:
-            row_dofs, col_dofs, blocks = _rows_to_owners(
-                comm, row_dofs, col_dofs, blocks, offset, n_global
-            )
+            keys, blocks = _rows_to_owners(comm, keys, blocks, offset, n_global)
+        row_dofs, col_dofs = np.divmod(keys, n_global)
         if self.matrix_type == "sbaij":
             # symmetric block CSR: the upper time blocks are the data as they are
             upper = col_dofs >= row_dofs
@@ -562,10 +556,7 @@ class SpaceTimeL2Projection:
             # the system is symmetric positive definite: Cholesky halves the factorisation
             matrix.setOption(PETSc.Mat.Option.SPD, True)
             ksp.setType("preonly")
-            pc.setType("cholesky")
-            pc.setFactorSolverType("mumps")
-            pc.setFactorSetUpSolverType()
-            pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
+            self._mumps_cholesky(pc)
         elif self.solver == "asm":
             # CG with additive Schwarz (overlap 1, the symmetric "basic" variant) and a
             # sequential MUMPS Cholesky of each rank's overlapping block
@@ -578,11 +569,7 @@ class SpaceTimeL2Projection:
             ksp.setUp()
             for sub in pc.getASMSubKSP():
                 sub.setType("preonly")
-                sub_pc = sub.getPC()
-                sub_pc.setType("cholesky")
-                sub_pc.setFactorSolverType("mumps")
-                sub_pc.setFactorSetUpSolverType()
-                sub_pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
+                self._mumps_cholesky(sub.getPC())
         else:
             # SPD and well conditioned (mass + ghost penalty): CG to a tight tolerance
             ksp.setType("cg")
@@ -613,6 +600,13 @@ class SpaceTimeL2Projection:
             seconds=seconds,
             penalty_affine_points=affine_points,
         )
+
+    def _mumps_cholesky(self, pc: PETSc.PC) -> None:
+        """Make ``pc`` a MUMPS Cholesky factorisation with the chosen ordering."""
+        pc.setType("cholesky")
+        pc.setFactorSolverType("mumps")
+        pc.setFactorSetUpSolverType()
+        pc.getFactorMatrix().setMumpsIcntl(7, _MUMPS_ORDERINGS[self.mumps_ordering])
 
     def _final_error(
         self,

@@ -414,23 +414,15 @@ def test_symmetric_block_format_equals_full_format(captured, blending) -> None:
 def test_block_sums_merge_equals_one_sort() -> None:
     # summing two sorted, unique block lists by merging equals summing their concatenation
     rng = np.random.default_rng(3)
-    num_dofs = 50
-    parts = []
-    for size in (400, 300):
-        rows, cols = rng.integers(0, num_dofs, size), rng.integers(0, num_dofs, size)
-        blocks = rng.random((size, 4))
-        parts.append((rows, cols, blocks))
-    summed = [projection_module._sum_keyed(r * num_dofs + c, b, num_dofs) for r, c, b in parts]
-    merged = projection_module._merge_sorted(*summed[0], *summed[1], num_dofs)
-    rows = np.concatenate([p[0] for p in parts])
-    cols = np.concatenate([p[1] for p in parts])
-    blocks = np.concatenate([p[2] for p in parts])
-    reference = projection_module._sum_keyed(rows * num_dofs + cols, blocks, num_dofs)
-    for got, want in zip(merged, reference, strict=True):
-        assert got.shape == want.shape
-        assert np.allclose(got, want, rtol=1e-14, atol=1e-14)
-    keys = merged[0] * num_dofs + merged[1]
-    assert np.all(np.diff(keys) > 0)  # sorted, each pair once
+    parts = [(rng.integers(0, 2500, size), rng.random((size, 4))) for size in (400, 300)]
+    summed = [projection_module._sum_keyed(k, b) for k, b in parts]
+    merged = projection_module._merge_sorted(*summed[0], *summed[1])
+    reference = projection_module._sum_keyed(
+        np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    )
+    assert np.array_equal(merged[0], reference[0])
+    assert np.allclose(merged[1], reference[1], rtol=1e-14, atol=1e-14)
+    assert np.all(np.diff(merged[0]) > 0)  # sorted, each pair once
 
 
 def test_rows_sent_to_owners_sum_like_serial() -> None:
@@ -441,24 +433,19 @@ def test_rows_sent_to_owners_sum_like_serial() -> None:
     bounds = np.linspace(0, num_dofs, comm.size + 1).astype(np.int64)
     offset = int(bounds[comm.rank])
     rng = np.random.default_rng(10 + comm.rank)
-    rows, cols = rng.integers(0, num_dofs, 200), rng.integers(0, num_dofs, 200)
-    summed = projection_module._sum_keyed(
-        rows * num_dofs + cols, rng.random((200, width)), num_dofs
-    )
+    keys = rng.integers(0, num_dofs * num_dofs, 200)
+    summed = projection_module._sum_keyed(keys, rng.random((200, width)))
     mine = projection_module._rows_to_owners(comm, *summed, offset, num_dofs)
     everything = [np.concatenate(part) for part in zip(*comm.allgather(summed), strict=True)]
-    keys = everything[0] * num_dofs + everything[1]
-    reference = projection_module._sum_keyed(keys, everything[2], num_dofs)
-    own = (reference[0] >= offset) & (reference[0] < bounds[comm.rank + 1])
+    reference = projection_module._sum_keyed(*everything)
+    rows = reference[0] // num_dofs
+    own = (rows >= offset) & (rows < bounds[comm.rank + 1])
     assert np.array_equal(mine[0], reference[0][own])
-    assert np.array_equal(mine[1], reference[1][own])
-    assert np.allclose(mine[2], reference[2][own], rtol=1e-14, atol=1e-14)
+    assert np.allclose(mine[1], reference[1][own], rtol=1e-14, atol=1e-14)
 
 
 def test_block_sums_of_nothing_are_empty() -> None:
     # a rank with no blocks (or that receives none) gets empty, well-shaped arrays
-    rows, cols, blocks = projection_module._sum_keyed(
-        np.zeros(0, dtype=np.int64), np.zeros((0, 9)), 10
-    )
-    assert rows.shape == cols.shape == (0,)
+    keys, blocks = projection_module._sum_keyed(np.zeros(0, dtype=np.int64), np.zeros((0, 9)))
+    assert keys.shape == (0,)
     assert blocks.shape == (0, 9)
