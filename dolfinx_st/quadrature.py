@@ -18,6 +18,7 @@ and on the mapped interface Nanson's formula
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -416,23 +417,10 @@ def full_cell_rule(
 
 def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
     """The rule on the cells ``rule.cells[keep]`` (an :class:`InterfaceRule` stays one)."""
-    if isinstance(rule, InterfaceRule):
-        return InterfaceRule(
-            cells=rule.cells[keep],
-            tau=rule.tau[keep],
-            points=rule.points[keep],
-            weights=rule.weights[keep],
-            shared_points=rule.shared_points,
-            normals=None if rule.normals is None else rule.normals[keep],
-        )
-    return CellRule(
-        cells=rule.cells[keep],
-        tau=rule.tau[keep],
-        points=rule.points[keep],
-        weights=rule.weights[keep],
-        shared_points=rule.shared_points,
-        points_per_time=rule.points_per_time,
-    )
+    per_cell = {name: getattr(rule, name)[keep] for name in ("cells", "tau", "points", "weights")}
+    if isinstance(rule, InterfaceRule) and rule.normals is not None:
+        per_cell["normals"] = rule.normals[keep]
+    return dataclasses.replace(rule, **per_cell)
 
 
 def _mapped_jacobian(
