@@ -78,7 +78,6 @@ def geometry_study(
         }
         solves = 0
         active = 0
-        active_cell_slabs = 0
         local_active = 0  # this rank's owned active cells, summed over slabs
         volume = 0.0
         wall = time.perf_counter()
@@ -88,9 +87,7 @@ def geometry_study(
                 seconds[key] = seconds.get(key, 0.0) + value
             solves += mapping.num_distance_solves
             local_active += mapping.owned_active_cells.size
-            slab_active = comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM)
-            active = max(active, slab_active)
-            active_cell_slabs += slab_active
+            active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
             tic = time.perf_counter()
             geom = max(geom, geometry_error(mapping, case.levelset))
             seconds["geometry_error"] = (
@@ -112,6 +109,7 @@ def geometry_study(
         seconds["total"] = time.perf_counter() - wall + seconds["mesh"]
         solves = comm.allreduce(solves, op=MPI.SUM)
         num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
+        active_per_rank = [int(v) for v in comm.allgather(local_active)]
         distance_seconds = comm.allreduce(seconds["distance"], op=MPI.MAX)
         results.append(
             {
@@ -121,8 +119,8 @@ def geometry_study(
                 "n_slabs": n_slabs,
                 "n_cells": int(num_cells),
                 "n_active_cells": int(active),
-                "active_cell_slabs": int(active_cell_slabs),
-                "active_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_active)],
+                "active_cell_slabs": sum(active_per_rank),
+                "active_cell_slabs_per_rank": active_per_rank,
                 "geometry_error": geom,
                 **measures,
                 "spacetime_volume": volume,
@@ -202,7 +200,6 @@ def projection_study(
         err_q = 0.0
         max_dofs = 0
         affine_points = 0
-        active_cell_slabs = 0
         local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
         for slab in time_slabs(case.t_end, n_slabs, degree):
             tic = time.perf_counter()
@@ -216,12 +213,12 @@ def projection_study(
             affine_points += result.penalty_affine_points
             owned = mapping.space.num_owned_cells
             band = (mapping.cut_cells | mapping.inside_cells)[:owned]
-            active_cell_slabs += comm.allreduce(int(band.sum()), op=MPI.SUM)
             local_band += int(band.sum())
             local_cut += int(mapping.cut_cells[:owned].sum())
             if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
                 print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
         seconds["total"] = time.perf_counter() - wall
+        band_per_rank = [int(v) for v in comm.allgather(local_band)]
         if affine_points and comm.rank == 0:
             warnings.warn(
                 f"level {level}: the deformed-patch pull-back of the ghost penalty did not "
@@ -239,8 +236,8 @@ def projection_study(
                 "err_T": float(np.sqrt(result.final_error_squared)),
                 "err_Q": float(np.sqrt(err_q)),
                 "ndofs": int(max_dofs),
-                "active_cell_slabs": int(active_cell_slabs),
-                "active_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_band)],
+                "active_cell_slabs": sum(band_per_rank),
+                "active_cell_slabs_per_rank": band_per_rank,
                 "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
                 "penalty_affine_points": int(affine_points),
                 "ranks": comm.size,
