@@ -15,8 +15,8 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import SpaceTimeMapping, create_box_mesh, load_case, time_slabs
-from dolfinx_st.projection import SpaceTimeL2Projection
-from dolfinx_st.quadrature import cut_cell_rule, map_rule
+from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+from dolfinx_st.integration.rules import cut_cell_rule, map_rule
 
 
 def main() -> None:

@@ -24,7 +24,7 @@ def _run_here(args: argparse.Namespace, out: Path) -> None:
     from mpi4py import MPI
 
     from dolfinx_st import load_case
-    from dolfinx_st.studies import geometry_study, make_blending, projection_study
+    from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
 
     comm = MPI.COMM_WORLD
     case = load_case(args.case)

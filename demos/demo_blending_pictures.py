@@ -43,7 +43,7 @@ from dolfinx_st import (
     smooth_blending_function,
     time_slabs,
 )
-from dolfinx_st.levelset import evaluate_levelset
+from dolfinx_st.geometry.levelset import evaluate_levelset
 
 small = os.environ.get("DOLFINX_ST_DEMO_SMALL") == "1"
 comm = MPI.COMM_WORLD

@@ -22,7 +22,7 @@ import os
 from mpi4py import MPI
 
 from dolfinx_st import FEBlending, SmoothBlending, geometry_study, load_case
-from dolfinx_st.cli import format_geometry_table
+from dolfinx_st.app.cli import format_geometry_table
 
 num_levels = int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "4"))
 orders = [int(k) for k in os.environ.get("DOLFINX_ST_DEMO_ORDERS", "1,2,3").split(",")]

@@ -22,8 +22,8 @@ from pathlib import Path
 from mpi4py import MPI
 
 from dolfinx_st import FEBlending, SmoothBlending, load_case
-from dolfinx_st.cli import format_projection_table, plot_projection
-from dolfinx_st.studies import projection_study
+from dolfinx_st.app.cli import format_projection_table, plot_projection
+from dolfinx_st.app.studies import projection_study
 
 num_levels = int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "4"))
 orders = [int(k) for k in os.environ.get("DOLFINX_ST_DEMO_ORDERS", "2").split(",")]

@@ -19,7 +19,7 @@
 #   band, and the cut-off to zero within one cell layer gives
 #   $$\|\nabla(\tilde\Psi - \mathrm{id})\|_\infty \sim \Delta t^2/h \to \infty;$$
 # - the stabilised space-time $L^2$ projection with $k_s = 2$, $k_t = 1$
-#   ({py:class}`~dolfinx_st.projection.SpaceTimeL2Projection`), whose error
+#   ({py:class}`~dolfinx_st.discretisation.projection.SpaceTimeL2Projection`), whose error
 #   $\|u - u_h\|_{L^2(Q_h)}$ stays at the level of the fixed time error.
 #
 # The paper needs fine meshes to see the $1/h$ growth; here it starts at $i = 3$
@@ -50,8 +50,8 @@ from dolfinx_st import (
     oswald_average,
     time_slabs,
 )
-from dolfinx_st.errors import evaluate_vector_field
-from dolfinx_st.projection import SpaceTimeL2Projection
+from dolfinx_st.geometry.errors import evaluate_vector_field
+from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 
 small = os.environ.get("DOLFINX_ST_DEMO_SMALL") == "1"
 num_levels = 2 if small else int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "5"))

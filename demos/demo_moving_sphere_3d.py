@@ -12,12 +12,12 @@
 #   $$\max_t \mathrm{dist}^*(t) = \max_t \max_{x \in \partial\Omega^{lin}(t)}
 #     |\phi(\Theta_h(x, t), t)| = O(h^{k+1}),$$
 #   with {py:func}`~dolfinx_st.geometry_study` and the table of
-#   {py:func}`~dolfinx_st.cli.format_geometry_table` (EOC, $\|\Theta_h - \Psi\|_\infty$,
+#   {py:func}`~dolfinx_st.app.cli.format_geometry_table` (EOC, $\|\Theta_h - \Psi\|_\infty$,
 #   $\|\nabla(\Theta_h - \mathrm{id})\|_\infty$, seconds per stage);
 # - the stabilised space-time $L^2$ projection of $u$ with $k = k_s = k_t$,
 #   $$(u_h, v_h)_{Q_h^n} + J(u_h, v_h) = (u, v_h)_{Q_h^n}\quad\forall v_h,$$
-#   with {py:func}`~dolfinx_st.studies.projection_study` and
-#   {py:func}`~dolfinx_st.cli.format_projection_table`.
+#   with {py:func}`~dolfinx_st.app.studies.projection_study` and
+#   {py:func}`~dolfinx_st.app.cli.format_projection_table`.
 #
 # Default: geometry $k = 2$, levels 0–2; projection $k = 2$, levels 0–1 (a few minutes
 # on one core). `DOLFINX_ST_DEMO_SMALL=1`: geometry $k = 1$, levels 0–1; projection
@@ -32,8 +32,8 @@ import warnings
 from mpi4py import MPI
 
 from dolfinx_st import FEBlending, geometry_study, load_case
-from dolfinx_st.cli import format_geometry_table, format_projection_table
-from dolfinx_st.studies import projection_study
+from dolfinx_st.app.cli import format_geometry_table, format_projection_table
+from dolfinx_st.app.studies import projection_study
 
 small = os.environ.get("DOLFINX_ST_DEMO_SMALL") == "1"
 comm = MPI.COMM_WORLD

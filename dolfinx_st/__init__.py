@@ -11,7 +11,7 @@ paper symbol                           where
 :math:`\mathcal{T}^\Gamma_{b1}`            :func:`classify_cells` (cut cells)
 :math:`b` (FE / smooth)                    :class:`FEBlending`, :class:`SmoothBlending`
 :math:`P_h^\Gamma`                         :func:`oswald_average`
-:math:`d_{h,i}` (``def_dhi``)              :mod:`dolfinx_st.distance`
+:math:`d_{h,i}` (``def_dhi``)              :mod:`dolfinx_st.geometry.distance`
 :math:`\Theta_h` (``eq:def:ThehG``)        :class:`SpaceTimeMapping`
 :math:`\mathrm{dist}^*`, :math:`\Psi`      :func:`geometry_error`, :func:`mapping_errors`
 =====================================  ==========================================
@@ -20,18 +20,18 @@ paper symbol                           where
 # mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack).
 from mpi4py import MPI as _MPI  # noqa: F401  isort: skip
 
-from dolfinx_st.averaging import oswald_average
-from dolfinx_st.blending import FEBlending, SmoothBlending, smooth_blending_function
-from dolfinx_st.cases import Case, available_cases, load_case
-from dolfinx_st.distance import DistanceNewtonError
-from dolfinx_st.errors import eoc, geometry_error, ideal_distance, mapping_errors
-from dolfinx_st.levelset import SpaceTimeLevelSet
-from dolfinx_st.mapping import IdentityMapping, SpaceTimeMapping
-from dolfinx_st.meshes import create_box_mesh, mesh_size
-from dolfinx_st.reference_geometry import classify_cells, interface_pieces
-from dolfinx_st.slab import TimeSlab, time_slabs
-from dolfinx_st.space import BackgroundSpace
-from dolfinx_st.studies import geometry_study
+from dolfinx_st.geometry.averaging import oswald_average
+from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blending_function
+from dolfinx_st.app.cases import Case, available_cases, load_case
+from dolfinx_st.geometry.distance import DistanceNewtonError
+from dolfinx_st.geometry.errors import eoc, geometry_error, ideal_distance, mapping_errors
+from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
+from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
+from dolfinx_st.app.meshes import create_box_mesh, mesh_size
+from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
+from dolfinx_st.geometry.slab import TimeSlab, time_slabs
+from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.app.studies import geometry_study
 
 __version__ = "0.1.0"
 

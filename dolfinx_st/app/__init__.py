@@ -1,0 +1,1 @@
+"""Applications: the paper's cases, background meshes, convergence studies and the CLI."""

@@ -1,0 +1,327 @@
+r"""Geometry measures: dist*, the ideal mapping Psi, and the distance of Theta_h to Psi."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from mpi4py import MPI
+
+import basix
+import numpy as np
+import numpy.typing as npt
+
+from dolfinx_st.geometry.blending import FEBlending
+from dolfinx_st.geometry.levelset import LevelSetCallable, evaluate_levelset
+from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.geometry.reference_geometry import interface_pieces
+from dolfinx_st.geometry.space import BackgroundSpace
+
+__all__ = [
+    "GradientCallable",
+    "eoc",
+    "evaluate_vector_field",
+    "geometry_error",
+    "ideal_distance",
+    "mapping_errors",
+    "slab_time_samples",
+]
+
+GradientCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
+
+
+def eoc(errors: npt.ArrayLike, sizes: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    r"""Experimental orders :math:`\log(e_{l-1}/e_l)/\log(h_{l-1}/h_l)`; first entry NaN."""
+    e = np.asarray(errors, dtype=np.float64)
+    h = np.asarray(sizes, dtype=np.float64)
+    out = np.full(e.shape, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[1:] = np.log(e[:-1] / e[1:]) / np.log(h[:-1] / h[1:])
+    return out
+
+
+def slab_time_samples(time_degree: int, num_gauss: int | None = None) -> npt.NDArray[np.float64]:
+    """Reference times for maxima over a slab: both ends and Gauss–Legendre points.
+
+    Args:
+        time_degree: :math:`q_t`; ``num_gauss`` defaults to :math:`q_t + 2`.
+        num_gauss: Number of interior Gauss points.
+
+    Returns:
+        Sorted reference times in [0, 1].
+    """
+    n = time_degree + 2 if num_gauss is None else num_gauss
+    g, _ = np.polynomial.legendre.leggauss(n)
+    return np.concatenate([[0.0], 0.5 * (g + 1.0), [1.0]])
+
+
+def evaluate_vector_field(
+    space: BackgroundSpace,
+    dof_values: npt.NDArray[np.float64],
+    cells: npt.NDArray[np.int32],
+    reference_points: npt.NDArray[np.float64],
+    *,
+    gradient: bool = False,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64] | None]:
+    r"""Evaluate a vector P^{q_s} field (e.g. :math:`D(t)`) at per-cell reference points.
+
+    Args:
+        space: Background space.
+        dof_values: Shape ``(num_dofs, gdim)``.
+        cells: Cell of each point, shape ``(m,)``.
+        reference_points: Shape ``(m, tdim)``.
+        gradient: Also return the physical gradient.
+
+    Returns:
+        ``(values, gradients)`` of shapes ``(m, gdim)`` and ``(m, gdim, gdim)`` (or None).
+    """
+    tdim = space.tdim
+    tab = space.element.tabulate(1 if gradient else 0, reference_points)[..., 0]
+    local = dof_values[space.cell_dofs[cells]]  # (m, ndofs, gdim)
+    values = np.einsum("mk,mkg->mg", tab[0], local)
+    if not gradient:
+        return values, None
+    grad_ref = np.einsum("amk,mkg->mga", tab[1 : tdim + 1], local)  # d D_g / d X_a
+    grads = np.einsum("mga,mai->mgi", grad_ref, space.inverse_jacobians[cells])
+    return values, grads
+
+
+def _interface_rule(
+    tdim: int, degree: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    cell = basix.CellType.interval if tdim == 2 else basix.CellType.triangle
+    return basix.make_quadrature(cell, degree)
+
+
+def _geometry_error_local(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> float:
+    """Rank-local part of :func:`geometry_error`."""
+    space = mapping.space
+    slab = mapping.current_slab()
+    phi_h = mapping.levelset
+    assert phi_h is not None
+    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
+    rule_points, _ = _interface_rule(space.tdim, quadrature_degree or 2 * space.degree)
+    owned = np.arange(space.num_owned_cells)
+    candidates = owned[mapping.cut_cells[: space.num_owned_cells]]
+    deformation = mapping.deformation_values_at(taus)
+    vertex_values = phi_h.vertex_values_at(taus)[:, candidates]  # (m, nc, nv)
+    worst = 0.0
+    for k, t_ref in enumerate(taus):
+        rows, pieces = interface_pieces(vertex_values[k])
+        if rows.size:
+            edges = pieces[:, 1:] - pieces[:, :1]  # (p, tdim-1, tdim)
+            ref = pieces[:, None, 0] + np.einsum("qs,psk->pqk", rule_points, edges)
+            cells = np.repeat(candidates[rows], rule_points.shape[0])
+            ref = ref.reshape(-1, space.tdim)
+            x = space.push_forward(cells, ref[:, None, :])[:, 0]
+            disp, _ = evaluate_vector_field(space, deformation[k], cells, ref)
+            t = float(slab.to_physical(t_ref))
+            values = evaluate_levelset(levelset, x + disp, t)
+            worst = max(worst, float(np.max(np.abs(values))))
+    return worst
+
+
+def _gradient(
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None,
+    points: npt.NDArray[np.float64],
+    t: float,
+    gdim: int,
+) -> npt.NDArray[np.float64]:
+    if gradient is not None:
+        x = np.zeros((3, points.shape[0]))
+        x[:gdim] = points.T
+        return np.asarray(gradient(x, t), dtype=np.float64)[:gdim].T
+    step = 1e-6
+    grads = np.empty_like(points)
+    for k in range(gdim):
+        e = np.zeros(gdim)
+        e[k] = step
+        grads[:, k] = (
+            evaluate_levelset(levelset, points + e, t) - evaluate_levelset(levelset, points - e, t)
+        ) / (2 * step)
+    return grads
+
+
+def ideal_distance(
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None,
+    points: npt.NDArray[np.float64],
+    t: float,
+    target: npt.NDArray[np.float64],
+    *,
+    max_iterations: int = 30,
+    tolerance: float = 1e-14,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Ideal distance :math:`d(x,t)` of eq. ``ddef`` with :math:`G = \nabla\phi(x,t)`.
+
+    Solves :math:`\phi(x + d\,G(x,t), t) = \text{target}` by Newton from :math:`d = 0`
+    (finite differences for :math:`\nabla\phi` if ``gradient`` is None).
+
+    Args:
+        levelset: Exact ``phi(x, t)``.
+        gradient: Exact ``grad_phi(x, t)`` returning shape ``(gdim, n)``, or None.
+        points: Shape ``(n, gdim)``.
+        t: Physical time.
+        target: :math:`(1-b)\phi^{lin} + b\phi`, shape ``(n,)``.
+        max_iterations: Newton iterations.
+        tolerance: Absolute step tolerance.
+
+    Returns:
+        ``(d, G)`` of shapes ``(n,)`` and ``(n, gdim)``; :math:`\Psi = x + dG`.
+    """
+    gdim = points.shape[1]
+    direction = _gradient(levelset, gradient, points, t, gdim)
+    d = np.zeros(points.shape[0])
+    work = np.arange(points.shape[0])
+    for _ in range(max_iterations):
+        if work.size == 0:
+            break
+        y = points[work] + d[work, None] * direction[work]
+        g = evaluate_levelset(levelset, y, t) - target[work]
+        slope = np.einsum("ng,ng->n", _gradient(levelset, gradient, y, t, gdim), direction[work])
+        step = -g / slope
+        d[work] += step
+        work = work[np.abs(step) > tolerance]
+    return d, direction
+
+
+def _mapping_errors_local(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None = None,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> dict[str, float]:
+    """Rank-local part of :func:`mapping_errors`."""
+    space = mapping.space
+    slab = mapping.current_slab()
+    phi_h = mapping.levelset
+    assert phi_h is not None
+    taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
+    celltype = getattr(basix.CellType, space.mesh.topology.cell_type.name)
+    ref, _ = basix.make_quadrature(celltype, quadrature_degree or space.degree + 1)
+    cells = mapping.owned_active_cells
+    result = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
+    if cells.size:
+        # D_i and grad D_i at the fixed reference points of every active cell, once per slab
+        tab = space.element.tabulate(1, ref)[..., 0]  # (1 + tdim, nq, ndofs)
+        stacked = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+        local = stacked[:, space.cell_dofs[cells]]  # (T, nc, ndofs, gdim)
+        values = np.einsum("qk,tckg->tcqg", tab[0], local, optimize=True)
+        grad_ref = np.einsum("aqk,tckg->tcqga", tab[1:], local, optimize=True)
+        grads = np.einsum(
+            "tcqga,cai->tcqgi", grad_ref, space.inverse_jacobians[cells], optimize=True
+        )
+        basis = slab.basis(taus)  # (T, m)
+        basis_dt = slab.basis_derivative(taus)
+        x = space.push_forward(cells, ref).reshape(-1, space.gdim)
+        bary = np.column_stack([1.0 - ref.sum(axis=1), ref])
+        vertex_values = phi_h.vertex_values_at(taus)[:, cells]  # (m, nc, nv)
+        for k, t_ref in enumerate(taus):
+            t = float(slab.to_physical(t_ref))
+            disp = np.einsum("t,tcqg->cqg", basis[:, k], values).reshape(-1, space.gdim)
+            grad = np.einsum("t,tcqgi->cqgi", basis[:, k], grads)
+            dtheta = np.einsum("t,tcqg->cqg", basis_dt[:, k], values)
+            linear = np.einsum("qv,cv->cq", bary, vertex_values[k]).ravel()
+            exact = evaluate_levelset(levelset, x, t)
+            fe = isinstance(mapping.blending, FEBlending)
+            b = np.zeros_like(exact) if fe else mapping.blending(exact)
+            d, direction = ideal_distance(levelset, gradient, x, t, (1 - b) * linear + b * exact)
+            psi_error = np.linalg.norm(disp - d[:, None] * direction, axis=-1)
+            updates = {
+                "mapping_error": np.max(psi_error),
+                "deformation_gradient": np.max(np.sqrt(np.sum(grad**2, axis=(-2, -1)))),
+                "mapping_time_derivative": np.max(np.linalg.norm(dtheta, axis=-1)),
+            }
+            result = {key: max(result[key], float(updates[key])) for key in result}
+    return result
+
+
+def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
+    """Run a local computation; if it raises ValueError on one rank, raise on every rank."""
+    try:
+        value: T | None = compute()
+        message = None
+    except ValueError as error:
+        value, message = None, str(error)
+    messages = [m for m in comm.allgather(message) if m is not None]
+    if messages:
+        raise ValueError(messages[0])
+    assert value is not None
+    return value
+
+
+def geometry_error(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> float:
+    r"""Geometry error :math:`\max_t \mathrm{dist}^*(t)` on the current slab.
+
+    .. math::
+        \mathrm{dist}^*(t) = \max_{x \in \partial\Omega^{lin}(t)} |\phi(\Theta_h(x,t), t)|.
+
+    Interface points are the Gauss points of the P1 interface pieces of every owned cell
+    cut at time ``t``; ``t`` runs over ``tau`` (default :func:`slab_time_samples`).
+
+    Args:
+        mapping: A mapping after :meth:`SpaceTimeMapping.update`.
+        levelset: The exact ``phi(x, t)``.
+        tau: Reference times in [0, 1].
+        quadrature_degree: Degree of the interface Gauss rule (default ``2 q_s``).
+
+    Returns:
+        The maximum over all ranks (same value on every rank).
+
+    Raises:
+        ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
+    """
+    comm = mapping.mesh.comm
+    worst = _on_every_rank(
+        comm,
+        lambda: _geometry_error_local(
+            mapping, levelset, tau=tau, quadrature_degree=quadrature_degree
+        ),
+    )
+    return float(comm.allreduce(worst, op=MPI.MAX))
+
+
+def mapping_errors(
+    mapping: SpaceTimeMapping,
+    levelset: LevelSetCallable,
+    gradient: GradientCallable | None = None,
+    *,
+    tau: npt.ArrayLike | None = None,
+    quadrature_degree: int | None = None,
+) -> dict[str, float]:
+    r"""Distances of :math:`\Theta_h` to the ideal mapping :math:`\Psi` on the active cells.
+
+    Theorem ``lemma_diff_Theta_h_Psi_small``: ``mapping_error``
+    :math:`= \|\Theta_h - \Psi\|_\infty` (Euclidean norm pointwise),
+    ``deformation_gradient`` :math:`= \|\nabla(\Theta_h - \mathrm{id})\|_\infty` (Frobenius
+    norm) and ``mapping_time_derivative`` :math:`= \|\partial_t\Theta_h\|_\infty`: maxima
+    over the Gauss points (degree ``q_s + 1`` by default) of the owned active cells at the
+    reference times ``tau`` (default :func:`slab_time_samples`), over all ranks. :math:`\Psi`
+    comes from :func:`ideal_distance` with the exact level set (and ``gradient``, or finite
+    differences).
+
+    Raises:
+        ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
+    """
+    comm = mapping.mesh.comm
+    local = _on_every_rank(
+        comm,
+        lambda: _mapping_errors_local(
+            mapping, levelset, gradient, tau=tau, quadrature_degree=quadrature_degree
+        ),
+    )
+    return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in local.items()}

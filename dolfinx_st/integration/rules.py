@@ -1,0 +1,890 @@
+r"""Space-time quadrature on :math:`Q^{lin}` and on the mapped :math:`Q_h` (SPEC §6).
+
+Per cell :math:`T \times I_n`: the slab is split at the roots of the vertex polynomials
+:math:`\tau \mapsto \phi^{lin}(v, \tau)` (where the topology of the cut changes), each piece
+gets a Gauss–Legendre rule in time, and at every time point the part of :math:`T` where the
+linear :math:`\phi^{lin}(\cdot, t) < 0` is subdivided into simplices (2D: up to 2 triangles,
+3D: up to 3 tetrahedra) with positive-weight Gauss rules. Cells with one sign over the whole
+slab use the plain tensor rule. The interface :math:`\partial\Omega^{lin}(t) \cap T` is a
+segment (2D) or one or two triangles (3D) with Gauss rules. On the mapped domain,
+
+.. math::
+    \int_{I_n}\int_{\Omega_h(t)} f\,dy\,dt
+    = \int_{I_n}\int_{\Omega^{lin}(t)} f(\Theta_h(x,t), t)\,|\det\nabla\Theta_h(x,t)|\,dx\,dt,
+
+and on the mapped interface Nanson's formula
+:math:`ds_y = |\det\nabla\Theta_h|\,|\nabla\Theta_h^{-T} n^{lin}|\,ds_x`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from mpi4py import MPI
+
+import basix
+import numpy as np
+import numpy.typing as npt
+
+from dolfinx_st.geometry.levelset import SpaceTimeLevelSet, evaluate_levelset
+from dolfinx_st.geometry.reference_geometry import interface_pieces
+from dolfinx_st.geometry.slab import roots_in_unit_interval
+from dolfinx_st.geometry.space import BackgroundSpace
+
+if TYPE_CHECKING:
+    from dolfinx_st.geometry.mapping import SpaceTimeMapping
+
+__all__ = [
+    "CellRule",
+    "InterfaceRule",
+    "cut_cell_rule",
+    "domain_measure_at",
+    "evaluate_at_points",
+    "full_cell_rule",
+    "integrate_spacetime",
+    "interface_measure_at",
+    "interface_rule",
+    "interface_rule_at",
+    "map_interface_rule",
+    "map_rule",
+    "negative_part_simplices",
+    "restrict_rule",
+    "simplex_rule",
+    "spacetime_interface_measure",
+    "spacetime_volume",
+    "spatial_rule_at",
+    "time_pieces",
+]
+
+SpaceTimeCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
+
+
+@dataclass(frozen=True)
+class CellRule:
+    r"""A space-time rule on a set of cells, padded to the same number of points per cell.
+
+    Attributes:
+        cells: Local cell indices, shape ``(n,)``.
+        tau: Reference times in [0, 1], shape ``(n, p)``.
+        points: Reference points of the cell, shape ``(n, p, tdim)``.
+        weights: Physical weights (``dt`` and :math:`|\det J_T|` included; 0 for padding),
+            shape ``(n, p)``.
+        shared_points: The reference points ``(p, tdim)`` if they are the same for every
+            cell (plain rules), else None.
+        points_per_time: If set, the points of each cell come in consecutive blocks of
+            this size that share one time (space-time tensor structure), else None.
+    """
+
+    cells: npt.NDArray[np.int32]
+    tau: npt.NDArray[np.float64]
+    points: npt.NDArray[np.float64]
+    weights: npt.NDArray[np.float64]
+    shared_points: npt.NDArray[np.float64] | None = None
+    points_per_time: int | None = None
+
+    @property
+    def num_points(self) -> int:
+        """Points per cell (padded)."""
+        return int(self.weights.shape[1])
+
+
+@dataclass(frozen=True)
+class InterfaceRule(CellRule):
+    r"""A rule on the interface pieces :math:`\partial\Omega^{lin}(t) \cap T` of cells.
+
+    Same layout as :class:`CellRule`; ``weights`` are physical surface weights (segment
+    length or triangle area of the P1 piece, times the Gauss time weight including
+    :math:`\Delta t` for a space-time rule). Padding points have weight 0.
+
+    Attributes:
+        normals: Unit normal :math:`n^{lin} = \nabla\phi^{lin}/|\nabla\phi^{lin}|` of the
+            P1 piece in physical coordinates (towards :math:`\phi^{lin} > 0`), shape
+            ``(n, p, gdim)``.
+    """
+
+    normals: npt.NDArray[np.float64] | None = None
+
+
+def simplex_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Positive-weight rule on the reference simplex, exact for polynomials of ``degree``.
+
+    basix's default rule of the lowest degree >= ``degree`` whose weights are all positive
+    (up to ``degree + 2``), else the collapsed
+    Gauss–Jacobi rule (some default tetrahedron rules have a negative weight).
+    """
+    cell = basix.CellType.triangle if tdim == 2 else basix.CellType.tetrahedron
+    for trial in range(max(degree, 1), max(degree, 1) + 3):
+        points, weights = basix.make_quadrature(cell, trial)
+        if np.all(weights > 0):
+            return points, weights
+    return basix.make_quadrature(cell, max(degree, 1), rule=basix.QuadratureType.gauss_jacobi)
+
+
+def _rule_on_simplices(
+    simplices: npt.NDArray[np.float64],
+    volumes: npt.NDArray[np.float64],
+    points: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """A reference-simplex rule pushed to sub-simplices ``(n, K, tdim + 1, tdim)``.
+
+    Returns:
+        Points ``(n, K, nq, tdim)`` (reference coordinates of the cell) and weights
+        ``(n, K, nq)`` (reference-cell measure).
+    """
+    edges = simplices[:, :, 1:] - simplices[:, :, :1]
+    mapped = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", points, edges)
+    return mapped, (volumes / weights.sum())[:, :, None] * weights
+
+
+def negative_part_simplices(
+    vertex_values: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Subdivide :math:`\{f < 0\} \cap \hat T` of a linear ``f`` into simplices.
+
+    Vertices with ``f >= 0`` count as positive (a zero vertex value never divides by zero).
+    2D: 0, 1 (one or three negative vertices) or 2 triangles (two negative vertices).
+    3D: a tetrahedron (one negative vertex), a prism split into 3 tetrahedra (two or three
+    negative vertices) or the whole cell. Unused slots have zero volume.
+
+    Args:
+        vertex_values: ``f`` at the reference vertices, shape ``(n, tdim + 1)``.
+
+    Returns:
+        ``(simplices, volumes)``: vertices of shape ``(n, K, tdim + 1, tdim)`` (K = 2 in 2D,
+        3 in 3D) in reference coordinates, and their measures ``(n, K)`` (reference cell
+        measure 1/2 or 1/6).
+    """
+    n, nv = vertex_values.shape
+    tdim = nv - 1
+    ref = np.vstack([np.zeros(tdim), np.eye(tdim)])
+    negative = vertex_values < 0.0
+    order = np.argsort(~negative, axis=1, kind="stable")  # negative vertices first
+    f = np.take_along_axis(vertex_values, order, axis=1)
+    v = ref[order]  # (n, nv, tdim)
+    num_neg = negative.sum(axis=1)
+
+    def cross(a: int, b: int) -> npt.NDArray[np.float64]:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = f[:, a] / (f[:, a] - f[:, b])
+        s = np.where(np.isfinite(s), s, 0.0)
+        return v[:, a] + s[:, None] * (v[:, b] - v[:, a])
+
+    K = 2 if tdim == 2 else 3
+    simplices = np.zeros((n, K, nv, tdim))
+    if tdim == 2:
+        one = num_neg == 1
+        p01, p02, p12 = cross(0, 1), cross(0, 2), cross(1, 2)
+        simplices[one, 0] = np.stack([v[one, 0], p01[one], p02[one]], axis=1)
+        two = num_neg == 2
+        simplices[two, 0] = np.stack([v[two, 0], v[two, 1], p12[two]], axis=1)
+        simplices[two, 1] = np.stack([v[two, 0], p12[two], p02[two]], axis=1)
+        full = num_neg == 3
+        simplices[full, 0] = v[full]
+    else:
+        one = num_neg == 1
+        simplices[one, 0] = np.stack(
+            [v[one, 0], cross(0, 1)[one], cross(0, 2)[one], cross(0, 3)[one]], axis=1
+        )
+        # prism with bottom A_i and top B_i joined along A_i B_i, split into 3 tetrahedra
+        two = num_neg == 2
+        three = num_neg == 3
+        bottom = np.zeros((n, 3, tdim))
+        top = np.zeros((n, 3, tdim))
+        bottom[two] = np.stack([v[two, 0], cross(0, 2)[two], cross(0, 3)[two]], axis=1)
+        top[two] = np.stack([v[two, 1], cross(1, 2)[two], cross(1, 3)[two]], axis=1)
+        bottom[three] = v[three, :3]
+        top[three] = np.stack([cross(0, 3)[three], cross(1, 3)[three], cross(2, 3)[three]], axis=1)
+        prism = two | three
+        a, b = bottom[prism], top[prism]
+        simplices[prism, 0] = np.stack([a[:, 0], a[:, 1], a[:, 2], b[:, 0]], axis=1)
+        simplices[prism, 1] = np.stack([a[:, 1], a[:, 2], b[:, 0], b[:, 1]], axis=1)
+        simplices[prism, 2] = np.stack([a[:, 2], b[:, 0], b[:, 1], b[:, 2]], axis=1)
+        full = num_neg == 4
+        simplices[full, 0] = v[full]
+    edges = simplices[:, :, 1:] - simplices[:, :, :1]
+    factorial = 2.0 if tdim == 2 else 6.0
+    volumes = np.abs(np.linalg.det(edges)) / factorial
+    return simplices, volumes
+
+
+def time_pieces(
+    vertex_values: npt.NDArray[np.float64], nodes: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Sub-intervals of [0, 1] between the roots of a cell's vertex polynomials.
+
+    Args:
+        vertex_values: :math:`\phi^{lin}_i(v)`, shape ``(q_t + 1, n, tdim + 1)``.
+        nodes: Reference time nodes, shape ``(q_t + 1,)``.
+
+    Returns:
+        ``(start, length)`` of shape ``(n, s)``: the non-empty pieces of each cell first,
+        ``s`` the largest number of pieces of any cell; unused pieces have length 0.
+    """
+    q1, n, nv = vertex_values.shape
+    roots = roots_in_unit_interval(vertex_values.transpose(1, 2, 0).reshape(n * nv, q1), nodes)
+    roots = roots.reshape(n, nv * (q1 - 1))
+    breaks = np.sort(np.concatenate([np.zeros((n, 1)), roots, np.ones((n, 1))], axis=1), axis=1)
+    breaks = np.where(np.isnan(breaks), 1.0, breaks)
+    start = breaks[:, :-1]
+    length = np.diff(breaks, axis=1)
+    order = np.argsort(length <= 0.0, axis=1, kind="stable")
+    start = np.take_along_axis(start, order, axis=1)
+    length = np.take_along_axis(length, order, axis=1)
+    s = max(int(np.max(np.sum(length > 0.0, axis=1), initial=1)), 1)
+    return start[:, :s], length[:, :s]
+
+
+def cut_cell_rule(
+    levelset: SpaceTimeLevelSet,
+    cells: npt.NDArray[np.int32],
+    *,
+    degree: int,
+    time_points: int,
+    side: int = -1,
+) -> CellRule:
+    r"""Space-time rule for :math:`Q^{lin} \cap (T \times I_n)` on the given cells.
+
+    Exact for polynomials of degree ``degree`` in space and ``2 time_points - 1`` in time
+    on each time piece; all weights are positive.
+
+    Args:
+        levelset: The slab's discrete level set (its vertex values define
+            :math:`\phi^{lin}`).
+        cells: Local cell indices, shape ``(n,)``.
+        degree: Spatial polynomial degree of exactness.
+        time_points: Gauss–Legendre points per time piece.
+        side: -1 for :math:`\{\phi^{lin} < 0\}` (the domain), +1 for the complement.
+
+    Returns:
+        The padded :class:`CellRule`.
+    """
+    space = levelset.space
+    slab = levelset.slab
+    tdim = space.tdim
+    vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
+    n = cells.size
+    start, length = time_pieces(vertex_values, slab.tau)  # (n, s)
+    g, gw = np.polynomial.legendre.leggauss(time_points)
+    g, gw = 0.5 * (g + 1.0), 0.5 * gw
+    tau = start[:, :, None] + length[:, :, None] * g  # (n, s, nt)
+    time_weights = length[:, :, None] * gw * slab.dt
+    m = tau.shape[1] * tau.shape[2]
+    tau = tau.reshape(n, m)
+    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
+    values = np.einsum("icm,icv->cmv", basis, vertex_values)  # (n, m, nv)
+    simplices, volumes = negative_part_simplices(-side * values.reshape(n * m, tdim + 1))
+    xi, xw = simplex_rule(tdim, degree)
+    K = simplices.shape[1]
+    points, weights = _rule_on_simplices(simplices, volumes, xi, xw)  # (nm, K, nq, ...)
+    det = np.abs(np.linalg.det(space.jacobians[cells]))
+    weights = (
+        weights.reshape(n, m, K, xw.size)
+        * (time_weights.reshape(n, m) * det[:, None])[:, :, None, None]
+    )
+    nq = xw.size
+    tau_points = np.broadcast_to(tau[:, :, None, None], (n, m, K, nq))
+    return _compress_blocks(
+        CellRule(
+            cells=cells,
+            tau=tau_points.reshape(n, m * K * nq),
+            points=points.reshape(n, m * K * nq, tdim),
+            weights=weights.reshape(n, m * K * nq),
+            points_per_time=K * nq,
+        )
+    )
+
+
+def _compress_blocks(rule: CellRule) -> CellRule:
+    """Drop the time blocks of zero weight (empty time pieces) common to all cells.
+
+    Per cell the blocks with a nonzero weight are moved first (order kept), then the
+    trailing blocks that are empty in every cell are dropped.
+    """
+    size = rule.points_per_time
+    if rule.cells.size == 0 or size is None:
+        return rule
+    n, p = rule.weights.shape
+    blocks = rule.weights.reshape(n, p // size, size)
+    empty = ~np.any(blocks != 0.0, axis=2)  # (n, m)
+    order = np.argsort(empty, axis=1, kind="stable")
+    keep = max(int(np.max(np.sum(~empty, axis=1))), 1)
+    order = order[:, :keep]
+
+    def take(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        shaped = a.reshape(n, p // size, size, *a.shape[2:])
+        index = order.reshape(n, keep, *([1] * (shaped.ndim - 2)))
+        return np.take_along_axis(shaped, index, axis=1).reshape(n, keep * size, *a.shape[2:])
+
+    return CellRule(
+        cells=rule.cells,
+        tau=take(rule.tau),
+        points=take(rule.points),
+        weights=take(rule.weights),
+        points_per_time=size,
+    )
+
+
+def spatial_rule_at(
+    levelset: SpaceTimeLevelSet, tau: float, *, degree: int, cells: npt.NDArray[np.int32]
+) -> tuple[CellRule, CellRule]:
+    r"""Spatial rules for :math:`\Omega^{lin}(t) \cap T` at one reference time ``tau``.
+
+    Args:
+        levelset: The slab's discrete level set.
+        tau: Reference time in [0, 1].
+        degree: Spatial polynomial degree of exactness.
+        cells: Candidate local cells.
+
+    Returns:
+        ``(cut, full)``: the subdivision of the negative part of the cells cut at ``tau``,
+        and the plain Gauss rule (shared points) on cells entirely inside. Weights include
+        :math:`|\det J_T|`, no time weight.
+    """
+    space = levelset.space
+    values = levelset.vertex_values_at([tau])[0][cells]  # (n, nv)
+    inside = np.all(values < 0.0, axis=1)
+    cut = np.any(values < 0.0, axis=1) & ~inside
+    cut_cells = cells[cut]
+    simplices, volumes = negative_part_simplices(values[cut])
+    xi, xw = simplex_rule(space.tdim, degree)
+    points, weights = _rule_on_simplices(simplices, volumes, xi, xw)
+    det = np.abs(np.linalg.det(space.jacobians[cut_cells]))
+    weights = weights * det[:, None, None]
+    n = cut_cells.size
+    p = weights.shape[1] * xw.size
+    cut_rule = CellRule(
+        cells=cut_cells,
+        tau=np.full((n, p), float(tau)),
+        points=points.reshape(n, p, space.tdim),
+        weights=weights.reshape(n, p),
+        points_per_time=p,
+    )
+    full_cells = cells[inside]
+    det = np.abs(np.linalg.det(space.jacobians[full_cells]))
+    full_rule = CellRule(
+        cells=full_cells,
+        tau=np.full((full_cells.size, xw.size), float(tau)),
+        points=np.broadcast_to(xi, (full_cells.size, *xi.shape)),
+        weights=det[:, None] * xw[None, :],
+        shared_points=xi,
+        points_per_time=xw.size,
+    )
+    return cut_rule, full_rule
+
+
+def full_cell_rule(
+    space: BackgroundSpace,
+    cells: npt.NDArray[np.int32],
+    dt: float,
+    *,
+    degree: int,
+    time_points: int,
+) -> CellRule:
+    """Plain tensor rule on whole cells times the whole slab (cells not cut in the slab).
+
+    Args:
+        space: Background space.
+        cells: Local cell indices, shape ``(n,)``.
+        dt: Slab length.
+        degree: Spatial polynomial degree of exactness.
+        time_points: Gauss–Legendre points in time.
+
+    Returns:
+        The :class:`CellRule` (same reference points for every cell).
+    """
+    g, gw = np.polynomial.legendre.leggauss(time_points)
+    g, gw = 0.5 * (g + 1.0), 0.5 * gw * dt
+    xi, xw = simplex_rule(space.tdim, degree)
+    n = cells.size
+    tau = np.repeat(g, xw.size)
+    points = np.tile(xi, (time_points, 1))
+    ref_weights = np.outer(gw, xw).ravel()
+    det = np.abs(np.linalg.det(space.jacobians[cells]))
+    return CellRule(
+        cells=cells,
+        tau=np.broadcast_to(tau, (n, tau.size)),
+        points=np.broadcast_to(points, (n, *points.shape)),
+        weights=det[:, None] * ref_weights[None, :],
+        shared_points=points,
+        points_per_time=xw.size,
+    )
+
+
+def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
+    """The rule on the cells ``rule.cells[keep]`` (an :class:`InterfaceRule` stays one)."""
+    per_cell = {name: getattr(rule, name)[keep] for name in ("cells", "tau", "points", "weights")}
+    if isinstance(rule, InterfaceRule) and rule.normals is not None:
+        per_cell["normals"] = rule.normals[keep]
+    return dataclasses.replace(rule, **per_cell)
+
+
+def _mapped_jacobian(
+    space: BackgroundSpace,
+    rule: CellRule,
+    basis_in_time: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64],
+    *,
+    chunk: int = 1 << 15,
+) -> tuple[tuple[npt.NDArray[np.intp], ...], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r""":math:`D(x, t)` and :math:`\nabla\Theta_h = I + \nabla D` where they differ from 0, I.
+
+    Only cells with a nonzero :math:`D_i` dof are evaluated, and for per-cell points only
+    those with a nonzero weight (padding is skipped), in chunks of ``chunk`` points.
+
+    Returns:
+        ``(index, displacement, jacobian)``: ``index`` selects the evaluated entries of a
+        ``(n, p, ...)`` array (``(cells,)`` for shared points, ``(cells, points)``
+        otherwise); :math:`D` and :math:`\nabla\Theta_h` there, of shapes
+        ``(*selected, gdim)`` and ``(*selected, gdim, gdim)``.
+    """
+    tdim, gdim = space.tdim, space.gdim
+    local = deformation[:, space.cell_dofs[rule.cells]]  # (T, n, ndofs, gdim)
+    moved = np.any(local != 0.0, axis=(0, 2, 3))
+    inverse_jacobians = space.inverse_jacobians[rule.cells]
+    shared = rule.shared_points
+    if shared is not None:
+        c = np.flatnonzero(moved)
+        loc = local[:, c]
+        q = rule.points_per_time
+        p = shared.shape[0]
+        if (
+            q
+            and p % q == 0
+            and np.array_equal(
+                shared.reshape(-1, q, tdim), np.broadcast_to(shared[:q], (p // q, q, tdim))
+            )
+        ):
+            # space-time tensor rule: the same q spatial points at every time, so D_i and
+            # its gradient are tabulated at q points, not p = m q
+            m = p // q
+            tab = space.element.tabulate(1, shared[:q])[..., 0]  # (1+tdim, q, ndofs)
+            values = np.einsum("qa,tcag->tcqg", tab[0], loc, optimize=True)
+            grads = np.einsum("kqa,tcag->tcqgk", tab[1:], loc, optimize=True)
+            b = basis_in_time[:, c].reshape(basis_in_time.shape[0], c.size, m, q)[..., 0]
+            disp = np.einsum("tcm,tcqg->cmqg", b, values).reshape(c.size, p, gdim)
+            grad_ref = np.einsum("tcm,tcqgk->cmqgk", b, grads).reshape(c.size, p, gdim, tdim)
+            jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+            return (c,), disp, jac
+        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
+        b = basis_in_time[:, c]  # (T, nc, p)
+        values = np.einsum("pa,tcag->tcpg", tab[0], loc, optimize=True)
+        grads = np.einsum("kpa,tcag->tcpgk", tab[1:], loc, optimize=True)
+        disp = np.einsum("tcp,tcpg->cpg", b, values)
+        grad_ref = np.einsum("tcp,tcpgk->cpgk", b, grads)
+        jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+        return (c,), disp, jac
+    cells, points = np.nonzero(moved[:, None] & (rule.weights != 0.0))
+    disp = np.empty((cells.size, gdim))
+    jac = np.empty((cells.size, gdim, gdim))
+    for start in range(0, cells.size, chunk):
+        part = slice(start, start + chunk)
+        c, q = cells[part], points[part]
+        tab = space.element.tabulate(1, rule.points[c, q].reshape(-1, tdim))[..., 0]
+        loc = np.einsum("tN,tNag->Nag", basis_in_time[:, c, q], local[:, c], optimize=True)
+        disp[part] = np.einsum("Na,Nag->Ng", tab[0], loc)
+        grad_ref = np.einsum("kNa,Nag->Ngk", tab[1:], loc)
+        jac[part] = np.einsum("Ngk,Nki->Ngi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
+    return (cells, points), disp, jac
+
+
+def map_rule(
+    space: BackgroundSpace,
+    rule: CellRule,
+    basis_in_time: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64] | None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Push a rule on :math:`Q^{lin}` to :math:`Q_h`: points :math:`\Theta_h(x,t)` and weights.
+
+    Args:
+        space: Background space of the deformation.
+        rule: Rule on reference cells.
+        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
+        deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
+            :math:`\Theta_h = \mathrm{id}`.
+
+    Returns:
+        ``(points, weights)``: physical points :math:`y = \Theta_h(x, t)` of shape
+        ``(n, p, gdim)`` and weights times :math:`|\det\nabla\Theta_h|`, shape ``(n, p)``.
+        Padding points (weight 0) stay at :math:`F_T(\hat x)`.
+    """
+    shared = rule.shared_points
+    x = space.push_forward(rule.cells, rule.points if shared is None else shared)
+    if deformation is None:
+        return x, rule.weights
+    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
+    x[index] += disp
+    weights = np.array(rule.weights, dtype=np.float64)
+    weights[index] *= np.abs(np.linalg.det(jac))
+    return x, weights
+
+
+def map_interface_rule(
+    space: BackgroundSpace,
+    rule: CellRule,
+    basis_in_time: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64] | None,
+    normals: npt.NDArray[np.float64] | None = None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Push an interface rule to :math:`\partial\Omega_h(t) = \Theta_h(\partial\Omega^{lin}(t))`.
+
+    Nanson's formula for the surface measure:
+
+    .. math::
+        ds_y = |\det\nabla\Theta_h(x,t)|\,|\nabla\Theta_h(x,t)^{-T} n^{lin}(x,t)|\,ds_x,
+
+    with :math:`n^{lin}` the unit normal of the P1 interface piece (physical coordinates).
+
+    Args:
+        space: Background space of the deformation.
+        rule: Interface rule, e.g. from :func:`interface_rule` or :func:`interface_rule_at`.
+        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
+        deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
+            :math:`\Theta_h = \mathrm{id}`.
+        normals: :math:`n^{lin}`, shape ``(n, p, gdim)``; default ``rule.normals``.
+
+    Returns:
+        ``(points, weights)``: :math:`y = \Theta_h(x, t)`, shape ``(n, p, gdim)``, and the
+        weights times the Nanson factor, shape ``(n, p)``.
+
+    Raises:
+        ValueError: No normals given and the rule has none.
+    """
+    x = space.push_forward(rule.cells, rule.points)
+    if deformation is None:
+        return x, rule.weights
+    if normals is None:
+        normals = rule.normals if isinstance(rule, InterfaceRule) else None
+    if normals is None:
+        raise ValueError("map_interface_rule needs the unit normals n^lin of the P1 pieces")
+    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
+    x[index] += disp
+    n = np.broadcast_to(normals, (*rule.weights.shape, space.gdim))[index]
+    cofactor_normal = np.linalg.solve(np.swapaxes(jac, -1, -2), n[..., None])[..., 0]
+    weights = np.array(rule.weights, dtype=np.float64)
+    weights[index] *= np.abs(np.linalg.det(jac)) * np.linalg.norm(cofactor_normal, axis=-1)
+    return x, weights
+
+
+def _facet_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Positive rule on the reference interval (2D) or triangle (3D), weights summing to 1."""
+    if tdim == 2:
+        g, gw = np.polynomial.legendre.leggauss(max(degree, 0) // 2 + 1)
+        return 0.5 * (g[:, None] + 1.0), 0.5 * gw
+    xi, xw = simplex_rule(2, degree)
+    return xi, xw / xw.sum()
+
+
+def _interface_points(
+    space: BackgroundSpace,
+    cells: npt.NDArray[np.int32],
+    values: npt.NDArray[np.float64],
+    degree: int,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Interface quadrature for rows of linear vertex values, one row per (cell, time).
+
+    Args:
+        space: Background space.
+        cells: Local cell of each row, shape ``(r,)``.
+        values: :math:`\phi^{lin}` at the cell vertices, shape ``(r, tdim + 1)``.
+        degree: Polynomial degree of exactness on each piece.
+
+    Returns:
+        ``(points, weights, normals)``: reference points ``(r, K nq, tdim)``, physical
+        surface weights ``(r, K nq)`` (0 on absent pieces; K = 1 in 2D, 2 in 3D) and unit
+        physical normals ``(r, K nq, gdim)``.
+    """
+    tdim, gdim = space.tdim, space.gdim
+    r = values.shape[0]
+    K = 1 if tdim == 2 else 2
+    rows, pieces = interface_pieces(values)
+    order = np.argsort(rows, kind="stable")
+    rows, pieces = rows[order], pieces[order]
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    slot = np.arange(rows.size) - first[inverse]
+    padded = np.zeros((r, K, tdim, tdim))
+    padded[rows, slot] = pieces
+    jac = space.jacobians[cells]  # (r, gdim, tdim)
+    ref_edges = padded[:, :, 1:] - padded[:, :, :1]  # (r, K, tdim - 1, tdim)
+    edges = np.einsum("rgt,rkjt->rkjg", jac, ref_edges)
+    if tdim == 2:
+        measure = np.linalg.norm(edges[:, :, 0], axis=-1)
+    else:
+        measure = 0.5 * np.linalg.norm(np.cross(edges[:, :, 0], edges[:, :, 1]), axis=-1)
+    xi, xw = _facet_rule(tdim, degree)
+    points = padded[:, :, None, 0] + np.einsum("qj,rkjt->rkqt", xi, ref_edges)
+    weights = measure[:, :, None] * xw  # (r, K, nq)
+    grad_ref = values[:, 1:] - values[:, :1]
+    grad = np.einsum("rtg,rt->rg", space.inverse_jacobians[cells], grad_ref)
+    norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+    normal = grad / np.where(norm > 0.0, norm, 1.0)
+    nq = xw.size
+    normals = np.broadcast_to(normal[:, None, :], (r, K * nq, gdim))
+    return points.reshape(r, K * nq, tdim), weights.reshape(r, K * nq), normals
+
+
+def interface_rule(
+    levelset: SpaceTimeLevelSet,
+    cells: npt.NDArray[np.int32],
+    *,
+    degree: int,
+    time_points: int,
+) -> InterfaceRule:
+    r"""Space-time rule for :math:`\int_{I_n}\int_{\partial\Omega^{lin}(t)\cap T} f\,ds\,dt`.
+
+    Time pieces and Gauss–Legendre points as in :func:`cut_cell_rule`; at each time point
+    the interface pieces of :func:`~dolfinx_st.geometry.reference_geometry.interface_pieces`
+    (a segment in 2D, one or two triangles in 3D) with a Gauss rule of ``degree``; the
+    physical measure of a piece from the affine map :math:`F_T`: the length
+    :math:`|J_T(B - A)|` of a segment, the area :math:`\frac12|J_T(B-A)\times J_T(C-A)|`
+    of a triangle. All weights are non-negative.
+
+    Args:
+        levelset: The slab's discrete level set.
+        cells: Local cell indices, shape ``(n,)`` (usually the cut cells).
+        degree: Polynomial degree of exactness on each piece.
+        time_points: Gauss–Legendre points per time piece.
+
+    Returns:
+        The padded :class:`InterfaceRule` (weights include ``dt``), with
+        ``p = s * time_points * K * nq`` points per cell.
+    """
+    space = levelset.space
+    slab = levelset.slab
+    tdim = space.tdim
+    vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
+    n = cells.size
+    start, length = time_pieces(vertex_values, slab.tau)
+    g, gw = np.polynomial.legendre.leggauss(time_points)
+    g, gw = 0.5 * (g + 1.0), 0.5 * gw
+    m = start.shape[1] * time_points
+    tau = (start[:, :, None] + length[:, :, None] * g).reshape(n, m)
+    time_weights = (length[:, :, None] * gw * slab.dt).reshape(n, m)
+    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
+    values = np.einsum("icm,icv->cmv", basis, vertex_values).reshape(n * m, tdim + 1)
+    points, weights, normals = _interface_points(space, np.repeat(cells, m), values, degree)
+    p = weights.shape[1]
+    weights = weights.reshape(n, m, p) * time_weights[:, :, None]
+    return InterfaceRule(
+        cells=cells,
+        tau=np.repeat(tau, p, axis=1),
+        points=points.reshape(n, m * p, tdim),
+        weights=weights.reshape(n, m * p),
+        normals=normals.reshape(n, m * p, space.gdim),
+    )
+
+
+def interface_rule_at(
+    levelset: SpaceTimeLevelSet, tau: float, *, degree: int, cells: npt.NDArray[np.int32]
+) -> InterfaceRule:
+    r"""Rule for :math:`\int_{\partial\Omega^{lin}(t)} f\,ds` at one reference time ``tau``.
+
+    Args:
+        levelset: The slab's discrete level set.
+        tau: Reference time in [0, 1].
+        degree: Polynomial degree of exactness on each piece.
+        cells: Candidate local cells; those with vertex values of both signs at ``tau``
+            (a zero counts as positive) are kept.
+
+    Returns:
+        The :class:`InterfaceRule` (weights are lengths/areas, no time weight).
+    """
+    space = levelset.space
+    values = levelset.vertex_values_at([tau])[0][cells]
+    negative = values < 0.0
+    keep = np.any(negative, axis=1) & ~np.all(negative, axis=1)
+    kept = cells[keep]
+    points, weights, normals = _interface_points(space, kept, values[keep], degree)
+    return InterfaceRule(
+        cells=kept,
+        tau=np.full(weights.shape, float(tau)),
+        points=points,
+        weights=weights,
+        normals=np.ascontiguousarray(normals),
+    )
+
+
+def evaluate_at_points(
+    f: SpaceTimeCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """``f(x, t)`` at points ``(..., gdim)`` with times ``t`` of shape ``points.shape[:-1]``.
+
+    ``t`` is first passed as an array of shape ``(n,)``; if that raises or gives the wrong
+    shape, ``f`` is called once per distinct time with a float.
+    """
+    flat = points.reshape(-1, points.shape[-1])
+    times = np.ascontiguousarray(t).ravel()
+    x = np.zeros((3, flat.shape[0]))
+    x[: flat.shape[1]] = flat.T
+    try:
+        values = np.asarray(f(x, times), dtype=np.float64)  # type: ignore[arg-type]
+        if values.shape != (flat.shape[0],):
+            raise ValueError("shape")
+    except (TypeError, ValueError):
+        values = np.empty(times.size)
+        for tval in np.unique(times):
+            sel = times == tval
+            values[sel] = evaluate_levelset(f, flat[sel], float(tval), name="f")
+    if not np.all(np.isfinite(values)):
+        raise ValueError("the integrand f(x, t) returned NaN or inf; check the callable")
+    return values.reshape(t.shape)
+
+
+def _state(
+    mapping: SpaceTimeMapping,
+) -> tuple[SpaceTimeLevelSet, npt.NDArray[np.float64] | None, npt.NDArray[np.int32]]:
+    """Level set, :math:`D_i` dofs ``(T, num_dofs, gdim)`` (None if zero) and owned cells."""
+    phi = mapping.levelset
+    if phi is None:
+        raise ValueError("call mapping.update(levelset, slab) before integrating")
+    space = mapping.space
+    deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+    owned = np.arange(space.num_owned_cells, dtype=np.int32)
+    return phi, (deformation if np.any(deformation) else None), owned
+
+
+def _basis(levelset: SpaceTimeLevelSet, rule: CellRule) -> npt.NDArray[np.float64]:
+    tau = np.asarray(rule.tau)
+    return levelset.slab.basis(tau.ravel()).reshape(levelset.slab.num_nodes, *tau.shape)
+
+
+def integrate_spacetime(
+    mapping: SpaceTimeMapping,
+    f: SpaceTimeCallable | None,
+    *,
+    degree: int | None = None,
+    time_points: int | None = None,
+) -> float:
+    r""":math:`\int_{I_n}\int_{\Omega_h(t)} f(y, t)\,dy\,dt` on the mapping's current slab.
+
+    Computed as :math:`\int_{Q^{lin}} f(\Theta_h)\,|\det\nabla\Theta_h|`: cut cells with
+    :func:`cut_cell_rule`, cells inside for the whole slab with :func:`full_cell_rule`,
+    pushed by :func:`map_rule`; summed over owned cells and over ranks (collective).
+
+    Args:
+        mapping: A :class:`~dolfinx_st.geometry.mapping.SpaceTimeMapping` (or ``IdentityMapping``)
+            after ``update``.
+        f: ``f(x, t)`` with ``x`` of shape ``(3, n)`` and physical ``t`` (an array of shape
+            ``(n,)``, or a float if the array call fails); None integrates 1.
+        degree: Spatial degree of the rules (default :math:`2 q_s + 2`).
+        time_points: Gauss–Legendre points per time piece (default
+            :math:`\lfloor d\,q_t / 2\rfloor + 2`, exact for :math:`\det\nabla\Theta_h`
+            of degree :math:`d\,q_t` times a cubic in time).
+
+    Returns:
+        The integral (same value on every rank).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    slab = phi.slab
+    degree = 2 * space.degree + 2 if degree is None else degree
+    if time_points is None:
+        time_points = space.gdim * slab.time_degree // 2 + 2
+    nown = space.num_owned_cells
+    cut = owned[mapping.cut_cells[:nown]]
+    full = owned[(mapping.inside_cells & ~mapping.cut_cells)[:nown]]
+    total = 0.0
+    if f is None:
+        # cells inside for the whole slab with Theta_h = id there: exactly dt |T|
+        fixed = np.ones(full.size, dtype=np.bool_)
+        if deformation is not None:
+            fixed = ~np.any(deformation[:, space.cell_dofs[full]] != 0.0, axis=(0, 2, 3))
+        volumes = np.abs(np.linalg.det(space.jacobians[full[fixed]])) / math.factorial(space.tdim)
+        total += slab.dt * float(np.sum(volumes))
+        full = full[~fixed]
+    rules = [
+        cut_cell_rule(phi, cut, degree=degree, time_points=time_points),
+        full_cell_rule(space, full, slab.dt, degree=degree, time_points=time_points),
+    ]
+    for rule in rules:
+        if rule.cells.size == 0:
+            continue
+        y, w = map_rule(space, rule, _basis(phi, rule), deformation)
+        if f is None:
+            total += float(np.sum(w))
+        else:
+            tau = np.broadcast_to(rule.tau, w.shape)
+            total += float(np.sum(w * evaluate_at_points(f, y, slab.to_physical(tau))))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def spacetime_volume(
+    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
+) -> float:
+    r"""The space-time volume :math:`|Q_h^n| = \int_{I_n} |\Omega_h(t)|\,dt` (collective).
+
+    See :func:`integrate_spacetime` for the arguments.
+    """
+    return integrate_spacetime(mapping, None, degree=degree, time_points=time_points)
+
+
+def domain_measure_at(mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None) -> float:
+    r"""The area/volume :math:`|\Omega_h(t)|` at reference time ``tau`` in [0, 1] (collective).
+
+    :math:`\int_{\Omega^{lin}(t)} |\det\nabla\Theta_h(x, t)|\,dx` with
+    :func:`spatial_rule_at` on the owned cells that meet :math:`\Omega^{lin}` in the slab.
+
+    Args:
+        mapping: The mapping after ``update``.
+        tau: Reference time; the physical time is :math:`t_{n-1} + \tau\Delta t`.
+        degree: Spatial degree of the rule (default :math:`2 q_s + 2`).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    nown = space.num_owned_cells
+    cells = owned[(mapping.inside_cells | mapping.cut_cells)[:nown]]
+    total = 0.0
+    for rule in spatial_rule_at(phi, tau, degree=degree, cells=cells):
+        if rule.cells.size:
+            total += float(np.sum(map_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def interface_measure_at(
+    mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None
+) -> float:
+    r"""The length/area :math:`|\partial\Omega_h(t)|` at reference time ``tau`` (collective).
+
+    :func:`interface_rule_at` on the owned cut cells, mapped with Nanson's formula
+    (:func:`map_interface_rule`).
+
+    Args:
+        mapping: The mapping after ``update``.
+        tau: Reference time in [0, 1].
+        degree: Degree of the rule on each P1 piece (default :math:`2 q_s + 2`).
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
+    rule = interface_rule_at(phi, tau, degree=degree, cells=cells)
+    total = 0.0
+    if rule.cells.size:
+        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
+
+
+def spacetime_interface_measure(
+    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
+) -> float:
+    r""":math:`\int_{I_n} |\partial\Omega_h(t)|\,dt` (collective).
+
+    :func:`interface_rule` on the owned cut cells, mapped by :func:`map_interface_rule`.
+    Defaults as in :func:`integrate_spacetime`.
+    """
+    phi, deformation, owned = _state(mapping)
+    space = mapping.space
+    degree = 2 * space.degree + 2 if degree is None else degree
+    if time_points is None:
+        time_points = space.gdim * phi.slab.time_degree // 2 + 2
+    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
+    rule = interface_rule(phi, cells, degree=degree, time_points=time_points)
+    total = 0.0
+    if rule.cells.size:
+        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
+    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
