@@ -16,7 +16,8 @@ import numpy as np
 
 from dolfinx_st import SpaceTimeMapping, create_box_mesh, load_case, time_slabs
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
-from dolfinx_st.integration.rules import cut_cell_rule, map_rule
+from dolfinx_st.integration.mapped_rules import map_rule
+from dolfinx_st.integration.rules import cut_cell_rule
 
 
 def main() -> None:

@@ -26,9 +26,9 @@ import numpy as np
 
 import dolfinx_st.discretisation.projection as projection_module
 from dolfinx_st import load_case
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.blending import FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.slab import time_slabs
 
 ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}

@@ -50,8 +50,8 @@ from dolfinx_st import (
     oswald_average,
     time_slabs,
 )
-from dolfinx_st.geometry.errors import evaluate_vector_field
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+from dolfinx_st.geometry.errors import evaluate_vector_field
 
 small = os.environ.get("DOLFINX_ST_DEMO_SMALL") == "1"
 num_levels = 2 if small else int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "5"))

@@ -20,18 +20,18 @@ paper symbol                           where
 # mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack).
 from mpi4py import MPI as _MPI  # noqa: F401  isort: skip
 
+from dolfinx_st.app.cases import Case, available_cases, load_case
+from dolfinx_st.app.meshes import create_box_mesh, mesh_size
+from dolfinx_st.app.studies import geometry_study
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blending_function
-from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.errors import eoc, geometry_error, ideal_distance, mapping_errors
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
-from dolfinx_st.app.studies import geometry_study
 
 __version__ = "0.1.0"
 

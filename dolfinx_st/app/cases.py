@@ -32,7 +32,6 @@ import math
 import os
 import sys
 import uuid
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,9 +39,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._typing import SpaceTimeCallable
+
 __all__ = ["Case", "available_cases", "load_case"]
 
-LevelSetFunction = Callable[[npt.NDArray[np.float64], float], npt.NDArray[np.float64]]
 
 
 def _is_real(value: object) -> bool:
@@ -75,9 +75,9 @@ class Case:
     gdim: int
     box: tuple[tuple[float, ...], tuple[float, ...]]
     t_end: float
-    levelset: LevelSetFunction
-    levelset_gradient: LevelSetFunction | None = None
-    solution: LevelSetFunction | None = None
+    levelset: SpaceTimeCallable
+    levelset_gradient: SpaceTimeCallable | None = None
+    solution: SpaceTimeCallable | None = None
     h0: float
     dt0: float
 

@@ -12,13 +12,17 @@ from mpi4py import MPI
 
 import numpy as np
 
-from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.app.cases import Case
+from dolfinx_st.app.meshes import create_box_mesh
+from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.geometry.errors import eoc, geometry_error, mapping_errors
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.integration.rules import domain_measure_at, interface_measure_at, spacetime_volume
 from dolfinx_st.geometry.slab import time_slabs
+from dolfinx_st.integration.measures import (
+    domain_measure_at,
+    interface_measure_at,
+    spacetime_volume,
+)
 
 __all__ = ["geometry_study", "make_blending", "projection_study"]
 

@@ -19,7 +19,6 @@ solved with MUMPS Cholesky (or CG).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -30,26 +29,26 @@ import dolfinx
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.geometry.slab import TimeSlab
+from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.mapped_rules import map_rule
+from dolfinx_st.integration.measures import evaluate_at_points
 from dolfinx_st.integration.rules import (
     CellRule,
     cut_cell_rule,
-    evaluate_at_points,
     full_cell_rule,
-    map_rule,
     restrict_rule,
     spatial_rule_at,
 )
-from dolfinx_st.geometry.slab import TimeSlab
-from dolfinx_st.geometry.space import BackgroundSpace
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
 
 # MUMPS ICNTL(7): sequential fill-reducing orderings
 _MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}
 
-SolutionCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
 @dataclass
@@ -444,7 +443,7 @@ class SpaceTimeL2Projection:
             return np.einsum("mqa,cma->cmq", spatial, in_time).reshape(n, -1)
         return np.einsum("cmqa,cma->cmq", spatial, in_time).reshape(n, -1)
 
-    def solve(self, solution: SolutionCallable) -> ProjectionResult:
+    def solve(self, solution: SpaceTimeCallable) -> ProjectionResult:
         r"""Assemble and solve on the mapping's current slab; return the errors.
 
         Args:
@@ -610,7 +609,7 @@ class SpaceTimeL2Projection:
 
     def _final_error(
         self,
-        solution: SolutionCallable,
+        solution: SpaceTimeCallable,
         coefficients: npt.NDArray[np.float64],
         deformation: npt.NDArray[np.float64],
     ) -> float:

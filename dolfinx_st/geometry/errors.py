@@ -10,14 +10,15 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.blending import FEBlending
-from dolfinx_st.geometry.levelset import LevelSetCallable, evaluate_levelset
+from dolfinx_st.geometry.levelset import evaluate_levelset
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.reference_geometry import interface_pieces
 from dolfinx_st.geometry.space import BackgroundSpace
 
 __all__ = [
-    "GradientCallable",
+    "SpaceTimeCallable",
     "eoc",
     "evaluate_vector_field",
     "geometry_error",
@@ -26,7 +27,6 @@ __all__ = [
     "slab_time_samples",
 ]
 
-GradientCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
 def eoc(errors: npt.ArrayLike, sizes: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -94,7 +94,7 @@ def _interface_rule(
 
 def _geometry_error_local(
     mapping: SpaceTimeMapping,
-    levelset: LevelSetCallable,
+    levelset: SpaceTimeCallable,
     *,
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
@@ -127,8 +127,8 @@ def _geometry_error_local(
 
 
 def _gradient(
-    levelset: LevelSetCallable,
-    gradient: GradientCallable | None,
+    levelset: SpaceTimeCallable,
+    gradient: SpaceTimeCallable | None,
     points: npt.NDArray[np.float64],
     t: float,
     gdim: int,
@@ -149,8 +149,8 @@ def _gradient(
 
 
 def ideal_distance(
-    levelset: LevelSetCallable,
-    gradient: GradientCallable | None,
+    levelset: SpaceTimeCallable,
+    gradient: SpaceTimeCallable | None,
     points: npt.NDArray[np.float64],
     t: float,
     target: npt.NDArray[np.float64],
@@ -193,8 +193,8 @@ def ideal_distance(
 
 def _mapping_errors_local(
     mapping: SpaceTimeMapping,
-    levelset: LevelSetCallable,
-    gradient: GradientCallable | None = None,
+    levelset: SpaceTimeCallable,
+    gradient: SpaceTimeCallable | None = None,
     *,
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
@@ -260,7 +260,7 @@ def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
 
 def geometry_error(
     mapping: SpaceTimeMapping,
-    levelset: LevelSetCallable,
+    levelset: SpaceTimeCallable,
     *,
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,
@@ -297,8 +297,8 @@ def geometry_error(
 
 def mapping_errors(
     mapping: SpaceTimeMapping,
-    levelset: LevelSetCallable,
-    gradient: GradientCallable | None = None,
+    levelset: SpaceTimeCallable,
+    gradient: SpaceTimeCallable | None = None,
     *,
     tau: npt.ArrayLike | None = None,
     quadrature_degree: int | None = None,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from functools import cached_property
 
 from mpi4py import MPI
@@ -11,16 +10,16 @@ import numpy as np
 import numpy.typing as npt
 from dolfinx import fem
 
+from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 
-__all__ = ["LevelSetCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
+__all__ = ["SpaceTimeCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
 
-LevelSetCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
 def evaluate_levelset(
-    levelset: LevelSetCallable,
+    levelset: SpaceTimeCallable,
     points: npt.NDArray[np.float64],
     t: float,
     *,
@@ -83,7 +82,7 @@ class SpaceTimeLevelSet:
             included, so no scatter is needed).
     """
 
-    def __init__(self, space: BackgroundSpace, levelset: LevelSetCallable, slab: TimeSlab):
+    def __init__(self, space: BackgroundSpace, levelset: SpaceTimeCallable, slab: TimeSlab):
         """Interpolate the level set at every time node of the slab."""
         self.space = space
         self.levelset = levelset

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 from dolfinx import fem
 
+from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.distance import (
@@ -18,7 +19,7 @@ from dolfinx_st.geometry.distance import (
     solve_line_polynomials,
 )
 from dolfinx_st.geometry.extension import extend_into_neighbour_layer
-from dolfinx_st.geometry.levelset import LevelSetCallable, SpaceTimeLevelSet
+from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
@@ -37,8 +38,8 @@ class SpaceTimeMapping:
     (``eq:def:ThehG``); and the extension (``E2_intro_eq``, ``eq:intro_Psi_FE_blend``): the
     displacement :math:`D_i = \Theta_{h,i} - \mathrm{id}` keeps its values on dofs of active
     cells; for FE blending it is extended into the neighbour layer by
-    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer` (Bernstein–Bézier coefficients
-    off the shared sub-simplices set to zero) and is zero beyond. Each :math:`D_i` is a
+    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer` (Bernstein–Bézier
+    coefficients off the shared sub-simplices set to zero) and is zero beyond. Each :math:`D_i` is a
     vector P^{q_s} dolfinx Function.
 
     Args:
@@ -107,7 +108,7 @@ class SpaceTimeMapping:
             raise RuntimeError("call SpaceTimeMapping.update(levelset, slab) first")
         return self.slab
 
-    def update(self, levelset: LevelSetCallable, slab: TimeSlab) -> SpaceTimeMapping:
+    def update(self, levelset: SpaceTimeCallable, slab: TimeSlab) -> SpaceTimeMapping:
         r"""Build :math:`\Theta_h` on ``slab`` for the level set ``phi(x, t)``.
 
         Args:

@@ -35,8 +35,8 @@ import ufl
 from dolfinx import fem
 
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.integration.rules import cut_cell_rule
 from dolfinx_st.geometry.space import derivative_multi_indices
+from dolfinx_st.integration.rules import cut_cell_rule
 
 __all__ = ["SpaceTimeIntegrator", "TimePoint"]
 

@@ -19,48 +19,36 @@ and on the mapped interface Nanson's formula
 from __future__ import annotations
 
 import dataclasses
-import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
-
-from mpi4py import MPI
 
 import basix
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st.geometry.levelset import SpaceTimeLevelSet, evaluate_levelset
+from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.reference_geometry import interface_pieces
 from dolfinx_st.geometry.slab import roots_in_unit_interval
 from dolfinx_st.geometry.space import BackgroundSpace
 
 if TYPE_CHECKING:
-    from dolfinx_st.geometry.mapping import SpaceTimeMapping
+    pass
+
 
 __all__ = [
     "CellRule",
     "InterfaceRule",
     "cut_cell_rule",
-    "domain_measure_at",
-    "evaluate_at_points",
     "full_cell_rule",
-    "integrate_spacetime",
-    "interface_measure_at",
     "interface_rule",
     "interface_rule_at",
-    "map_interface_rule",
-    "map_rule",
     "negative_part_simplices",
     "restrict_rule",
     "simplex_rule",
-    "spacetime_interface_measure",
-    "spacetime_volume",
     "spatial_rule_at",
     "time_pieces",
 ]
 
-SpaceTimeCallable = Callable[[npt.NDArray[np.float64], float], npt.ArrayLike]
 
 
 @dataclass(frozen=True)
@@ -423,153 +411,6 @@ def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
     return dataclasses.replace(rule, **per_cell)
 
 
-def _mapped_jacobian(
-    space: BackgroundSpace,
-    rule: CellRule,
-    basis_in_time: npt.NDArray[np.float64],
-    deformation: npt.NDArray[np.float64],
-    *,
-    chunk: int = 1 << 15,
-) -> tuple[tuple[npt.NDArray[np.intp], ...], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    r""":math:`D(x, t)` and :math:`\nabla\Theta_h = I + \nabla D` where they differ from 0, I.
-
-    Only cells with a nonzero :math:`D_i` dof are evaluated, and for per-cell points only
-    those with a nonzero weight (padding is skipped), in chunks of ``chunk`` points.
-
-    Returns:
-        ``(index, displacement, jacobian)``: ``index`` selects the evaluated entries of a
-        ``(n, p, ...)`` array (``(cells,)`` for shared points, ``(cells, points)``
-        otherwise); :math:`D` and :math:`\nabla\Theta_h` there, of shapes
-        ``(*selected, gdim)`` and ``(*selected, gdim, gdim)``.
-    """
-    tdim, gdim = space.tdim, space.gdim
-    local = deformation[:, space.cell_dofs[rule.cells]]  # (T, n, ndofs, gdim)
-    moved = np.any(local != 0.0, axis=(0, 2, 3))
-    inverse_jacobians = space.inverse_jacobians[rule.cells]
-    shared = rule.shared_points
-    if shared is not None:
-        c = np.flatnonzero(moved)
-        loc = local[:, c]
-        q = rule.points_per_time
-        p = shared.shape[0]
-        if (
-            q
-            and p % q == 0
-            and np.array_equal(
-                shared.reshape(-1, q, tdim), np.broadcast_to(shared[:q], (p // q, q, tdim))
-            )
-        ):
-            # space-time tensor rule: the same q spatial points at every time, so D_i and
-            # its gradient are tabulated at q points, not p = m q
-            m = p // q
-            tab = space.element.tabulate(1, shared[:q])[..., 0]  # (1+tdim, q, ndofs)
-            values = np.einsum("qa,tcag->tcqg", tab[0], loc, optimize=True)
-            grads = np.einsum("kqa,tcag->tcqgk", tab[1:], loc, optimize=True)
-            b = basis_in_time[:, c].reshape(basis_in_time.shape[0], c.size, m, q)[..., 0]
-            disp = np.einsum("tcm,tcqg->cmqg", b, values).reshape(c.size, p, gdim)
-            grad_ref = np.einsum("tcm,tcqgk->cmqgk", b, grads).reshape(c.size, p, gdim, tdim)
-            jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
-            return (c,), disp, jac
-        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
-        b = basis_in_time[:, c]  # (T, nc, p)
-        values = np.einsum("pa,tcag->tcpg", tab[0], loc, optimize=True)
-        grads = np.einsum("kpa,tcag->tcpgk", tab[1:], loc, optimize=True)
-        disp = np.einsum("tcp,tcpg->cpg", b, values)
-        grad_ref = np.einsum("tcp,tcpgk->cpgk", b, grads)
-        jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
-        return (c,), disp, jac
-    cells, points = np.nonzero(moved[:, None] & (rule.weights != 0.0))
-    disp = np.empty((cells.size, gdim))
-    jac = np.empty((cells.size, gdim, gdim))
-    for start in range(0, cells.size, chunk):
-        part = slice(start, start + chunk)
-        c, q = cells[part], points[part]
-        tab = space.element.tabulate(1, rule.points[c, q].reshape(-1, tdim))[..., 0]
-        loc = np.einsum("tN,tNag->Nag", basis_in_time[:, c, q], local[:, c], optimize=True)
-        disp[part] = np.einsum("Na,Nag->Ng", tab[0], loc)
-        grad_ref = np.einsum("kNa,Nag->Ngk", tab[1:], loc)
-        jac[part] = np.einsum("Ngk,Nki->Ngi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
-    return (cells, points), disp, jac
-
-
-def map_rule(
-    space: BackgroundSpace,
-    rule: CellRule,
-    basis_in_time: npt.NDArray[np.float64],
-    deformation: npt.NDArray[np.float64] | None,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    r"""Push a rule on :math:`Q^{lin}` to :math:`Q_h`: points :math:`\Theta_h(x,t)` and weights.
-
-    Args:
-        space: Background space of the deformation.
-        rule: Rule on reference cells.
-        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
-        deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
-            :math:`\Theta_h = \mathrm{id}`.
-
-    Returns:
-        ``(points, weights)``: physical points :math:`y = \Theta_h(x, t)` of shape
-        ``(n, p, gdim)`` and weights times :math:`|\det\nabla\Theta_h|`, shape ``(n, p)``.
-        Padding points (weight 0) stay at :math:`F_T(\hat x)`.
-    """
-    shared = rule.shared_points
-    x = space.push_forward(rule.cells, rule.points if shared is None else shared)
-    if deformation is None:
-        return x, rule.weights
-    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
-    x[index] += disp
-    weights = np.array(rule.weights, dtype=np.float64)
-    weights[index] *= np.abs(np.linalg.det(jac))
-    return x, weights
-
-
-def map_interface_rule(
-    space: BackgroundSpace,
-    rule: CellRule,
-    basis_in_time: npt.NDArray[np.float64],
-    deformation: npt.NDArray[np.float64] | None,
-    normals: npt.NDArray[np.float64] | None = None,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    r"""Push an interface rule to :math:`\partial\Omega_h(t) = \Theta_h(\partial\Omega^{lin}(t))`.
-
-    Nanson's formula for the surface measure:
-
-    .. math::
-        ds_y = |\det\nabla\Theta_h(x,t)|\,|\nabla\Theta_h(x,t)^{-T} n^{lin}(x,t)|\,ds_x,
-
-    with :math:`n^{lin}` the unit normal of the P1 interface piece (physical coordinates).
-
-    Args:
-        space: Background space of the deformation.
-        rule: Interface rule, e.g. from :func:`interface_rule` or :func:`interface_rule_at`.
-        basis_in_time: :math:`\ell_i(\tau)` at the rule's times, shape ``(T, n, p)``.
-        deformation: :math:`D_i` dof values, shape ``(T, num_dofs, gdim)``, or None for
-            :math:`\Theta_h = \mathrm{id}`.
-        normals: :math:`n^{lin}`, shape ``(n, p, gdim)``; default ``rule.normals``.
-
-    Returns:
-        ``(points, weights)``: :math:`y = \Theta_h(x, t)`, shape ``(n, p, gdim)``, and the
-        weights times the Nanson factor, shape ``(n, p)``.
-
-    Raises:
-        ValueError: No normals given and the rule has none.
-    """
-    x = space.push_forward(rule.cells, rule.points)
-    if deformation is None:
-        return x, rule.weights
-    if normals is None:
-        normals = rule.normals if isinstance(rule, InterfaceRule) else None
-    if normals is None:
-        raise ValueError("map_interface_rule needs the unit normals n^lin of the P1 pieces")
-    index, disp, jac = _mapped_jacobian(space, rule, basis_in_time, deformation)
-    x[index] += disp
-    n = np.broadcast_to(normals, (*rule.weights.shape, space.gdim))[index]
-    cofactor_normal = np.linalg.solve(np.swapaxes(jac, -1, -2), n[..., None])[..., 0]
-    weights = np.array(rule.weights, dtype=np.float64)
-    weights[index] *= np.abs(np.linalg.det(jac)) * np.linalg.norm(cofactor_normal, axis=-1)
-    return x, weights
-
-
 def _facet_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Positive rule on the reference interval (2D) or triangle (3D), weights summing to 1."""
     if tdim == 2:
@@ -707,184 +548,3 @@ def interface_rule_at(
         normals=np.ascontiguousarray(normals),
     )
 
-
-def evaluate_at_points(
-    f: SpaceTimeCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
-    """``f(x, t)`` at points ``(..., gdim)`` with times ``t`` of shape ``points.shape[:-1]``.
-
-    ``t`` is first passed as an array of shape ``(n,)``; if that raises or gives the wrong
-    shape, ``f`` is called once per distinct time with a float.
-    """
-    flat = points.reshape(-1, points.shape[-1])
-    times = np.ascontiguousarray(t).ravel()
-    x = np.zeros((3, flat.shape[0]))
-    x[: flat.shape[1]] = flat.T
-    try:
-        values = np.asarray(f(x, times), dtype=np.float64)  # type: ignore[arg-type]
-        if values.shape != (flat.shape[0],):
-            raise ValueError("shape")
-    except (TypeError, ValueError):
-        values = np.empty(times.size)
-        for tval in np.unique(times):
-            sel = times == tval
-            values[sel] = evaluate_levelset(f, flat[sel], float(tval), name="f")
-    if not np.all(np.isfinite(values)):
-        raise ValueError("the integrand f(x, t) returned NaN or inf; check the callable")
-    return values.reshape(t.shape)
-
-
-def _state(
-    mapping: SpaceTimeMapping,
-) -> tuple[SpaceTimeLevelSet, npt.NDArray[np.float64] | None, npt.NDArray[np.int32]]:
-    """Level set, :math:`D_i` dofs ``(T, num_dofs, gdim)`` (None if zero) and owned cells."""
-    phi = mapping.levelset
-    if phi is None:
-        raise ValueError("call mapping.update(levelset, slab) before integrating")
-    space = mapping.space
-    deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
-    owned = np.arange(space.num_owned_cells, dtype=np.int32)
-    return phi, (deformation if np.any(deformation) else None), owned
-
-
-def _basis(levelset: SpaceTimeLevelSet, rule: CellRule) -> npt.NDArray[np.float64]:
-    tau = np.asarray(rule.tau)
-    return levelset.slab.basis(tau.ravel()).reshape(levelset.slab.num_nodes, *tau.shape)
-
-
-def integrate_spacetime(
-    mapping: SpaceTimeMapping,
-    f: SpaceTimeCallable | None,
-    *,
-    degree: int | None = None,
-    time_points: int | None = None,
-) -> float:
-    r""":math:`\int_{I_n}\int_{\Omega_h(t)} f(y, t)\,dy\,dt` on the mapping's current slab.
-
-    Computed as :math:`\int_{Q^{lin}} f(\Theta_h)\,|\det\nabla\Theta_h|`: cut cells with
-    :func:`cut_cell_rule`, cells inside for the whole slab with :func:`full_cell_rule`,
-    pushed by :func:`map_rule`; summed over owned cells and over ranks (collective).
-
-    Args:
-        mapping: A :class:`~dolfinx_st.geometry.mapping.SpaceTimeMapping` (or ``IdentityMapping``)
-            after ``update``.
-        f: ``f(x, t)`` with ``x`` of shape ``(3, n)`` and physical ``t`` (an array of shape
-            ``(n,)``, or a float if the array call fails); None integrates 1.
-        degree: Spatial degree of the rules (default :math:`2 q_s + 2`).
-        time_points: Gauss–Legendre points per time piece (default
-            :math:`\lfloor d\,q_t / 2\rfloor + 2`, exact for :math:`\det\nabla\Theta_h`
-            of degree :math:`d\,q_t` times a cubic in time).
-
-    Returns:
-        The integral (same value on every rank).
-    """
-    phi, deformation, owned = _state(mapping)
-    space = mapping.space
-    slab = phi.slab
-    degree = 2 * space.degree + 2 if degree is None else degree
-    if time_points is None:
-        time_points = space.gdim * slab.time_degree // 2 + 2
-    nown = space.num_owned_cells
-    cut = owned[mapping.cut_cells[:nown]]
-    full = owned[(mapping.inside_cells & ~mapping.cut_cells)[:nown]]
-    total = 0.0
-    if f is None:
-        # cells inside for the whole slab with Theta_h = id there: exactly dt |T|
-        fixed = np.ones(full.size, dtype=np.bool_)
-        if deformation is not None:
-            fixed = ~np.any(deformation[:, space.cell_dofs[full]] != 0.0, axis=(0, 2, 3))
-        volumes = np.abs(np.linalg.det(space.jacobians[full[fixed]])) / math.factorial(space.tdim)
-        total += slab.dt * float(np.sum(volumes))
-        full = full[~fixed]
-    rules = [
-        cut_cell_rule(phi, cut, degree=degree, time_points=time_points),
-        full_cell_rule(space, full, slab.dt, degree=degree, time_points=time_points),
-    ]
-    for rule in rules:
-        if rule.cells.size == 0:
-            continue
-        y, w = map_rule(space, rule, _basis(phi, rule), deformation)
-        if f is None:
-            total += float(np.sum(w))
-        else:
-            tau = np.broadcast_to(rule.tau, w.shape)
-            total += float(np.sum(w * evaluate_at_points(f, y, slab.to_physical(tau))))
-    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
-
-
-def spacetime_volume(
-    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
-) -> float:
-    r"""The space-time volume :math:`|Q_h^n| = \int_{I_n} |\Omega_h(t)|\,dt` (collective).
-
-    See :func:`integrate_spacetime` for the arguments.
-    """
-    return integrate_spacetime(mapping, None, degree=degree, time_points=time_points)
-
-
-def domain_measure_at(mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None) -> float:
-    r"""The area/volume :math:`|\Omega_h(t)|` at reference time ``tau`` in [0, 1] (collective).
-
-    :math:`\int_{\Omega^{lin}(t)} |\det\nabla\Theta_h(x, t)|\,dx` with
-    :func:`spatial_rule_at` on the owned cells that meet :math:`\Omega^{lin}` in the slab.
-
-    Args:
-        mapping: The mapping after ``update``.
-        tau: Reference time; the physical time is :math:`t_{n-1} + \tau\Delta t`.
-        degree: Spatial degree of the rule (default :math:`2 q_s + 2`).
-    """
-    phi, deformation, owned = _state(mapping)
-    space = mapping.space
-    degree = 2 * space.degree + 2 if degree is None else degree
-    nown = space.num_owned_cells
-    cells = owned[(mapping.inside_cells | mapping.cut_cells)[:nown]]
-    total = 0.0
-    for rule in spatial_rule_at(phi, tau, degree=degree, cells=cells):
-        if rule.cells.size:
-            total += float(np.sum(map_rule(space, rule, _basis(phi, rule), deformation)[1]))
-    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
-
-
-def interface_measure_at(
-    mapping: SpaceTimeMapping, tau: float, *, degree: int | None = None
-) -> float:
-    r"""The length/area :math:`|\partial\Omega_h(t)|` at reference time ``tau`` (collective).
-
-    :func:`interface_rule_at` on the owned cut cells, mapped with Nanson's formula
-    (:func:`map_interface_rule`).
-
-    Args:
-        mapping: The mapping after ``update``.
-        tau: Reference time in [0, 1].
-        degree: Degree of the rule on each P1 piece (default :math:`2 q_s + 2`).
-    """
-    phi, deformation, owned = _state(mapping)
-    space = mapping.space
-    degree = 2 * space.degree + 2 if degree is None else degree
-    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
-    rule = interface_rule_at(phi, tau, degree=degree, cells=cells)
-    total = 0.0
-    if rule.cells.size:
-        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
-    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))
-
-
-def spacetime_interface_measure(
-    mapping: SpaceTimeMapping, *, degree: int | None = None, time_points: int | None = None
-) -> float:
-    r""":math:`\int_{I_n} |\partial\Omega_h(t)|\,dt` (collective).
-
-    :func:`interface_rule` on the owned cut cells, mapped by :func:`map_interface_rule`.
-    Defaults as in :func:`integrate_spacetime`.
-    """
-    phi, deformation, owned = _state(mapping)
-    space = mapping.space
-    degree = 2 * space.degree + 2 if degree is None else degree
-    if time_points is None:
-        time_points = space.gdim * phi.slab.time_degree // 2 + 2
-    cells = owned[mapping.cut_cells[: space.num_owned_cells]]
-    rule = interface_rule(phi, cells, degree=degree, time_points=time_points)
-    total = 0.0
-    if rule.cells.size:
-        total = float(np.sum(map_interface_rule(space, rule, _basis(phi, rule), deformation)[1]))
-    return float(space.mesh.comm.allreduce(total, op=MPI.SUM))

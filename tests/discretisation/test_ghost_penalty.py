@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.discretisation.ghost_penalty: the direct facet-patch ghost penalty J_s (SPEC §8)."""
+"""Tests for ghost_penalty: the direct facet-patch ghost penalty J_s (SPEC §8)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from dolfinx import fem
 
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.discretisation.ghost_penalty import (
     PatchNewtonError,
     _patch_matrix_reference,
@@ -19,7 +20,6 @@ from dolfinx_st.discretisation.ghost_penalty import (
     band_facets,
     patch_penalty_matrices,
 )
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.space import BackgroundSpace
 
 EPS = np.finfo(np.float64).eps

@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.discretisation.projection: the stabilised space-time L2 projection (SPEC §8).
+"""Tests for projection: the stabilised space-time L2 projection (SPEC §8).
 
 The system matrix is not exposed by the library; the tests that need it capture the
 operator (and ``b . x``) by replacing ``PETSc.KSP`` in the module by a subclass whose
@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 import dolfinx_st.discretisation.projection as projection_module
-from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.app.cases import load_case
-from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
 from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
-from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.app.studies import projection_study
+from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
+from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
+from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 
 KITE = load_case("kite")
 

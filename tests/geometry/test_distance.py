@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.geometry.distance: the vectorised distance kernel and its use in the mapping."""
+"""Tests for distance: the vectorised distance kernel and its use in the mapping."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import basix
 import numpy as np
 import pytest
 
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.geometry.distance import (
     DistanceNewtonError,
@@ -18,7 +19,6 @@ from dolfinx_st.geometry.distance import (
     solve_line_polynomials,
 )
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import derivative_multi_indices
 

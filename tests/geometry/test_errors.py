@@ -7,11 +7,11 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
-from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.meshes import create_box_mesh
+from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.geometry.errors import eoc, geometry_error, ideal_distance, mapping_errors
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.slab import time_slabs
 
 LEVELS = (1, 2, 3)

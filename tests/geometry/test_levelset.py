@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.geometry.levelset: phi_h (space-time interpolant) and phi_lin (vertex values)."""
+"""Tests for levelset: phi_h (space-time interpolant) and phi_lin (vertex values)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet, evaluate_levelset
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 

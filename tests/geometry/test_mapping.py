@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.geometry.mapping: Theta_h = id + sum_i l_i(t) D_i for FE and smooth blending."""
+"""Tests for mapping: Theta_h = id + sum_i l_i(t) D_i for FE and smooth blending."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import pytest
 import ufl
 from dolfinx import fem
 
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.geometry.errors import geometry_error, mapping_errors
 from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
-from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 
 EPS = np.finfo(np.float64).eps

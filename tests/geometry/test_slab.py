@@ -1,4 +1,4 @@
-"""Tests for dolfinx_st.geometry.slab: time slabs, the nodal Lagrange basis in time and vertex roots."""
+"""Tests for slab: time slabs, the nodal Lagrange basis in time and vertex roots."""
 
 from __future__ import annotations
 
@@ -7,7 +7,12 @@ import itertools
 import numpy as np
 import pytest
 
-from dolfinx_st.geometry.slab import TimeSlab, gauss_lobatto_nodes, roots_in_unit_interval, time_slabs
+from dolfinx_st.geometry.slab import (
+    TimeSlab,
+    gauss_lobatto_nodes,
+    roots_in_unit_interval,
+    time_slabs,
+)
 
 EPS = np.finfo(np.float64).eps
 DEGREES = [1, 2, 3, 4, 5]

@@ -1,4 +1,4 @@
-"""Tests for the measures of dolfinx_st.integration.rules on Q_h: |Q_h^n|, |Omega_h(t)|, |dOmega_h(t)|.
+"""Tests for the measures on Q_h: |Q_h^n|, |Omega_h(t)|, |dOmega_h(t)|.
 
 A circle (sphere) of radius R(t) = 0.5 + 0.1 t moving with centre c(t) = (0.1 t, 0):
 phi = |x - c(t)| - R(t). The isoparametric mapping of order k converges like
@@ -15,16 +15,16 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
-from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
 from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.integration.rules import (
+from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
+from dolfinx_st.geometry.slab import TimeSlab, time_slabs
+from dolfinx_st.integration.measures import (
     domain_measure_at,
     integrate_spacetime,
     interface_measure_at,
     spacetime_interface_measure,
     spacetime_volume,
 )
-from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 
 T_END = 0.25
 LEVELS_2D = [0.25, 0.125, 0.0625]  # dt = h: 1, 2 and 4 slabs on [0, T_END]

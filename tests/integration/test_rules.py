@@ -21,30 +21,31 @@ import numpy as np
 import pytest
 from scipy.spatial import Delaunay
 
+from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.mapping import IdentityMapping
-from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.integration.rules import (
-    cut_cell_rule,
-    domain_measure_at,
-    full_cell_rule,
-    integrate_spacetime,
-    interface_measure_at,
-    interface_rule,
-    interface_rule_at,
-    map_interface_rule,
-    map_rule,
-    negative_part_simplices,
-    restrict_rule,
-    simplex_rule,
-    spacetime_interface_measure,
-    spacetime_volume,
-    spatial_rule_at,
-    time_pieces,
-)
 from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.mapped_rules import map_interface_rule, map_rule
+from dolfinx_st.integration.measures import (
+    domain_measure_at,
+    integrate_spacetime,
+    interface_measure_at,
+    spacetime_interface_measure,
+    spacetime_volume,
+)
+from dolfinx_st.integration.rules import (
+    cut_cell_rule,
+    full_cell_rule,
+    interface_rule,
+    interface_rule_at,
+    negative_part_simplices,
+    restrict_rule,
+    simplex_rule,
+    spatial_rule_at,
+    time_pieces,
+)
 
 TOL = 1e-12
 SKEWED = {
