@@ -17,14 +17,19 @@ the Newton iteration then runs on scalar polynomials for all nodes at once.
 
 from __future__ import annotations
 
+import warnings
+
 from mpi4py import MPI
 
 import basix
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._newton import batched_newton
+
 __all__ = [
     "DistanceNewtonError",
+    "clamp_distances",
     "line_polynomial_coefficients",
     "solve_distance_reference",
     "solve_line_polynomials",
@@ -97,10 +102,12 @@ def solve_line_polynomials(
     max_iterations: int = 20,
     step_tolerance: float = 1e-10,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
-    r"""Newton from :math:`d = 0` for :math:`\sum_m c_m d^m = \text{target}`, vectorised.
+    r"""Newton from :math:`d = 0` for :math:`g(d) = \sum_m c_m d^m = \text{target}` (``def_dhi``).
 
-    A point has converged once its Newton step is below ``step_tolerance * length_scale``;
-    that step is still applied, so the final error is of the order of its square.
+    Runs :func:`~dolfinx_st._newton.batched_newton` on all points at once, with Horner
+    evaluation of :math:`g` and :math:`g'`. A point has converged once its Newton step is
+    below ``step_tolerance * length_scale``; that step is still applied, so the final error
+    is of the order of its square.
 
     Args:
         coefficients: Shape ``(n, q + 1)``, increasing powers.
@@ -111,39 +118,30 @@ def solve_line_polynomials(
         step_tolerance: Relative step size that counts as converged.
 
     Returns:
-        ``(d, converged, residual)``, each of shape ``(n,)``.
+        ``(d, converged, residual)``, each of shape ``(n,)`` (signed residual
+        :math:`g(d) - \text{target}`).
     """
-    n, q1 = coefficients.shape
-    d = np.zeros(n)
-    converged = np.zeros(n, dtype=bool)
-    residual = coefficients[:, 0] - target
-    work = np.flatnonzero(residual != 0.0)
-    converged[residual == 0.0] = True
-    for _ in range(max_iterations):
-        if work.size == 0:
-            break
-        c = coefficients[work]
-        dw = d[work]
+    q1 = coefficients.shape[1]
+
+    def evaluate(
+        d: npt.NDArray[np.float64], points: npt.NDArray[np.intp]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        c = coefficients[points]
         value = c[:, q1 - 1].copy()
-        slope = np.zeros(work.size)
+        slope = np.zeros(points.size)
         for m in range(q1 - 2, -1, -1):
-            slope = slope * dw + value
-            value = value * dw + c[:, m]
-        g = value - target[work]
-        residual[work] = g
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = -g / slope
-        finite = np.isfinite(step)
-        d[work[finite]] += step[finite]
-        done = finite & (np.abs(step) <= step_tolerance * length_scale[work])
-        converged[work[done]] = True
-        work = work[finite & ~done]
-    c = coefficients
-    value = np.zeros(n)
-    for m in range(q1 - 1, -1, -1):
-        value = value * d + c[:, m]
-    residual = value - target
-    return d, converged, residual
+            slope = slope * d + value
+            value = value * d + c[:, m]
+        return value - target[points], slope
+
+    result = batched_newton(
+        evaluate,
+        np.zeros(coefficients.shape[0]),
+        max_iterations=max_iterations,
+        step_tolerance=step_tolerance,
+        scale=length_scale,
+    )
+    return result.solution, result.converged, result.residual
 
 
 def solve_distance_reference(
@@ -213,3 +211,49 @@ def raise_on_failure(
         )
     gathered = comm.allgather(entries)
     raise DistanceNewtonError([e for rank in gathered for e in rank][:6], total)
+
+
+def clamp_distances(
+    comm: MPI.Comm,
+    distances: npt.NDArray[np.float64],
+    converged: npt.NDArray[np.bool_],
+    search_norm: npt.NDArray[np.float64],
+    cell_size: npt.NDArray[np.float64],
+    alpha: float,
+) -> tuple[npt.NDArray[np.float64], int]:
+    r"""Distance limiter: clamp :math:`|d_{h,i} G_{h,i}| \le \alpha_0 h_T` (``def_dhi``).
+
+    Like ngsxfem's ``threshold``: where the Newton solve converged to a distance with
+    :math:`|d\,G| > \alpha_0 h_T`, :math:`d` is scaled back to
+    :math:`\operatorname{sign}(d)\,\alpha_0 h_T / |G|`; where it did not converge, the last
+    iterate is clamped the same way (0 if it is not finite). Collective: the returned count
+    is summed over ``comm``, and every rank warns (``UserWarning``) when it is positive.
+
+    Args:
+        comm: Communicator of the mesh.
+        distances: :math:`d_{h,i}`, shape ``(T, nc, nn)``.
+        converged: Newton convergence, shape ``(T, nc, nn)``.
+        search_norm: :math:`|G_{h,i}|`, shape ``(T, nc, nn)``.
+        cell_size: :math:`h_T`, broadcastable to ``(T, nc, nn)``.
+        alpha: :math:`\alpha_0 > 0`.
+
+    Returns:
+        ``(clamped distances, number of clamped nodes over all ranks)``.
+    """
+    d = np.where(np.isfinite(distances), distances, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        limit = np.where(search_norm > 0, alpha * cell_size / search_norm, 0.0)
+    too_far = ~(np.abs(d) <= limit)
+    clamp = too_far | ~converged
+    d = np.where(clamp, np.clip(d, -limit, limit), d)
+    total = int(comm.allreduce(int(np.count_nonzero(clamp)), op=MPI.SUM))
+    if total > 0:
+        warnings.warn(
+            f"distance limiter clamped |d G| to alpha_0 h = {alpha:g} h at {total} node(s) "
+            f"({int(comm.allreduce(int(np.count_nonzero(~converged)), op=MPI.SUM))} of them "
+            "without Newton convergence); the geometry is under-resolved there: refine the "
+            "mesh or the time step for full accuracy",
+            UserWarning,
+            stacklevel=4,
+        )
+    return d, total

@@ -10,14 +10,17 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._newton import batched_newton
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.blending import FEBlending
 from dolfinx_st.geometry.levelset import evaluate_levelset
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.reference_geometry import interface_pieces
+from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.geometry.space import BackgroundSpace
 
 __all__ = [
+    "IdealDistanceError",
     "SpaceTimeCallable",
     "eoc",
     "evaluate_vector_field",
@@ -26,7 +29,6 @@ __all__ = [
     "mapping_errors",
     "slab_time_samples",
 ]
-
 
 
 def eoc(errors: npt.ArrayLike, sizes: npt.ArrayLike) -> npt.NDArray[np.float64]:
@@ -50,8 +52,8 @@ def slab_time_samples(time_degree: int, num_gauss: int | None = None) -> npt.NDA
         Sorted reference times in [0, 1].
     """
     n = time_degree + 2 if num_gauss is None else num_gauss
-    g, _ = np.polynomial.legendre.leggauss(n)
-    return np.concatenate([[0.0], 0.5 * (g + 1.0), [1.0]])
+    g, _ = gauss_legendre(n)
+    return np.concatenate([[0.0], g, [1.0]])
 
 
 def evaluate_vector_field(
@@ -103,7 +105,6 @@ def _geometry_error_local(
     space = mapping.space
     slab = mapping.current_slab()
     phi_h = mapping.levelset
-    assert phi_h is not None
     taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
     rule_points, _ = _interface_rule(space.tdim, quadrature_degree or 2 * space.degree)
     owned = np.arange(space.num_owned_cells)
@@ -148,6 +149,27 @@ def _gradient(
     return grads
 
 
+class IdealDistanceError(RuntimeError):
+    r"""Newton for the ideal distance :math:`d` of eq. ``ddef`` did not converge.
+
+    Raised on every rank by :func:`mapping_errors` (by :func:`ideal_distance` on the
+    calling rank). ``num_failed`` is the number of failing points, ``worst_residual`` the
+    largest :math:`|\phi(x + dG, t) - \text{target}|` among them.
+    """
+
+    def __init__(self, num_failed: int, worst_residual: float, t: float):
+        """Build the message."""
+        self.num_failed = int(num_failed)
+        self.worst_residual = float(worst_residual)
+        self.t = float(t)
+        super().__init__(
+            f"ideal distance Newton (eq. ddef) did not converge at {num_failed} point(s) "
+            f"at t = {t:g} (largest residual {worst_residual:.3e}): the exact level set has "
+            "a vanishing gradient or the points lie too far from the interface; pass the "
+            "exact gradient, raise max_iterations, or refine the mesh"
+        )
+
+
 def ideal_distance(
     levelset: SpaceTimeCallable,
     gradient: SpaceTimeCallable | None,
@@ -157,11 +179,13 @@ def ideal_distance(
     *,
     max_iterations: int = 30,
     tolerance: float = 1e-14,
+    raise_on_failure: bool = True,
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     r"""Ideal distance :math:`d(x,t)` of eq. ``ddef`` with :math:`G = \nabla\phi(x,t)`.
 
-    Solves :math:`\phi(x + d\,G(x,t), t) = \text{target}` by Newton from :math:`d = 0`
-    (finite differences for :math:`\nabla\phi` if ``gradient`` is None).
+    Solves :math:`\phi(x + d\,G(x,t), t) = \text{target}` by
+    :func:`~dolfinx_st._newton.batched_newton` from :math:`d = 0` (finite differences for
+    :math:`\nabla\phi` if ``gradient`` is None), and checks its convergence.
 
     Args:
         levelset: Exact ``phi(x, t)``.
@@ -171,23 +195,39 @@ def ideal_distance(
         target: :math:`(1-b)\phi^{lin} + b\phi`, shape ``(n,)``.
         max_iterations: Newton iterations.
         tolerance: Absolute step tolerance.
+        raise_on_failure: Raise :class:`IdealDistanceError` if a point did not converge
+            (else its last iterate is returned; NaN where the iteration broke down).
 
     Returns:
         ``(d, G)`` of shapes ``(n,)`` and ``(n, gdim)``; :math:`\Psi = x + dG`.
+
+    Raises:
+        IdealDistanceError: Some point did not converge (on this rank only: it is local).
     """
     gdim = points.shape[1]
     direction = _gradient(levelset, gradient, points, t, gdim)
-    d = np.zeros(points.shape[0])
-    work = np.arange(points.shape[0])
-    for _ in range(max_iterations):
-        if work.size == 0:
-            break
-        y = points[work] + d[work, None] * direction[work]
-        g = evaluate_levelset(levelset, y, t) - target[work]
-        slope = np.einsum("ng,ng->n", _gradient(levelset, gradient, y, t, gdim), direction[work])
-        step = -g / slope
-        d[work] += step
-        work = work[np.abs(step) > tolerance]
+
+    def evaluate(
+        d: npt.NDArray[np.float64], active: npt.NDArray[np.intp]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        y = points[active] + d[:, None] * direction[active]
+        g = evaluate_levelset(levelset, y, t) - target[active]
+        slope = np.einsum("ng,ng->n", _gradient(levelset, gradient, y, t, gdim), direction[active])
+        return g, slope
+
+    result = batched_newton(
+        evaluate,
+        np.zeros(points.shape[0]),
+        max_iterations=max_iterations,
+        step_tolerance=tolerance,
+    )
+    d = result.solution
+    if not np.all(result.converged):
+        failed = ~result.converged
+        if raise_on_failure:
+            worst = np.nanmax(np.where(failed, result.residual_norm, -np.inf))
+            raise IdealDistanceError(int(failed.sum()), float(worst), t)
+        d = np.where(failed & ~np.isfinite(result.residual_norm), np.nan, d)
     return d, direction
 
 
@@ -203,7 +243,6 @@ def _mapping_errors_local(
     space = mapping.space
     slab = mapping.current_slab()
     phi_h = mapping.levelset
-    assert phi_h is not None
     taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
     celltype = getattr(basix.CellType, space.mesh.topology.cell_type.name)
     ref, _ = basix.make_quadrature(celltype, quadrature_degree or space.degree + 1)
@@ -212,8 +251,8 @@ def _mapping_errors_local(
     if cells.size:
         # D_i and grad D_i at the fixed reference points of every active cell, once per slab
         tab = space.element.tabulate(1, ref)[..., 0]  # (1 + tdim, nq, ndofs)
-        stacked = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
-        local = stacked[:, space.cell_dofs[cells]]  # (T, nc, ndofs, gdim)
+        # (T, nc, ndofs, gdim)
+        local = mapping.geometry.deformation_values[:, space.cell_dofs[cells]]
         values = np.einsum("qk,tckg->tcqg", tab[0], local, optimize=True)
         grad_ref = np.einsum("aqk,tckg->tcqga", tab[1:], local, optimize=True)
         grads = np.einsum(
@@ -245,15 +284,28 @@ def _mapping_errors_local(
 
 
 def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
-    """Run a local computation; if it raises ValueError on one rank, raise on every rank."""
+    """Run a local computation; if it raises on one rank, raise the same error on every rank.
+
+    Catches ``ValueError`` (non-finite level set values) and :class:`IdealDistanceError`
+    (failures summed over the ranks, the largest residual).
+    """
+    value: T | None = None
+    message: str | None = None
+    ideal: tuple[int, float, float] | None = None
     try:
-        value: T | None = compute()
-        message = None
-    except ValueError as error:
-        value, message = None, str(error)
+        value = compute()
+    except ValueError as exc:
+        message = str(exc)
+    except IdealDistanceError as exc:
+        ideal = (exc.num_failed, exc.worst_residual, exc.t)
     messages = [m for m in comm.allgather(message) if m is not None]
     if messages:
         raise ValueError(messages[0])
+    failures = [f for f in comm.allgather(ideal) if f is not None]
+    if failures:
+        raise IdealDistanceError(
+            sum(f[0] for f in failures), max(f[1] for f in failures), failures[0][2]
+        )
     assert value is not None
     return value
 
@@ -316,6 +368,8 @@ def mapping_errors(
 
     Raises:
         ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
+        IdealDistanceError: The Newton solve for :math:`\Psi` failed on some rank (raised
+            on every rank).
     """
     comm = mapping.mesh.comm
     local = _on_every_rank(

@@ -17,7 +17,6 @@ from dolfinx_st.geometry.space import BackgroundSpace
 __all__ = ["SpaceTimeCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
 
 
-
 def evaluate_levelset(
     levelset: SpaceTimeCallable,
     points: npt.NDArray[np.float64],

@@ -2,18 +2,20 @@ r"""Space-time mapping :math:`\Theta_h = \mathrm{id} + \sum_i \ell_i(t) D_i` (``
 
 from __future__ import annotations
 
-import time
+from dataclasses import dataclass, field
 from typing import Literal
 
 import dolfinx
 import numpy as np
 import numpy.typing as npt
 from dolfinx import fem
+from dolfinx.common import Timer
 
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.distance import (
+    clamp_distances,
     line_polynomial_coefficients,
     raise_on_failure,
     solve_line_polynomials,
@@ -24,23 +26,76 @@ from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 
-__all__ = ["IdentityMapping", "SpaceTimeMapping"]
+__all__ = ["IdentityMapping", "SlabGeometry", "SpaceTimeMapping"]
+
+_NOT_UPDATED = "call mapping.update(levelset, slab) first"
+
+
+def _seconds(name: str) -> Timer:
+    """A named dolfinx Timer (it also appears in ``dolfinx.common.list_timings``)."""
+    return Timer(f"dolfinx_st: mapping {name}")
+
+
+@dataclass(frozen=True)
+class SlabGeometry:
+    r"""The geometry of one slab :math:`I_n`, built by :meth:`SpaceTimeMapping.update`.
+
+    Attributes:
+        slab: The time slab :math:`I_n`.
+        levelset: :math:`\phi_h` and :math:`\phi^{lin}` (eq. ``eq:decomp_phi_h``).
+        cut_cells: Cells cut in the slab (:math:`\mathcal{T}^\Gamma_{b1}`), mask over the
+            local cells (owned and ghost), shape ``(num_cells,)``.
+        inside_cells: Cells meeting :math:`\Omega^{lin}(t)` for some :math:`t`, shape
+            ``(num_cells,)``.
+        active_cells: Cells of the blending where :math:`\Theta_h` is built
+            (:math:`\mathcal{T}^\Gamma_{b1}` or :math:`\mathcal{T}^\Gamma_{b2}`), shape
+            ``(num_cells,)``.
+        owned_active_cells: Local indices of the owned active cells, shape ``(m,)``.
+        deformation: :math:`D_i = \Theta_h(\cdot, t_i) - \mathrm{id}`, one vector P^{q_s}
+            Function per time node (``eq:def:ThehG``), length ``q_t + 1``.
+        deformation_values: The same dof values stacked, shape ``(q_t + 1, num_dofs, gdim)``
+            (ghosts included).
+        distance_values: :math:`d_{h,i}` of eq. ``def_dhi`` per time node, owned active
+            cell and P^{q_s} node, shape ``(q_t + 1, m, num_nodes)``.
+        timings: Seconds per stage on this rank (``levelset``, ``active_cells``,
+            ``search_direction``, ``distance``, ``averaging``).
+        num_distance_solves: Distance Newton solves on this rank.
+        num_clamped_nodes: Nodes whose :math:`|d_{h,i} G_{h,i}|` the distance limiter
+            clamped to :math:`\alpha_0 h_T`, summed over all ranks (0 without limiter).
+    """
+
+    slab: TimeSlab
+    levelset: SpaceTimeLevelSet
+    cut_cells: npt.NDArray[np.bool_]
+    inside_cells: npt.NDArray[np.bool_]
+    active_cells: npt.NDArray[np.bool_]
+    owned_active_cells: npt.NDArray[np.int32]
+    deformation: tuple[fem.Function, ...]
+    deformation_values: npt.NDArray[np.float64] = field(repr=False)
+    distance_values: npt.NDArray[np.float64] = field(repr=False)
+    timings: dict[str, float] = field(default_factory=dict)
+    num_distance_solves: int = 0
+    num_clamped_nodes: int = 0
 
 
 class SpaceTimeMapping:
     r"""Discrete space-time mapping :math:`\Theta_h` of one slab, for FE or smooth blending.
 
-    Construction per slab (SPEC §1–§5): :math:`\phi_h`, :math:`\phi^{lin}` (eq.
-    ``eq:decomp_phi_h``); the active cells :math:`\mathcal{T}^\Gamma` of the blending; the
-    search direction :math:`G_{h,i}` (``def:Ghi``); the distances :math:`d_{h,i}` per cell
-    and node (``def_dhi``); :math:`\Psi^\Gamma_{h,i} = x + d_{h,i}G_{h,i}` per cell; its
-    Oswald average :math:`\Theta^\Gamma_{h,i} = P_h^\Gamma\Psi^\Gamma_{h,i}`
+    Construction per slab (Sections ``sec:levelset_geometry`` to ``sec:global_mappings``):
+    :math:`\phi_h`, :math:`\phi^{lin}` (eq. ``eq:decomp_phi_h``); the active cells
+    :math:`\mathcal{T}^\Gamma` of the blending (Section ``sec:blendings``); the search
+    direction :math:`G_{h,i}` (``def:Ghi``); the distances :math:`d_{h,i}` per cell and node
+    (``def_dhi``); :math:`\Psi^\Gamma_{h,i} = x + d_{h,i}G_{h,i}` per cell
+    (``eq:def:PsihG``); its Oswald average :math:`\Theta^\Gamma_{h,i} = P_h^\Gamma\Psi^\Gamma_{h,i}`
     (``eq:def:ThehG``); and the extension (``E2_intro_eq``, ``eq:intro_Psi_FE_blend``): the
     displacement :math:`D_i = \Theta_{h,i} - \mathrm{id}` keeps its values on dofs of active
     cells; for FE blending it is extended into the neighbour layer by
     :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer` (Bernstein–Bézier
-    coefficients off the shared sub-simplices set to zero) and is zero beyond. Each :math:`D_i` is a
-    vector P^{q_s} dolfinx Function.
+    coefficients off the shared sub-simplices set to zero) and is zero beyond. Each
+    :math:`D_i` is a vector P^{q_s} dolfinx Function.
+
+    :meth:`update` stores everything of one slab in one frozen :class:`SlabGeometry`
+    (:attr:`geometry`); the attributes ``slab``, ``levelset``, ``cut_cells``, ... read it.
 
     Args:
         mesh: Affine simplicial background mesh.
@@ -50,8 +105,14 @@ class SpaceTimeMapping:
         search_direction: ``"averaged"`` (:math:`P_h^\Gamma\nabla\phi_{h,i}`) or
             ``"cellwise"`` (:math:`\nabla\phi_{h,i}|_T`).
         max_distance_ratio: :math:`\alpha_0`: a node with :math:`|d\,G| > \alpha_0 h_T`
-            is an error.
+            is an error (:class:`DistanceNewtonError`) unless ``distance_limiter`` is set.
         max_newton_iterations: Newton iteration limit per node.
+        distance_limiter: Opt-in limiter :math:`\alpha_0` (like ngsxfem's threshold): a node
+            whose Newton fails or whose :math:`|d_{h,i} G_{h,i}|` exceeds
+            :math:`\alpha_0 h_T` gets :math:`d_{h,i}` clamped to
+            :math:`\pm\alpha_0 h_T / |G_{h,i}|` (0 if Newton failed) instead of raising;
+            the count is :attr:`SlabGeometry.num_clamped_nodes` and a ``UserWarning`` names
+            it. None (default): no limiter.
 
     Example:
         >>> mapping = SpaceTimeMapping(mesh, 2, 2, blending=SmoothBlending(0.1, 4))
@@ -69,6 +130,7 @@ class SpaceTimeMapping:
         search_direction: Literal["averaged", "cellwise"] = "averaged",
         max_distance_ratio: float = 0.5,
         max_newton_iterations: int = 20,
+        distance_limiter: float | None = None,
     ):
         """Set up the spaces; call :meth:`update` for each slab."""
         if int(time_degree) != time_degree or time_degree < 1:
@@ -79,18 +141,16 @@ class SpaceTimeMapping:
             )
         if not max_distance_ratio > 0:
             raise ValueError(f"max_distance_ratio must be > 0, got {max_distance_ratio}")
+        if distance_limiter is not None and not distance_limiter > 0:
+            raise ValueError(f"distance_limiter alpha_0 must be > 0, got {distance_limiter}")
         self.space = BackgroundSpace(mesh, degree)
         self.time_degree = int(time_degree)
         self.blending = FEBlending() if blending is None else blending
         self.search_direction = search_direction
         self.max_distance_ratio = float(max_distance_ratio)
         self.max_newton_iterations = int(max_newton_iterations)
-        self.slab: TimeSlab | None = None
-        self.levelset: SpaceTimeLevelSet | None = None
-        self.deformation: list[fem.Function] = []
-        self.timings: dict[str, float] = {}
-        self._search_direction_seconds = 0.0
-        self.num_distance_solves = 0
+        self.distance_limiter = None if distance_limiter is None else float(distance_limiter)
+        self._geometry: SlabGeometry | None = None
 
     @property
     def mesh(self) -> dolfinx.mesh.Mesh:
@@ -102,11 +162,76 @@ class SpaceTimeMapping:
         r"""Spatial order :math:`q_s`."""
         return self.space.degree
 
+    @property
+    def geometry(self) -> SlabGeometry:
+        """The :class:`SlabGeometry` of the last :meth:`update` (RuntimeError before)."""
+        if self._geometry is None:
+            raise RuntimeError(_NOT_UPDATED)
+        return self._geometry
+
+    @property
+    def is_updated(self) -> bool:
+        """Whether :meth:`update` has run at least once."""
+        return self._geometry is not None
+
+    @property
+    def slab(self) -> TimeSlab:
+        """The current slab :math:`I_n`."""
+        return self.geometry.slab
+
+    @property
+    def levelset(self) -> SpaceTimeLevelSet:
+        r"""The current :math:`\phi_h` (eq. ``eq:decomp_phi_h``)."""
+        return self.geometry.levelset
+
+    @property
+    def cut_cells(self) -> npt.NDArray[np.bool_]:
+        """Mask of the cells cut in the slab, shape ``(num_cells,)``."""
+        return self.geometry.cut_cells
+
+    @property
+    def inside_cells(self) -> npt.NDArray[np.bool_]:
+        r"""Mask of the cells meeting :math:`\Omega^{lin}(t)` in the slab."""
+        return self.geometry.inside_cells
+
+    @property
+    def active_cells(self) -> npt.NDArray[np.bool_]:
+        """Mask of the active cells of the blending, shape ``(num_cells,)``."""
+        return self.geometry.active_cells
+
+    @property
+    def owned_active_cells(self) -> npt.NDArray[np.int32]:
+        """Local indices of the owned active cells."""
+        return self.geometry.owned_active_cells
+
+    @property
+    def deformation(self) -> list[fem.Function]:
+        r""":math:`D_i = \Theta_h(\cdot, t_i) - \mathrm{id}`, one vector Function per time node."""
+        return list(self.geometry.deformation)
+
+    @property
+    def distance_values(self) -> npt.NDArray[np.float64]:
+        r""":math:`d_{h,i}`, shape ``(q_t + 1, num_owned_active, num_nodes)``."""
+        return self.geometry.distance_values
+
+    @property
+    def timings(self) -> dict[str, float]:
+        """Seconds per stage of the last update on this rank."""
+        return self.geometry.timings
+
+    @property
+    def num_distance_solves(self) -> int:
+        """Distance solves of the last update on this rank."""
+        return self.geometry.num_distance_solves
+
+    @property
+    def num_clamped_nodes(self) -> int:
+        """Nodes clamped by the distance limiter in the last update (all ranks)."""
+        return self.geometry.num_clamped_nodes
+
     def current_slab(self) -> TimeSlab:
         """The slab of the last :meth:`update` (RuntimeError before the first one)."""
-        if self.slab is None:
-            raise RuntimeError("call SpaceTimeMapping.update(levelset, slab) first")
-        return self.slab
+        return self.geometry.slab
 
     def update(self, levelset: SpaceTimeCallable, slab: TimeSlab) -> SpaceTimeMapping:
         r"""Build :math:`\Theta_h` on ``slab`` for the level set ``phi(x, t)``.
@@ -116,7 +241,7 @@ class SpaceTimeMapping:
             slab: Time slab; its ``time_degree`` must equal :math:`q_t` of the mapping.
 
         Returns:
-            ``self``.
+            ``self``, with :attr:`geometry` the new :class:`SlabGeometry`.
 
         Raises:
             ValueError: NaN from ``phi`` or a slab of the wrong degree (every rank).
@@ -128,54 +253,62 @@ class SpaceTimeMapping:
             )
         space = self.space
         timings: dict[str, float] = {}
-        tic = time.perf_counter()
-        phi = SpaceTimeLevelSet(space, levelset, slab)
-        timings["levelset"] = time.perf_counter() - tic
+        with _seconds("levelset") as timer:
+            phi = SpaceTimeLevelSet(space, levelset, slab)
+        timings["levelset"] = timer.elapsed().total_seconds()
 
-        tic = time.perf_counter()
-        cut, inside = classify_cells(phi)
-        if isinstance(self.blending, FEBlending):
-            active = cut
-            dof_blending = None
-        else:
-            dof_blending = self.blending(phi.nodal_values)  # b_i at the P^{q_s} nodes
-            near = np.any(dof_blending < 1.0, axis=0)
-            active = cut | np.any(near[space.cell_dofs], axis=1)
-        self.cut_cells = cut
-        self.inside_cells = inside
-        self.active_cells = active
-        owned_active = np.flatnonzero(active[: space.num_owned_cells]).astype(np.int32)
-        timings["active_cells"] = time.perf_counter() - tic
+        with _seconds("active cells") as timer:
+            cut, inside = classify_cells(phi)
+            if isinstance(self.blending, FEBlending):
+                active = cut
+                dof_blending = None
+            else:
+                dof_blending = self.blending(phi.nodal_values)  # b_i at the P^{q_s} nodes
+                near = np.any(dof_blending < 1.0, axis=0)
+                active = cut | np.any(near[space.cell_dofs], axis=1)
+            owned_active = np.flatnonzero(active[: space.num_owned_cells]).astype(np.int32)
+        timings["active_cells"] = timer.elapsed().total_seconds()
 
-        tic = time.perf_counter()
-        displacement, search = self._cell_displacements(phi, owned_active, dof_blending)
+        with _seconds("distance") as timer:
+            displacement, distances, search_seconds, clamped = self._cell_displacements(
+                phi, owned_active, dof_blending
+            )
         # the Oswald average of the gradients (G_{h,i}) is O(dofs of the mesh) per slab;
         # "distance" is the kernel: Taylor coefficients along G and the Newton solves
-        timings["search_direction"] = self._search_direction_seconds
-        timings["distance"] = time.perf_counter() - tic - self._search_direction_seconds
+        timings["search_direction"] = search_seconds
+        timings["distance"] = timer.elapsed().total_seconds() - search_seconds
 
-        tic = time.perf_counter()
-        nt, nc, nn, gdim = displacement.shape
-        stacked = displacement.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
-        averaged, count = oswald_average(
-            space.dof_index_map, space.cell_dofs[owned_active], stacked
+        with _seconds("averaging") as timer:
+            nt, nc, nn, gdim = displacement.shape
+            stacked = displacement.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
+            averaged, count = oswald_average(
+                space.dof_index_map, space.cell_dofs[owned_active], stacked
+            )
+            if isinstance(self.blending, FEBlending):
+                averaged = extend_into_neighbour_layer(space, averaged, count > 0, active)
+            values = np.ascontiguousarray(averaged.reshape(-1, nt, gdim).transpose(1, 0, 2))
+            values.flags.writeable = False
+            deformation = []
+            for i in range(nt):
+                f = fem.Function(space.vector_space, name=f"deformation_{i}")
+                f.x.array[:] = values[i].ravel()
+                deformation.append(f)
+        timings["averaging"] = timer.elapsed().total_seconds()
+
+        self._geometry = SlabGeometry(
+            slab=slab,
+            levelset=phi,
+            cut_cells=cut,
+            inside_cells=inside,
+            active_cells=active,
+            owned_active_cells=owned_active,
+            deformation=tuple(deformation),
+            deformation_values=values,
+            distance_values=distances,
+            timings=timings,
+            num_distance_solves=nt * nc * nn,
+            num_clamped_nodes=clamped,
         )
-        if isinstance(self.blending, FEBlending):
-            averaged = extend_into_neighbour_layer(space, averaged, count > 0, active)
-        averaged = averaged.reshape(-1, nt, gdim)
-        self.deformation = []
-        for i in range(nt):
-            f = fem.Function(space.vector_space, name=f"deformation_{i}")
-            f.x.array[:] = averaged[:, i, :].ravel()
-            self.deformation.append(f)
-        self.search_direction_values = search
-        timings["averaging"] = time.perf_counter() - tic
-
-        self.slab = slab
-        self.levelset = phi
-        self.owned_active_cells = owned_active
-        self.timings = timings
-        self.num_distance_solves = nt * nc * nn
         return self
 
     def _cell_displacements(
@@ -183,11 +316,13 @@ class SpaceTimeMapping:
         phi: SpaceTimeLevelSet,
         cells: npt.NDArray[np.int32],
         dof_blending: npt.NDArray[np.float64] | None,
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        r"""Per-cell :math:`d_{h,i}G_{h,i}` at the P^{q_s} nodes of ``cells``.
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
+        r"""Per-cell :math:`d_{h,i}G_{h,i}` at the P^{q_s} nodes of ``cells`` (``def_dhi``).
 
         Returns:
-            ``(displacement, search_direction)``, both of shape ``(T, nc, nn, gdim)``.
+            ``(displacement, distances, search_direction_seconds, num_clamped)``: shapes
+            ``(T, nc, nn, gdim)`` and ``(T, nc, nn)``, the seconds of the search direction
+            :math:`G_{h,i}` and the number of nodes the limiter clamped (all ranks).
         """
         space = self.space
         tdim, gdim = space.tdim, space.gdim
@@ -200,16 +335,16 @@ class SpaceTimeMapping:
         inv_jac = space.inverse_jacobians[cells]  # (nc, tdim, gdim)
         grad_ref = derivs[..., 1 : tdim + 1]
         gradient = np.einsum("ckg,tcjk->tcjg", inv_jac, grad_ref)  # J^{-T} grad_ref
-        tic = time.perf_counter()
-        if self.search_direction == "averaged":
-            stacked = gradient.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
-            averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[cells], stacked)
-            search = (
-                averaged[space.cell_dofs[cells]].reshape(nc, nn, nt, gdim).transpose(2, 0, 1, 3)
-            )
-        else:
-            search = gradient
-        self._search_direction_seconds = time.perf_counter() - tic
+        with _seconds("search direction") as timer:
+            if self.search_direction == "averaged":
+                stacked = gradient.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
+                averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[cells], stacked)
+                search = (
+                    averaged[space.cell_dofs[cells]].reshape(nc, nn, nt, gdim).transpose(2, 0, 1, 3)
+                )
+            else:
+                search = gradient
+        search_seconds = timer.elapsed().total_seconds()
         direction_ref = np.einsum("ckg,tcjg->tcjk", inv_jac, search)
         vertex_values = phi.vertex_values[:, cells, :]  # (T, nc, tdim+1)
         linear = np.einsum("jv,tcv->tcj", space.node_barycentric, vertex_values)
@@ -234,16 +369,21 @@ class SpaceTimeMapping:
         )
         d = d.reshape(nt, nc, nn)
         ratio = np.abs(d) * search_norm / h
-        failed = ~converged.reshape(nt, nc, nn) | ~(ratio <= self.max_distance_ratio)
-        global_cells = self.mesh.topology.index_map(tdim).local_to_global(cells)
-        raise_on_failure(self.mesh.comm, failed, global_cells, residual.reshape(nt, nc, nn), ratio)
-        self.distance_values = d
-        return d[..., None] * search, search
+        converged = converged.reshape(nt, nc, nn)
+        comm = self.mesh.comm
+        if self.distance_limiter is None:
+            failed = ~converged | ~(ratio <= self.max_distance_ratio)
+            global_cells = self.mesh.topology.index_map(tdim).local_to_global(cells)
+            raise_on_failure(comm, failed, global_cells, residual.reshape(nt, nc, nn), ratio)
+            clamped = 0
+        else:
+            d, clamped = clamp_distances(comm, d, converged, search_norm, h, self.distance_limiter)
+        return d[..., None] * search, d, search_seconds, clamped
 
     def _combine(self, weights: npt.NDArray[np.float64], name: str) -> fem.Function:
         f = fem.Function(self.space.vector_space, name=name)
         f.x.array[:] = 0.0
-        for w, di in zip(weights, self.deformation, strict=True):
+        for w, di in zip(weights, self.geometry.deformation, strict=True):
             f.x.array[:] += w * di.x.array
         return f
 
@@ -268,8 +408,7 @@ class SpaceTimeMapping:
         r"""Dof values of :math:`D` at reference times ``tau``, shape ``(m, num_dofs, gdim)``."""
         slab = self.current_slab()
         basis = slab.basis(np.atleast_1d(np.asarray(tau, dtype=np.float64)))
-        stacked = np.stack([d.x.array.reshape(-1, self.space.gdim) for d in self.deformation])
-        return np.einsum("im,idg->mdg", basis, stacked)
+        return np.einsum("im,idg->mdg", basis, self.geometry.deformation_values)
 
     def deformed_mesh(self, t: float) -> dolfinx.mesh.Mesh:
         r"""The background mesh moved by :math:`\Theta_h(\cdot, t)`, with P^{q_s} geometry.
@@ -300,12 +439,11 @@ class IdentityMapping(SpaceTimeMapping):
         phi: SpaceTimeLevelSet,
         cells: npt.NDArray[np.int32],
         dof_blending: npt.NDArray[np.float64] | None,
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
         shape = (
             phi.slab.num_nodes,
             cells.size,
             self.space.reference_nodes.shape[0],
             self.space.gdim,
         )
-        self.distance_values = np.zeros(shape[:3])
-        return np.zeros(shape), np.zeros(shape)
+        return np.zeros(shape), np.zeros(shape[:3]), 0.0, 0

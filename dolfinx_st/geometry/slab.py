@@ -8,14 +8,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["TimeSlab", "gauss_lobatto_nodes", "roots_in_unit_interval", "time_slabs"]
+__all__ = [
+    "TimeSlab",
+    "gauss_legendre",
+    "gauss_lobatto_nodes",
+    "roots_in_unit_interval",
+    "time_slabs",
+]
 
 
 def gauss_lobatto_nodes(degree: int) -> npt.NDArray[np.float64]:
     r"""Gauss–Lobatto nodes on the reference time interval [0, 1].
 
     The nodes :math:`\tau_0 = 0 < \tau_1 < \dots < \tau_q = 1` contain both slab ends, so
-    that :math:`\Theta_h` at :math:`t_n` is a stored node value (SPEC §1).
+    that :math:`\Theta_h` at :math:`t_n` is a stored node value: they are the nodes
+    :math:`t_i` of the nodal time basis :math:`\ell_i` of eq. ``eq:decomp_phi_h``.
 
     Args:
         degree: Polynomial degree ``q_t >= 1``; ``q_t + 1`` nodes are returned.
@@ -29,6 +36,24 @@ def gauss_lobatto_nodes(degree: int) -> npt.NDArray[np.float64]:
     interior = np.sort(np.real(legendre.deriv().roots()))
     nodes = np.concatenate([[-1.0], interior, [1.0]])
     return 0.5 * (nodes + 1.0)
+
+
+def gauss_legendre(num_points: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Gauss–Legendre rule on the reference time interval [0, 1].
+
+    The one time rule of the package (time pieces of the space-time rules, interval facets
+    in 2D, the sample times of dist*): exact for polynomials of degree ``2 num_points - 1``.
+
+    Args:
+        num_points: Number of points ``n >= 1``.
+
+    Returns:
+        ``(points, weights)`` of shapes ``(n,)`` and ``(n,)``; the weights sum to 1.
+    """
+    if num_points < 1:
+        raise ValueError(f"a Gauss–Legendre rule needs >= 1 point, got {num_points}")
+    g, w = np.polynomial.legendre.leggauss(int(num_points))
+    return 0.5 * (g + 1.0), 0.5 * w
 
 
 def roots_in_unit_interval(
@@ -84,7 +109,8 @@ class TimeSlab:
 
     Reference time :math:`\tau \in [0, 1]` maps to physical time
     :math:`t = t_{n-1} + \tau \Delta t`. The time nodes are Gauss–Lobatto, so
-    :math:`t_0 = t_{n-1}` and :math:`t_{q_t} = t_n` (SPEC §1, eq. ``eq:decomp_phi_h``).
+    :math:`t_0 = t_{n-1}` and :math:`t_{q_t} = t_n` (the nodal basis of eq.
+    ``eq:decomp_phi_h``, Section ``sec:levelset_geometry``).
 
     Args:
         t_start: Start time :math:`t_{n-1}`.

@@ -91,8 +91,10 @@ class BackgroundSpace:
         self.dof_coordinates[self.vertex_dofs.ravel()] = self.cell_vertices.reshape(-1, gdim)
         self.jacobians = np.swapaxes(self.cell_vertices[:, 1:] - self.cell_vertices[:, :1], 1, 2)
         self.inverse_jacobians = np.linalg.inv(self.jacobians)
-        edges = self.cell_vertices[:, :, None, :] - self.cell_vertices[:, None, :, :]
-        self.cell_diameters = np.sqrt(np.max(np.sum(edges**2, axis=-1), axis=(1, 2)))
+        # h_T: the largest vertex distance, dolfinx's cell size (dolfinx.mesh.h in C++)
+        self.cell_diameters = dolfinx.cpp.mesh.h(
+            mesh._cpp_object, tdim, np.arange(self.num_cells, dtype=np.int32)
+        )
         self.node_barycentric = np.column_stack(
             [1.0 - self.reference_nodes.sum(axis=1), self.reference_nodes]
         )

@@ -10,26 +10,16 @@ and on the mapped interface (Nanson's formula)
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st.geometry.space import BackgroundSpace
-
-if TYPE_CHECKING:
-    pass
-
-from dolfinx_st.integration.rules import (
-    CellRule,
-    InterfaceRule,
-)
+from dolfinx_st.integration.rules import CellRule, InterfaceRule
 
 __all__ = [
     "map_interface_rule",
     "map_rule",
 ]
-
 
 
 def _mapped_jacobian(
@@ -177,4 +167,3 @@ def map_interface_rule(
     weights = np.array(rule.weights, dtype=np.float64)
     weights[index] *= np.abs(np.linalg.det(jac)) * np.linalg.norm(cofactor_normal, axis=-1)
     return x, weights
-

@@ -44,7 +44,6 @@ __all__ = [
 ]
 
 
-
 def evaluate_at_points(
     f: SpaceTimeCallable, points: npt.NDArray[np.float64], t: npt.NDArray[np.float64]
 ) -> npt.NDArray[np.float64]:
@@ -75,13 +74,11 @@ def _state(
     mapping: SpaceTimeMapping,
 ) -> tuple[SpaceTimeLevelSet, npt.NDArray[np.float64] | None, npt.NDArray[np.int32]]:
     """Level set, :math:`D_i` dofs ``(T, num_dofs, gdim)`` (None if zero) and owned cells."""
-    phi = mapping.levelset
-    if phi is None:
-        raise ValueError("call mapping.update(levelset, slab) before integrating")
+    geometry = mapping.geometry  # RuntimeError before the first update
     space = mapping.space
-    deformation = np.stack([d.x.array.reshape(-1, space.gdim) for d in mapping.deformation])
+    deformation = geometry.deformation_values
     owned = np.arange(space.num_owned_cells, dtype=np.int32)
-    return phi, (deformation if np.any(deformation) else None), owned
+    return geometry.levelset, (deformation if np.any(deformation) else None), owned
 
 
 def _basis(levelset: SpaceTimeLevelSet, rule: CellRule) -> npt.NDArray[np.float64]:

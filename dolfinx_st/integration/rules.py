@@ -1,4 +1,8 @@
-r"""Space-time quadrature on :math:`Q^{lin}` and on the mapped :math:`Q_h` (SPEC §6).
+r"""Space-time quadrature on :math:`Q^{lin}` and on the mapped :math:`Q_h`.
+
+The quadrature of Section "Space-Time isoparametric mapping" of the paper (iterated
+integrals in time and simplex subdivision on the reference configuration of
+:math:`I_h^1\phi_h`, following its reference HLP2022, Section 5).
 
 Per cell :math:`T \times I_n`: the slab is split at the roots of the vertex polynomials
 :math:`\tau \mapsto \phi^{lin}(v, \tau)` (where the topology of the cut changes), each piece
@@ -20,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import basix
 import numpy as np
@@ -28,12 +31,8 @@ import numpy.typing as npt
 
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.reference_geometry import interface_pieces
-from dolfinx_st.geometry.slab import roots_in_unit_interval
+from dolfinx_st.geometry.slab import gauss_legendre, roots_in_unit_interval
 from dolfinx_st.geometry.space import BackgroundSpace
-
-if TYPE_CHECKING:
-    pass
-
 
 __all__ = [
     "CellRule",
@@ -48,7 +47,6 @@ __all__ = [
     "spatial_rule_at",
     "time_pieces",
 ]
-
 
 
 @dataclass(frozen=True)
@@ -237,8 +235,16 @@ def cut_cell_rule(
 ) -> CellRule:
     r"""Space-time rule for :math:`Q^{lin} \cap (T \times I_n)` on the given cells.
 
-    Exact for polynomials of degree ``degree`` in space and ``2 time_points - 1`` in time
-    on each time piece; all weights are positive.
+    At every time point the spatial rule on :math:`T \cap \{\phi^{lin}(\cdot, t) < 0\}` is
+    exact for polynomials of degree ``degree``; all weights are positive. In time the
+    Gauss–Legendre rule of each piece is exact for polynomials of degree
+    ``2 time_points - 1`` in :math:`\tau` *only where* :math:`\nabla\phi^{lin}` *is constant
+    in time* on the cell (vertex differences :math:`\phi^{lin}(v_a, t) - \phi^{lin}(v_b, t)`
+    independent of :math:`t`): then the cut points on the edges move polynomially in time
+    and :math:`t \mapsto \int_{T \cap \Omega^{lin}(t)} p(x, t)\,dx` is a polynomial. In
+    general the cut points :math:`\phi^{lin}_a / (\phi^{lin}_a - \phi^{lin}_b)` are
+    rational in :math:`\tau`; the integral is smooth on each piece (the pieces end at the
+    topology changes) and the time rule converges at its order, but is not exact.
 
     Args:
         levelset: The slab's discrete level set (its vertex values define
@@ -257,8 +263,7 @@ def cut_cell_rule(
     vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
     n = cells.size
     start, length = time_pieces(vertex_values, slab.tau)  # (n, s)
-    g, gw = np.polynomial.legendre.leggauss(time_points)
-    g, gw = 0.5 * (g + 1.0), 0.5 * gw
+    g, gw = gauss_legendre(time_points)
     tau = start[:, :, None] + length[:, :, None] * g  # (n, s, nt)
     time_weights = length[:, :, None] * gw * slab.dt
     m = tau.shape[1] * tau.shape[2]
@@ -385,8 +390,8 @@ def full_cell_rule(
     Returns:
         The :class:`CellRule` (same reference points for every cell).
     """
-    g, gw = np.polynomial.legendre.leggauss(time_points)
-    g, gw = 0.5 * (g + 1.0), 0.5 * gw * dt
+    g, gw = gauss_legendre(time_points)
+    gw = gw * dt
     xi, xw = simplex_rule(space.tdim, degree)
     n = cells.size
     tau = np.repeat(g, xw.size)
@@ -414,8 +419,8 @@ def restrict_rule(rule: CellRule, keep: npt.NDArray[np.bool_]) -> CellRule:
 def _facet_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Positive rule on the reference interval (2D) or triangle (3D), weights summing to 1."""
     if tdim == 2:
-        g, gw = np.polynomial.legendre.leggauss(max(degree, 0) // 2 + 1)
-        return 0.5 * (g[:, None] + 1.0), 0.5 * gw
+        g, gw = gauss_legendre(max(degree, 0) // 2 + 1)
+        return g[:, None], gw
     xi, xw = simplex_rule(2, degree)
     return xi, xw / xw.sum()
 
@@ -500,8 +505,7 @@ def interface_rule(
     vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
     n = cells.size
     start, length = time_pieces(vertex_values, slab.tau)
-    g, gw = np.polynomial.legendre.leggauss(time_points)
-    g, gw = 0.5 * (g + 1.0), 0.5 * gw
+    g, gw = gauss_legendre(time_points)
     m = start.shape[1] * time_points
     tau = (start[:, :, None] + length[:, :, None] * g).reshape(n, m)
     time_weights = (length[:, :, None] * gw * slab.dt).reshape(n, m)
@@ -547,4 +551,3 @@ def interface_rule_at(
         weights=weights,
         normals=np.ascontiguousarray(normals),
     )
-

@@ -300,8 +300,60 @@ def test_integer_valued_float_time_degree(comm, blending) -> None:
 
 def test_update_before_use_raises(comm) -> None:
     mapping = SpaceTimeMapping(_square(comm), 2, 2)
-    with pytest.raises(RuntimeError):
+    assert not mapping.is_updated
+    with pytest.raises(RuntimeError, match=r"call mapping.update\(levelset, slab\) first"):
         mapping.deformation_at(0.0)
+    for name in (
+        "geometry",
+        "slab",
+        "levelset",
+        "cut_cells",
+        "inside_cells",
+        "active_cells",
+        "owned_active_cells",
+        "deformation",
+        "timings",
+        "num_distance_solves",
+    ):
+        with pytest.raises(RuntimeError, match="update"):
+            getattr(mapping, name)
+    for method in ("current_slab", "deformation_values_at", "deformed_mesh", "mapping_at"):
+        with pytest.raises(RuntimeError, match="update"):
+            getattr(mapping, method)(*([] if method == "current_slab" else [0.0]))
+
+
+@pytest.mark.parametrize("blending", BLENDINGS, ids=IDS)
+def test_slab_geometry_is_one_frozen_state(comm, blending) -> None:
+    """update() builds one SlabGeometry; the public attributes read it; a new update replaces it."""
+    import dataclasses
+
+    from dolfinx_st.geometry.mapping import SlabGeometry
+
+    mapping = SpaceTimeMapping(_square(comm), 2, 2, blending=blending)
+    slab = TimeSlab(0.0, 0.1, 2)
+    assert mapping.update(_circle, slab) is mapping
+    state = mapping.geometry
+    assert isinstance(state, SlabGeometry)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.slab = slab  # type: ignore[misc]
+    assert mapping.slab is slab and mapping.levelset is state.levelset
+    assert mapping.cut_cells is state.cut_cells and mapping.active_cells is state.active_cells
+    assert all(d is e for d, e in zip(mapping.deformation, state.deformation, strict=True))
+    # the stacked dof values are the Functions' values, bit for bit, and read-only
+    assert np.array_equal(state.deformation_values, _deformation(mapping))
+    assert not state.deformation_values.flags.writeable
+    assert state.num_clamped_nodes == 0
+    assert state.num_distance_solves == 3 * state.owned_active_cells.size * 6
+    assert set(state.timings) == {
+        "levelset",
+        "active_cells",
+        "search_direction",
+        "distance",
+        "averaging",
+    }
+    assert not hasattr(mapping, "search_direction_values")
+    mapping.update(_circle, TimeSlab(0.1, 0.2, 2))
+    assert mapping.geometry is not state and state.slab is slab  # the old state is untouched
 
 
 def test_bad_input_raises(comm) -> None:

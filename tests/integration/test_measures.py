@@ -184,5 +184,5 @@ def test_mapped_measures_mpi_equals_serial(comm, dim: int) -> None:
 
 def test_measure_requires_update(comm) -> None:
     mesh = create_box_mesh(comm, [0.0, 0.0], [1.0, 1.0], 0.5, kind="structured")
-    with pytest.raises(ValueError, match="update"):
+    with pytest.raises(RuntimeError, match="update"):
         spacetime_volume(SpaceTimeMapping(mesh, 1, 1))
