@@ -17,8 +17,11 @@ paper symbol                           where
 =====================================  ==========================================
 """
 
-# mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack).
-from mpi4py import MPI as _MPI  # noqa: F401  isort: skip
+# mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack);
+# check_environment does so and names the install command if the stack is missing.
+from dolfinx_st._version import __version__, check_environment  # isort: skip
+
+check_environment()
 
 from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
@@ -28,12 +31,10 @@ from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blen
 from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.errors import eoc, geometry_error, ideal_distance, mapping_errors
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
-from dolfinx_st.geometry.mapping import IdentityMapping, SpaceTimeMapping
+from dolfinx_st.geometry.mapping import IdentityMapping, SlabGeometry, SpaceTimeMapping
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
-
-__version__ = "0.1.0"
 
 __all__ = [
     "BackgroundSpace",
@@ -41,11 +42,14 @@ __all__ = [
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
+    "SlabGeometry",
     "SmoothBlending",
     "SpaceTimeLevelSet",
     "SpaceTimeMapping",
     "TimeSlab",
+    "__version__",
     "available_cases",
+    "check_environment",
     "classify_cells",
     "create_box_mesh",
     "eoc",

@@ -21,8 +21,8 @@ if [[ "${DOLFINX_ST_SYSTEM_DOLFINX:-0}" == 1 ]]; then
     step "system mode: $(python3 --version)"
     python3 -c "from mpi4py import MPI; import dolfinx" \
         || die "DOLFINX_ST_SYSTEM_DOLFINX=1 but python3 cannot import dolfinx"
-    step "pip install setuptools>=64"
-    python3 -m pip install -q "setuptools>=64"
+    step "pip install setuptools>=77"
+    python3 -m pip install -q "setuptools>=77"
     step "pip install --no-build-isolation -e .[test,demo]"
     python3 -m pip install -q --no-build-isolation -e ".[test,demo]"
     step "done"
@@ -75,8 +75,8 @@ step "pip install --upgrade pip"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 step "pip install dolfinx-solver-real"
 "$VENV/bin/python" -m pip install -q dolfinx-solver-real
-step "pip install -e .[test,demo]"
-"$VENV/bin/python" -m pip install -q -e ".[test,demo]"
+step "pip install -e .[test,demo,lint]"
+"$VENV/bin/python" -m pip install -q -e ".[test,demo,lint]"
 
 "$VENV/bin/python" -c "from mpi4py import MPI; import dolfinx, dolfinx_st" \
     || die "import check failed in $VENV"

@@ -1,0 +1,89 @@
+"""Packaging: one version, the dolfinx stack check and its install hint, the licence."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import pathlib
+import tomllib
+import types
+
+import pytest
+
+import dolfinx_st
+from dolfinx_st import _version
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_one_version_source() -> None:
+    assert dolfinx_st.__version__ == _version.__version__
+    assert importlib.metadata.version("dolfinx_st") == _version.__version__
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "version" not in project["project"] and "version" in project["project"]["dynamic"]
+    attr = project["tool"]["setuptools"]["dynamic"]["version"]["attr"]
+    assert attr == "dolfinx_st._version.__version__"
+
+
+def test_dependencies_resolve_from_wheels_and_wheel_extra() -> None:
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = {d.split(">")[0].split("<")[0].split("=")[0] for d in project["dependencies"]}
+    # fenics-dolfinx and petsc4py have no wheels pip can use here: never a hard dependency
+    assert not names & {"fenics-dolfinx", "dolfinx", "petsc4py", "dolfinx-solver-real"}
+    assert any(
+        d.startswith("dolfinx-solver-real") for d in project["optional-dependencies"]["wheel"]
+    )
+    assert "numba" not in project["optional-dependencies"]
+
+
+@pytest.mark.parametrize(
+    ("release", "ok"),
+    [
+        ("0.11.0", True),
+        ("0.11.0.post0", True),
+        ("0.11.3.dev0", True),
+        ("0.10.0", False),
+        ("0.12.0", False),
+        ("1.0.0", False),
+        ("garbage", False),
+    ],
+)
+def test_dolfinx_version_range(release: str, ok: bool) -> None:
+    def fake_import(name: str) -> types.ModuleType:
+        module = types.ModuleType(name)
+        module.__version__ = release  # type: ignore[attr-defined]
+        return module
+
+    if ok:
+        assert _version.check_environment(fake_import) == release
+    else:
+        with pytest.raises(ImportError, match="pip install dolfinx-solver-real") as info:
+            _version.check_environment(fake_import)
+        assert f"found dolfinx {release}" in str(info.value)
+        assert "conda-forge fenics-dolfinx=0.11" in str(info.value)
+
+
+@pytest.mark.parametrize("missing", ["mpi4py.MPI", "petsc4py", "dolfinx"])
+def test_missing_module_names_install_command(missing: str) -> None:
+    def fake_import(name: str) -> types.ModuleType:
+        if name == missing:
+            raise ModuleNotFoundError(f"No module named {name!r}")
+        return importlib.import_module(name)
+
+    with pytest.raises(ImportError, match="pip install dolfinx-solver-real") as info:
+        _version.check_environment(fake_import)
+    assert f"cannot import {missing.split('.')[0]}" in str(info.value)
+
+
+def test_real_stack_passes() -> None:
+    assert _version.check_environment().startswith("0.11")
+
+
+def test_licence_is_mit() -> None:
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "dolfinx_st developers" in text
+
+
+def test_dockerignore_keeps_venv_and_git_out() -> None:
+    entries = set((ROOT / ".dockerignore").read_text().split())
+    assert {".venv", ".git", "results", ".bench", "*.bp", "out_*"} <= entries
