@@ -196,7 +196,7 @@ def ideal_distance(
         max_iterations: Newton iterations.
         tolerance: Absolute step tolerance.
         raise_on_failure: Raise :class:`IdealDistanceError` if a point did not converge
-            (else its last iterate is returned; NaN where the iteration broke down).
+            (else :math:`d` is NaN there).
 
     Returns:
         ``(d, G)`` of shapes ``(n,)`` and ``(n, gdim)``; :math:`\Psi = x + dG`.
@@ -227,7 +227,7 @@ def ideal_distance(
         if raise_on_failure:
             worst = np.nanmax(np.where(failed, result.residual_norm, -np.inf))
             raise IdealDistanceError(int(failed.sum()), float(worst), t)
-        d = np.where(failed & ~np.isfinite(result.residual_norm), np.nan, d)
+        d = np.where(failed, np.nan, d)
     return d, direction
 
 

@@ -2,8 +2,11 @@ r"""Space-time mapping :math:`\Theta_h = \mathrm{id} + \sum_i \ell_i(t) D_i` (``
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Literal
+
+from mpi4py import MPI
 
 import dolfinx
 import numpy as np
@@ -34,6 +37,16 @@ _NOT_UPDATED = "call mapping.update(levelset, slab) first"
 def _seconds(name: str) -> Timer:
     """A named dolfinx Timer (it also appears in ``dolfinx.common.list_timings``)."""
     return Timer(f"dolfinx_st: mapping {name}")
+
+
+def _boundary_vertex_dofs(space: BackgroundSpace) -> npt.NDArray[np.int32]:
+    """Local P^{q_s} dofs at the vertices of the boundary facets (ghosts included)."""
+    mesh = space.mesh
+    tdim = space.tdim
+    mesh.topology.create_connectivity(tdim - 1, tdim)
+    facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
+    on_boundary = fem.locate_dofs_topological(space.scalar_space, tdim - 1, facets)
+    return np.intersect1d(on_boundary, space.vertex_dofs.ravel()).astype(np.int32)
 
 
 @dataclass(frozen=True)
@@ -113,6 +126,12 @@ class SpaceTimeMapping:
             :math:`\pm\alpha_0 h_T / |G_{h,i}|` (0 if Newton failed) instead of raising;
             the count is :attr:`SlabGeometry.num_clamped_nodes` and a ``UserWarning`` names
             it. None (default): no limiter.
+        outside_box: What to do when the domain :math:`\Omega^{lin}(t_i)` reaches the
+            boundary of the background mesh (:math:`\phi^{lin}_i < 0` at a vertex of a
+            boundary facet at some time node), so that the background box cuts it off:
+            ``"warn"`` (default, a ``UserWarning`` on every rank), ``"raise"`` (a
+            ``ValueError`` on every rank) or ``"ignore"`` (domains meant to meet the box
+            boundary, e.g. half-planes).
 
     Example:
         >>> mapping = SpaceTimeMapping(mesh, 2, 2, blending=SmoothBlending(0.1, 4))
@@ -131,6 +150,7 @@ class SpaceTimeMapping:
         max_distance_ratio: float = 0.5,
         max_newton_iterations: int = 20,
         distance_limiter: float | None = None,
+        outside_box: Literal["warn", "raise", "ignore"] = "warn",
     ):
         """Set up the spaces; call :meth:`update` for each slab."""
         if int(time_degree) != time_degree or time_degree < 1:
@@ -143,7 +163,13 @@ class SpaceTimeMapping:
             raise ValueError(f"max_distance_ratio must be > 0, got {max_distance_ratio}")
         if distance_limiter is not None and not distance_limiter > 0:
             raise ValueError(f"distance_limiter alpha_0 must be > 0, got {distance_limiter}")
+        if outside_box not in ("warn", "raise", "ignore"):
+            raise ValueError(
+                f"outside_box must be 'warn', 'raise' or 'ignore', got {outside_box!r}"
+            )
         self.space = BackgroundSpace(mesh, degree)
+        self.outside_box = outside_box
+        self._boundary_vertex_dofs = _boundary_vertex_dofs(self.space)
         self.time_degree = int(time_degree)
         self.blending = FEBlending() if blending is None else blending
         self.search_direction = search_direction
@@ -255,6 +281,7 @@ class SpaceTimeMapping:
         timings: dict[str, float] = {}
         with _seconds("levelset") as timer:
             phi = SpaceTimeLevelSet(space, levelset, slab)
+            self._check_inside_box(phi)
         timings["levelset"] = timer.elapsed().total_seconds()
 
         with _seconds("active cells") as timer:
@@ -310,6 +337,29 @@ class SpaceTimeMapping:
             num_clamped_nodes=clamped,
         )
         return self
+
+    def _check_inside_box(self, phi: SpaceTimeLevelSet) -> None:
+        r"""Act on :math:`\phi^{lin}_i < 0` at boundary vertices (collective, every rank)."""
+        if self.outside_box == "ignore":
+            return
+        values = phi.nodal_values[:, self._boundary_vertex_dofs]  # (T, nb)
+        local = np.count_nonzero(np.any(values < 0.0, axis=0))
+        first = np.flatnonzero(np.any(values < 0.0, axis=1))
+        comm = self.mesh.comm
+        total = int(comm.allreduce(int(local), op=MPI.SUM))  # vertices shared by ranks repeat
+        if total == 0:
+            return
+        node = int(comm.allreduce(int(first[0]) if first.size else phi.slab.num_nodes, MPI.MIN))
+        message = (
+            f"the domain leaves the background mesh: phi_lin < 0 at {total} boundary vertex "
+            f"dof(s) (counted per rank) at time node {node}, t = "
+            f"{float(phi.slab.time_nodes[node]):g}; the box cuts Omega_h(t) off there. "
+            "Enlarge the background box (BOX) or end the run earlier (T_END); pass "
+            "outside_box='ignore' if the domain is meant to meet the box boundary"
+        )
+        if self.outside_box == "raise":
+            raise ValueError(message)
+        warnings.warn(message, UserWarning, stacklevel=3)
 
     def _cell_displacements(
         self,
