@@ -8,9 +8,10 @@ from mpi4py import MPI
 
 import numpy as np
 import numpy.typing as npt
+import ufl
 from dolfinx import fem
 
-from dolfinx_st._typing import SpaceTimeCallable
+from dolfinx_st._typing import LevelSetInput, SpaceTimeCallable
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 
@@ -68,31 +69,109 @@ def raise_if_any(comm: MPI.Comm | None, bad: bool, name: str, t: float) -> None:
 class SpaceTimeLevelSet:
     r"""Discrete level set :math:`\phi_h(x,t) = \sum_i \ell_i(t) \phi_{h,i}(x)` on one slab.
 
-    :math:`\phi_{h,i} \in W_h^{q_s}` is the nodal interpolant of :math:`\phi(\cdot, t_i)`;
-    :math:`\phi^{lin}_i = I_h^1 \phi_{h,i}` holds its vertex values (``def:philin``).
+    :math:`\phi_{h,i} \in W_h^{q_s}` is the nodal interpolant of :math:`\phi(\cdot, t_i)`
+    (eq. ``eq:decomp_phi_h``); :math:`\phi^{lin}_i = I_h^1 \phi_{h,i}` holds its vertex
+    values (``def:philin``). The level set may be given as
+
+    - a callable ``phi(x, t)``, ``x`` of shape ``(3, n)``, returning ``(n,)``;
+    - a dolfinx ``fem.Function`` on the background mesh (static in time), or a list/tuple of
+      ``q_t + 1`` Functions, one per time node :math:`t_i`; a Function of another space
+      is interpolated into :math:`W_h^{q_s}`;
+    - a UFL expression in ``ufl.SpatialCoordinate(mesh)`` and a ``fem.Constant`` time
+      ``t`` (``time``; found in the expression if it holds exactly one scalar Constant),
+      interpolated at the P^{q_s} nodes for each :math:`t_i` through ``fem.Expression``
+      (the Constant keeps the value :math:`t_{q_t}` afterwards).
 
     Args:
         space: Background space with degree :math:`q_s`.
-        levelset: ``phi(x, t)`` with ``x`` of shape ``(3, n)``.
+        levelset: The level set, see above.
         slab: The time slab (its ``time_degree`` is :math:`q_t`).
+        time: The time Constant of a UFL level set.
 
     Attributes:
         nodal_values: :math:`\phi_{h,i}` dof values, shape ``(q_t + 1, num_dofs)`` (ghosts
             included, so no scatter is needed).
+
+    Raises:
+        ValueError: Non-finite values, a list of the wrong length, or a UFL expression
+            without a unique time Constant (on every rank).
     """
 
-    def __init__(self, space: BackgroundSpace, levelset: SpaceTimeCallable, slab: TimeSlab):
+    def __init__(
+        self,
+        space: BackgroundSpace,
+        levelset: LevelSetInput,
+        slab: TimeSlab,
+        *,
+        time: fem.Constant | None = None,
+    ):
         """Interpolate the level set at every time node of the slab."""
         self.space = space
         self.levelset = levelset
         self.slab = slab
         comm = space.mesh.comm
-        self.nodal_values = np.stack(
-            [
-                evaluate_levelset(levelset, space.dof_coordinates, t, comm=comm)
-                for t in slab.time_nodes
+        if isinstance(levelset, fem.Function):
+            self.nodal_values = np.stack([self._from_function(levelset)] * slab.num_nodes)
+        elif isinstance(levelset, list | tuple):
+            if len(levelset) != slab.num_nodes or not all(
+                isinstance(f, fem.Function) for f in levelset
+            ):
+                raise ValueError(
+                    f"a level set given as a sequence needs q_t + 1 = {slab.num_nodes} "
+                    f"dolfinx Functions (one per time node), got {len(levelset)} item(s)"
+                )
+            self.nodal_values = np.stack([self._from_function(f) for f in levelset])
+        elif isinstance(levelset, ufl.core.expr.Expr):
+            self.nodal_values = self._from_ufl(levelset, time)
+        else:
+            self.nodal_values = np.stack(
+                [
+                    evaluate_levelset(levelset, space.dof_coordinates, t, comm=comm)
+                    for t in slab.time_nodes
+                ]
+            )
+        if isinstance(levelset, list | tuple | ufl.core.expr.Expr):  # Functions are Exprs
+            for i, t in enumerate(slab.time_nodes):
+                raise_if_any(comm, not np.all(np.isfinite(self.nodal_values[i])), "phi", t)
+
+    def _from_function(self, f: fem.Function) -> npt.NDArray[np.float64]:
+        """Dof values of ``f`` in :math:`W_h^{q_s}` (copied, or interpolated), ghosts included."""
+        space = self.space
+        if f.function_space.mesh is not space.mesh:
+            raise ValueError("a level set Function must live on the background mesh")
+        if f.function_space is space.scalar_space:
+            return np.array(f.x.array[: space.num_dofs], dtype=np.float64)
+        target = fem.Function(space.scalar_space)
+        target.interpolate(f)
+        target.x.scatter_forward()
+        return np.array(target.x.array, dtype=np.float64)
+
+    def _from_ufl(
+        self, expr: ufl.core.expr.Expr, time: fem.Constant | None
+    ) -> npt.NDArray[np.float64]:
+        r""":math:`\phi_{h,i}` from a UFL expression at each time node, via fem.Expression."""
+        if time is None:
+            constants = [
+                c
+                for c in ufl.algorithms.analysis.extract_type(expr, ufl.Constant)
+                if isinstance(c, fem.Constant) and c.value.size == 1
             ]
-        )
+            if len(constants) != 1:
+                raise ValueError(
+                    "a UFL level set needs its time as a fem.Constant: pass time=t "
+                    f"(found {len(constants)} scalar Constant(s) in the expression)"
+                )
+            time = constants[0]
+        space = self.space
+        expression = fem.Expression(expr, space.scalar_space.element.interpolation_points)
+        target = fem.Function(space.scalar_space)
+        values = []
+        for t in self.slab.time_nodes:
+            time.value = t
+            target.interpolate(expression)
+            target.x.scatter_forward()
+            values.append(np.array(target.x.array, dtype=np.float64))
+        return np.stack(values)
 
     @cached_property
     def cell_values(self) -> npt.NDArray[np.float64]:

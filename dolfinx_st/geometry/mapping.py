@@ -14,7 +14,7 @@ import numpy.typing as npt
 from dolfinx import fem
 from dolfinx.common import Timer
 
-from dolfinx_st._typing import SpaceTimeCallable
+from dolfinx_st._typing import LevelSetInput
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.distance import (
@@ -259,12 +259,19 @@ class SpaceTimeMapping:
         """The slab of the last :meth:`update` (RuntimeError before the first one)."""
         return self.geometry.slab
 
-    def update(self, levelset: SpaceTimeCallable, slab: TimeSlab) -> SpaceTimeMapping:
-        r"""Build :math:`\Theta_h` on ``slab`` for the level set ``phi(x, t)``.
+    def update(
+        self, levelset: LevelSetInput, slab: TimeSlab, *, time: fem.Constant | None = None
+    ) -> SpaceTimeMapping:
+        r"""Build :math:`\Theta_h` on ``slab`` for the level set :math:`\phi`.
 
         Args:
-            levelset: Callable ``phi(x, t)``, ``x`` of shape ``(3, n)``, returning ``(n,)``.
+            levelset: Callable ``phi(x, t)`` (``x`` of shape ``(3, n)``, returning ``(n,)``),
+                a dolfinx Function on the background mesh (static), a list of
+                ``q_t + 1`` Functions (one per time node), or a UFL expression in
+                ``ufl.SpatialCoordinate(mesh)`` and a ``fem.Constant`` time (see
+                :class:`SpaceTimeLevelSet`).
             slab: Time slab; its ``time_degree`` must equal :math:`q_t` of the mapping.
+            time: The time Constant of a UFL level set (found in it if unique).
 
         Returns:
             ``self``, with :attr:`geometry` the new :class:`SlabGeometry`.
@@ -280,7 +287,7 @@ class SpaceTimeMapping:
         space = self.space
         timings: dict[str, float] = {}
         with _seconds("levelset") as timer:
-            phi = SpaceTimeLevelSet(space, levelset, slab)
+            phi = SpaceTimeLevelSet(space, levelset, slab, time=time)
             self._check_inside_box(phi)
         timings["levelset"] = timer.elapsed().total_seconds()
 

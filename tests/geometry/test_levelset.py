@@ -206,3 +206,104 @@ def test_levelset_wrong_shape_raises() -> None:
     out = evaluate_levelset(lambda x, t: x[0][:, None], pts, 0.0)
     assert out.shape == (5,)
     assert np.array_equal(out, pts[:, 0])
+
+
+# --- level sets given as dolfinx Functions or UFL expressions -------------------------
+
+
+def _kite_setup(comm, k: int = 2):
+    from dolfinx_st.app.cases import load_case
+
+    case = load_case("kite")
+    mesh = create_box_mesh(comm, *case.box, h=0.45)
+    return case, mesh, TimeSlab(0.25, 0.375, k)
+
+
+def _max_diff(comm, a, b) -> float:
+    return comm.allreduce(float(np.max(np.abs(a - b), initial=0.0)), op=MPI.MAX)
+
+
+@pytest.mark.parametrize("same_space", [True, False], ids=["mapping-space", "own-space"])
+def test_levelset_from_functions_equals_callable(comm, same_space) -> None:
+    """phi given as one Function per time node (the kite, interpolated at t_i) gives the
+    callable's phi_h and D_i to rounding."""
+    from dolfinx import fem
+
+    case, mesh, slab = _kite_setup(comm)
+    reference = SpaceTimeMapping(mesh, 2, 2).update(case.levelset, slab)
+    mapping = SpaceTimeMapping(mesh, 2, 2)
+    space = mapping.space.scalar_space if same_space else fem.functionspace(mesh, ("Lagrange", 2))
+    functions = []
+    for t in slab.time_nodes:
+        f = fem.Function(space)
+        f.interpolate(lambda x, t=t: case.levelset(x, t))
+        functions.append(f)
+    mapping.update(functions, slab)
+    assert _max_diff(comm, mapping.levelset.nodal_values, reference.levelset.nodal_values) <= (
+        10 * EPS
+    )
+    assert np.array_equal(mapping.cut_cells, reference.cut_cells)
+    d = _max_diff(comm, mapping.geometry.deformation_values, reference.geometry.deformation_values)
+    assert d <= 1e-13
+
+
+def test_levelset_from_static_function(comm) -> None:
+    from dolfinx import fem
+
+    def phi(x, t):
+        return np.sqrt((x[0] - 0.5) ** 2 + (x[1] - 0.5) ** 2) - 0.3 + 0 * t
+
+    mesh = _mesh(comm, 2)
+    slab = TimeSlab(0.0, 0.1, 2)
+    space = BackgroundSpace(mesh, 2)
+    f = fem.Function(space.scalar_space)
+    f.interpolate(lambda x: phi(x, 0.0))
+    from_function = SpaceTimeLevelSet(space, f, slab)
+    from_callable = SpaceTimeLevelSet(space, phi, slab)
+    assert _max_diff(comm, from_function.nodal_values, from_callable.nodal_values) <= 10 * EPS
+    # static: the same phi_h,i at every time node
+    assert np.array_equal(from_function.nodal_values[0], from_function.nodal_values[-1])
+
+
+@pytest.mark.parametrize("explicit_time", [True, False])
+def test_levelset_from_ufl_expression_equals_callable(comm, explicit_time) -> None:
+    """The kite as a UFL expression in SpatialCoordinate and a Constant t."""
+    import ufl
+    from dolfinx import fem
+
+    case, mesh, slab = _kite_setup(comm)
+    x = ufl.SpatialCoordinate(mesh)
+    t = fem.Constant(mesh, 0.0)
+    rho = (1.0 - x[1] ** 2) * t
+    expr = ufl.sqrt((x[0] - rho) ** 2 + x[1] ** 2) - 1.0
+    reference = SpaceTimeMapping(mesh, 2, 2).update(case.levelset, slab)
+    mapping = SpaceTimeMapping(mesh, 2, 2)
+    mapping.update(expr, slab, time=t if explicit_time else None)
+    assert _max_diff(comm, mapping.levelset.nodal_values, reference.levelset.nodal_values) <= (
+        10 * EPS
+    )
+    d = _max_diff(comm, mapping.geometry.deformation_values, reference.geometry.deformation_values)
+    assert d <= 1e-13
+    assert float(t.value) == slab.t_end
+
+
+def test_levelset_input_errors(comm) -> None:
+    import ufl
+    from dolfinx import fem
+
+    mesh = _mesh(comm, 2)
+    space = BackgroundSpace(mesh, 2)
+    slab = TimeSlab(0.0, 0.1, 2)
+    f = fem.Function(space.scalar_space)
+    with pytest.raises(ValueError, match="q_t \\+ 1 = 3"):
+        SpaceTimeLevelSet(space, [f, f], slab)
+    x = ufl.SpatialCoordinate(mesh)
+    with pytest.raises(ValueError, match="time=t"):
+        SpaceTimeLevelSet(space, x[0] - 0.5, slab)
+    f.x.array[:] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        SpaceTimeLevelSet(space, f, slab)
+    other = create_box_mesh(comm, [0.0, 0.0], [1.0, 1.0], 0.5, kind="structured")
+    g = fem.Function(fem.functionspace(other, ("Lagrange", 2)))
+    with pytest.raises(ValueError, match="background mesh"):
+        SpaceTimeLevelSet(space, g, slab)
