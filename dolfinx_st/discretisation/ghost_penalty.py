@@ -1,4 +1,8 @@
-r"""Direct (facet-patch) ghost penalty :math:`J` of the stabilised L² projection (SPEC §8).
+r"""Direct (facet-patch) ghost penalty :math:`J` of the stabilised L² projection.
+
+The paper's projection (section "Interpolation Quality", table ``num_res2``) solves
+:math:`(u_h, v_h)_{Q_h^n} + J(u_h, v_h) = (u, v_h)_{Q_h^n}`; this module builds the spatial
+part of :math:`J`.
 
 For an interior facet :math:`F` with neighbouring cells :math:`T_1, T_2` and the patch
 :math:`\omega_F = T_1 \cup T_2`, the spatial part of the direct ghost penalty is
@@ -12,13 +16,19 @@ extended to all of :math:`\omega_F`. The integrals are evaluated per patch with 
 basix Gauss-type rule (positive weights) on each of :math:`T_1, T_2`; the extension is
 evaluated by pulling the points back with the other cell's (affine or deformed) element
 map, since basix tabulates the polynomial basis outside the reference cell too. On the
-deformed patch (SPEC §8: "the patch integral lives on the deformed patch") the points of
+deformed patch (the patch integral lives on :math:`\Theta_h(\omega_F)`) the points of
 one cell are mapped into the other through the deformed element maps :math:`F_j + D_j`.
 The factor :math:`\gamma` and the time integral are left to the caller.
 
+The pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton started at the affine
+pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuation from
+the affine map (:func:`_continued_pull_back`). Points where the neighbour's deformed map
+folds (no inverse connected to the affine one) keep the affine pull-back; they are
+counted in the result (:class:`PenaltyMatrices`) and warned about, never silent.
+
 Everything is vectorised over facets with NumPy; the local matrices are returned as a
-dense ``(n, 2 ndofs, 2 ndofs)`` array and turned into COO triplets by
-:func:`assemble_ghost_penalty_coo`.
+dense ``(n, 2 ndofs, 2 ndofs)`` array (:class:`PenaltyMatrices`), summed per dof pair by
+the caller (:mod:`dolfinx_st.discretisation.projection`).
 """
 
 from __future__ import annotations
@@ -34,13 +44,13 @@ import basix
 import dolfinx
 import numpy as np
 import numpy.typing as npt
-from dolfinx import fem
 
+from dolfinx_st._newton import batched_newton
 from dolfinx_st.geometry.space import BackgroundSpace
 
 __all__ = [
     "PatchNewtonError",
-    "assemble_ghost_penalty_coo",
+    "PenaltyMatrices",
     "band_facets",
     "patch_penalty_matrices",
 ]
@@ -78,11 +88,44 @@ class PatchNewtonError(RuntimeError):
         self.total = total
         self.max_residual = max_residual
         super().__init__(
-            f"deformed patch pull-back: Newton did not converge at {total} quadrature "
-            f"point(s) (largest residual / h = {max_residual:.3e}). The deformation is too "
-            "large for the patch (the deformed element maps are not invertible on the "
-            "neighbour cell): refine the mesh, or raise max_newton_iterations."
+            f"deformed patch pull-back: neither Newton nor the continuation from the affine "
+            f"map converged at {total} quadrature point(s) (residual / h of the affine "
+            f"pull-back there up to {max_residual:.3e}). The deformation is too large for "
+            "the patch (the neighbour's deformed element map folds over these points): "
+            "refine the mesh, or pass on_newton_failure='affine' to use the affine pull-back "
+            "there (counted and warned about)."
         )
+
+
+class PenaltyMatrices(np.ndarray):
+    r"""The local matrices :math:`A_F` of :func:`patch_penalty_matrices`, with its report.
+
+    A NumPy array of shape ``(n, 2 ndofs, 2 ndofs)``; arrays derived from it (views,
+    slices) carry the same attributes, which describe the whole call:
+
+    Attributes:
+        failed_points: Quadrature points (all ranks when collective) where no pull-back
+            :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` was found and the affine one
+            :math:`F_o^{-1}(F_j(\hat x_q))` was used.
+        max_residual_over_h: Largest :math:`|\Phi_o(\hat x^{(o)}_q) - \Phi_j(\hat x_q)| /
+            h_{T_o}` at those points (0 when there are none).
+        recovered_points: Points where Newton from the affine start failed and the
+            continuation found the pull-back.
+        folded_points: Points where the converged pull-back lies where
+            :math:`\det D\Phi_o` has the opposite sign of :math:`\det DF_o` (the neighbour's
+            deformed map is folded there; the value is kept, but it is reported).
+    """
+
+    failed_points: int
+    max_residual_over_h: float
+    recovered_points: int
+    folded_points: int
+
+    def __array_finalize__(self, obj: object) -> None:
+        """Carry the report over to views and slices."""
+        for name in ("failed_points", "recovered_points", "folded_points"):
+            setattr(self, name, getattr(obj, name, 0))
+        self.max_residual_over_h = getattr(obj, "max_residual_over_h", 0.0)
 
 
 def band_facets(
@@ -90,7 +133,7 @@ def band_facets(
     cut_cells: npt.NDArray[np.bool_],
     band_cells: npt.NDArray[np.bool_],
 ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
-    r"""Interior facets of the ghost-penalty band (SPEC §8).
+    r"""Interior facets of the ghost-penalty band (facets with a cut cell on one side).
 
     A facet :math:`F` is returned if it is interior (two cells :math:`T_1, T_2`), both
     cells are in ``band_cells`` and at least one is in ``cut_cells``. Only facets owned
@@ -241,7 +284,9 @@ def _pull_back(
         max_iterations: Newton step limit.
 
     Returns:
-        ``(X, failed, residual_over_h)``, shapes ``(c, nq, tdim)``, ``(c, nq)``, ``(c, nq)``.
+        ``(X, failed, residual_over_h, folded)``, shapes ``(c, nq, tdim)``, ``(c, nq)``,
+        ``(c, nq)``, ``(c, nq)``; ``folded`` marks converged points where
+        :math:`\det(J + \nabla D)` has the opposite sign of :math:`\det J`.
     """
     c, nq, tdim = start.shape
     gdim = deformation.shape[2]
@@ -287,7 +332,123 @@ def _pull_back(
         step = _solve_small(jac[active, None] + grad, residual)
         step[converged] = 0.0  # converged points stay where they are
         x_ref[active] = x_active - step
-    return x_ref, ~done, residual_over_h
+    # orientation of the deformed map at the converged points (one gradient evaluation)
+    if degree > 1:
+        gtab = gradient_element.tabulate(0, x_ref.reshape(-1, tdim))[0, :, :, 0]
+        grad = (gtab.reshape(c, nq, -1) @ gradient_dofs).reshape(c, nq, gdim, tdim)
+    else:
+        grad = np.broadcast_to(gradient_dofs.reshape(c, 1, gdim, tdim), (c, nq, gdim, tdim))
+    orientation = np.sign(_det_small(jac))[:, None]
+    folded = done & (_det_small(jac[:, None] + grad) * orientation <= 0.0)
+    return x_ref, ~done, residual_over_h, folded
+
+
+def _values_and_gradients(
+    geometry_element: _Element, x: npt.NDArray[np.float64], deformation: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Values :math:`D(X)` and gradients :math:`\nabla_X D(X)` at ``x (p, tdim)``.
+
+    ``deformation`` holds the dofs per point, ``(p, ngdofs, gdim)``.
+    """
+    tab = geometry_element.tabulate(1, x)[..., 0]  # (1 + tdim, p, ngdofs)
+    values = np.einsum("pn,png->pg", tab[0], deformation)
+    gradients = np.einsum("tpn,png->pgt", tab[1:], deformation)
+    return values, gradients
+
+
+def _continued_pull_back(
+    geometry_element: _Element,
+    jac: npt.NDArray[np.float64],
+    deformation: npt.NDArray[np.float64],
+    target: npt.NDArray[np.float64],
+    start: npt.NDArray[np.float64],
+    h: npt.NDArray[np.float64],
+    *,
+    tolerance: float,
+    max_steps: int = 40,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int8]]:
+    r"""Pull-back :math:`\Phi_o^{-1}(y)` by continuation from the affine map, per point.
+
+    With :math:`X_0 = F_o^{-1}(F_j(\hat x_q))` (the affine pull-back, relative to the
+    origin) and :math:`D_j = y - J X_0` (the deformation of the point in :math:`T_j`), the
+    homotopy
+
+    .. math:: H(X, s) = J (X - X_0) + s\,(D_o(X) - D_j) = 0,\qquad s: 0 \to 1,
+
+    joins the affine pull-back (:math:`s = 0`) to the deformed one (:math:`s = 1`): the
+    deformation is switched on gradually. Each step predicts along the tangent
+    :math:`dX/ds = -(J + s\nabla D_o)^{-1}(D_o(X) - D_j)` and corrects by Newton with line
+    search (:func:`~dolfinx_st._newton.batched_newton`); a step is accepted when the
+    corrector converges, :math:`\det(J + s\nabla D_o)` keeps the sign of :math:`\det J`
+    and the point moves less than half a reference cell; otherwise it is shortened. The
+    path ends at :math:`s = 1` with :math:`|H| \le` ``tolerance * h``, or fails where the
+    step shrinks below :math:`10^{-3}`: a fold if the last rejected step crossed
+    :math:`\det(J + s\nabla D_o) = 0` (the deformed map has no inverse connected to the
+    affine one there), else a stall.
+
+    Args:
+        geometry_element: Element of :math:`D` (degree :math:`q_s`).
+        jac: :math:`J = DF_o` per point, shape ``(p, gdim, tdim)``.
+        deformation: Dofs of :math:`D_o` per point, ``(p, ngdofs, gdim)``.
+        target: :math:`y - v_0`, ``(p, gdim)``.
+        start: :math:`X_0`, ``(p, tdim)``.
+        h: Length scale per point, ``(p,)``.
+        tolerance: Final residual tolerance relative to ``h``.
+        max_steps: Continuation steps before giving up.
+
+    Returns:
+        ``(X, state)``, shapes ``(p, tdim)`` and ``(p,)``; state 1 where the path reached
+        :math:`s = 1`, 2 at a fold, 3 where it stalled, 0 where ``max_steps`` ran out.
+    """
+    num = start.shape[0]
+    d_j = target - np.einsum("pgt,pt->pg", jac, start)
+    orientation = np.sign(_det_small(jac))
+    x = start.copy()
+    s = np.zeros(num)
+    ds = np.full(num, 0.25)
+    state = np.zeros(num, dtype=np.int8)  # 0 on the path, 1 arrived, 2 fold, 3 stalled
+    for _ in range(max_steps):
+        work = np.flatnonzero(state == 0)
+        if work.size == 0:
+            break
+        s_new = np.minimum(s[work] + ds[work], 1.0)
+        values, gradients = _values_and_gradients(geometry_element, x[work], deformation[work])
+        tangent = -_solve_small(jac[work] + s[work, None, None] * gradients, values - d_j[work])
+        guess = x[work] + (s_new - s[work])[:, None] * tangent
+
+        def homotopy(
+            y: npt.NDArray[np.float64],
+            active: npt.NDArray[np.intp],
+            work: npt.NDArray[np.intp] = work,
+            s_new: npt.NDArray[np.float64] = s_new,
+        ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+            points = work[active]
+            val, grad = _values_and_gradients(geometry_element, y, deformation[points])
+            residual = np.einsum("pgt,pt->pg", jac[points], y - start[points])
+            residual += s_new[active, None] * (val - d_j[points])
+            return residual, jac[points] + s_new[active, None, None] * grad
+
+        corrected = batched_newton(
+            homotopy, guess, max_iterations=6, step_tolerance=1e-9, line_search=2
+        )
+        y = corrected.solution
+        _, jac_new = homotopy(y, np.arange(work.size))
+        final = s_new == 1.0
+        crossed = _det_small(jac_new) * orientation[work] <= 0.0
+        accept = (
+            corrected.converged
+            & (corrected.residual_norm <= np.where(final, tolerance, 1e-8) * h[work])
+            & ~crossed
+            & (np.linalg.norm(y - x[work], axis=1) <= 0.5)
+        )
+        good, bad = work[accept], work[~accept]
+        x[good], s[good] = y[accept], s_new[accept]
+        state[good[final[accept]]] = 1
+        ds[good] = np.minimum(2.0 * ds[good], 0.5)
+        ds[bad] *= 0.25
+        ended = ds[bad] < 1e-3
+        state[bad[ended]] = np.where(crossed[~accept][ended], 2, 3)
+    return x, state
 
 
 @functools.cache
@@ -323,7 +484,9 @@ def _patch_matrices_chunk(
     *,
     tolerance: float,
     max_iterations: int,
-) -> tuple[npt.NDArray[np.float64], int, float]:
+    override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
+    | None = None,
+) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
     r"""Local matrices of :math:`J_s` for one chunk of patches.
 
     Args:
@@ -336,9 +499,14 @@ def _patch_matrices_chunk(
         tolerance: Newton tolerance relative to the cell diameter.
         max_iterations: Newton step limit.
 
+        override: ``(sides, points, X)``: pull-back points that replace those of Newton
+            (``sides`` indexes the flattened ``(n, 2)`` pairs of patch and cell).
+
     Returns:
-        ``(matrices, num_failed, max_residual_over_h)``; matrices of shape
-        ``(n, 2 ndofs, 2 ndofs)``.
+        ``(matrices, failures, num_folded)``: matrices of shape ``(n, 2 ndofs, 2 ndofs)``,
+        with the affine pull-back where Newton failed; ``failures`` the data of those
+        points for :func:`_continued_pull_back` (empty without a deformation);
+        ``num_folded`` the converged points where :math:`\Phi_o` is folded.
     """
     n = vertices.shape[0]
     nq, tdim = points.shape
@@ -367,25 +535,42 @@ def _patch_matrices_chunk(
     # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
     rel = x - origin[:, other, None, :]
     x_other = rel @ inv_jac[:, other].swapaxes(-1, -2)  # (n, 2, nq, t)
-    num_failed = 0
-    max_residual = 0.0
+    failures: dict[str, npt.NDArray] = {}
+    num_folded = 0
     if deformation is not None:
         assert geometry_element is not None
-        x_new, failed, res = _pull_back(
+        jac_o = jac[:, other].reshape(n * 2, *jac.shape[2:])
+        def_o = deformation[:, other].reshape(n * 2, *deformation.shape[2:])
+        rel_o = rel.reshape(n * 2, nq, -1)
+        h_o = h[:, other].reshape(n * 2)
+        x_new, failed, _, folded = _pull_back(
             geometry_element,
-            jac[:, other].reshape(n * 2, *jac.shape[2:]),
-            deformation[:, other].reshape(n * 2, *deformation.shape[2:]),
-            rel.reshape(n * 2, nq, -1),
+            jac_o,
+            def_o,
+            rel_o,
             x_affine_other.reshape(n * 2, nq, tdim),
-            h[:, other].reshape(n * 2),
+            h_o,
             tolerance=tolerance,
             max_iterations=max_iterations,
         )
-        # points where the deformed map could not be inverted keep the affine pull-back
-        x_new[failed] = x_other.reshape(n * 2, nq, tdim)[failed]
+        num_folded = int(folded.sum())
+        # points where Newton failed keep the affine pull-back here; the caller continues
+        # them from the affine map (all chunks at once) and passes ``override`` back
+        sides, points = np.nonzero(failed)
+        x_new[sides, points] = x_other.reshape(n * 2, nq, tdim)[sides, points]
+        failures = {
+            "sides": sides,
+            "points": points,
+            "jac": jac_o[sides],
+            "deformation": def_o[sides],
+            "target": rel_o[sides, points],
+            "start": x_affine_other.reshape(n * 2, nq, tdim)[sides, points],
+            "affine": x_new[sides, points],
+            "h": h_o[sides],
+        }
+        if override is not None:
+            x_new[override[0], override[1]] = override[2]
         x_other = x_new.reshape(n, 2, nq, tdim)
-        num_failed = int(failed.sum())
-        max_residual = float(res[failed].max(initial=0.0))
     basis_other = element.tabulate(0, x_other.reshape(-1, tdim))[0, :, :, 0].reshape(n, 2, nq, nd)
 
     # Difference vectors d = [N^{(1)}, -N^{(2)}] at the points of T_1 and of T_2.
@@ -398,7 +583,7 @@ def _patch_matrices_chunk(
     diff *= np.sqrt(w).reshape(n, 2 * nq, 1)
     matrices = np.matmul(diff.transpose(0, 2, 1), diff)
     matrices = 0.5 * (matrices + matrices.transpose(0, 2, 1))  # exactly symmetric
-    return matrices, num_failed, max_residual
+    return matrices, failures, num_folded
 
 
 def patch_penalty_matrices(
@@ -406,6 +591,7 @@ def patch_penalty_matrices(
     patches: BackgroundSpace | npt.NDArray[np.float64],
     cell_pairs: npt.NDArray[np.int32] | None = None,
     *,
+    penalty_degree: int | None = None,
     quadrature_degree: int | None = None,
     deformation_values: npt.NDArray[np.float64] | None = None,
     max_newton_iterations: int = 20,
@@ -413,8 +599,8 @@ def patch_penalty_matrices(
     chunk_size: int | None = None,
     on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
     report: dict[str, float] | None = None,
-) -> npt.NDArray[np.float64]:
-    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches (SPEC §8).
+) -> PenaltyMatrices:
+    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches.
 
     For each patch :math:`\omega_F = T_1 \cup T_2` the matrix :math:`A_F` with
     :math:`J_s(u, v)|_{\omega_F} = v_F^T A_F u_F`, dofs ordered ``[dofs of T_1, dofs of
@@ -435,7 +621,11 @@ def patch_penalty_matrices(
     :math:`\Phi_j = F_j + D_j` (:math:`D_j` the polynomial of :math:`D` on :math:`T_j`),
     the weights carry :math:`|\det D\Phi_j|`, and :math:`\hat x^{(o)}_q =
     \Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton, started at the affine pull-back
-    and stopped at ``|residual| <= newton_tolerance * h_{T_o}``.
+    and stopped at ``|residual| <= newton_tolerance * h_{T_o}``. Where that Newton fails,
+    the pull-back is continued from the affine map (:func:`_continued_pull_back`); the
+    points where that fails too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0`
+    between the affine and the deformed preimage), so :math:`\Phi_o^{-1}` does not exist
+    there. They are handled by ``on_newton_failure`` and always counted in the result.
 
     Args:
         element: basix P^k element of :math:`u` (e.g. ``V.element.basix_element``).
@@ -444,34 +634,52 @@ def patch_penalty_matrices(
             vertex order that the dof numbering of ``element`` refers to.
         cell_pairs: Local cell indices :math:`(T_1, T_2)`, shape ``(n, 2)``, e.g. from
             :func:`band_facets`; only with a :class:`BackgroundSpace`.
-        quadrature_degree: Degree of the rule on each cell. Default :math:`2k` (exact
-            on the undeformed patch); with a deformation :math:`2k + d(q_s - 1)`. The
-            basix default rule of the smallest degree >= this with positive weights is
-            used (the tetrahedron rules of degree 3, 7, 8 have a negative weight).
+        penalty_degree: Spatial degree of the penalty rule on each cell. Default
+            :math:`2k` (exact on the undeformed patch); with a deformation
+            :math:`2k + d(q_s - 1)`. The paper's rule is ``penalty_degree=2 * k`` also on
+            the deformed patch. The basix default rule of the smallest degree >= this with
+            positive weights is used (the tetrahedron rules of degree 3, 7, 8 have a
+            negative weight).
+        quadrature_degree: Former name of ``penalty_degree`` (the same meaning).
         deformation_values: Dof values of :math:`D` in ``patches.vector_space``, shape
             ``(num_dofs, gdim)`` (ghosts included), or ``None`` for the undeformed patch.
         max_newton_iterations: Newton step limit of the deformed pull-back.
         newton_tolerance: Newton tolerance relative to the cell diameter.
         chunk_size: Patches per vectorised chunk; default keeps each chunk array below
             32 MiB.
-        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError`) or ``"affine"``: use
-            the affine pull-back at the points where the deformed map of the other cell
-            could not be inverted (coarse meshes with large deformations) and warn, or
-            ``"affine_quiet"``: the same without the warning (the caller reads ``report``).
-        report: If given, filled with ``"failed_points"`` (over all ranks) and
-            ``"max_residual_over_h"`` of the deformed pull-back (the call is then collective).
+        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError` on every rank) or
+            ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
+            the points where :math:`\Phi_o` has no inverse (coarse meshes with large
+            deformations), and raise a ``UserWarning`` (every rank) with the count and the
+            largest residual. ``"affine_quiet"`` is kept as an alias of ``"affine"``: the
+            fallback is never silent.
+        report: If given, filled with the attributes of the result (``"failed_points"``,
+            ``"max_residual_over_h"``, ``"recovered_points"``, ``"folded_points"``).
 
     Returns:
-        Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite.
+        Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite,
+        as a :class:`PenaltyMatrices` array that carries the counts (over all ranks with a
+        deformation: the call is then collective).
 
     Raises:
         ValueError: Inconsistent shapes or arguments.
-        PatchNewtonError: With a deformation, if the pull-back did not converge at some
-            point of some rank (raised on every rank: the call is then collective).
+        PatchNewtonError: With a deformation and ``on_newton_failure="raise"``, if no
+            pull-back was found at some point of some rank (raised on every rank).
     """
     tdims = {basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
     if element.cell_type not in tdims:
         raise ValueError(f"element must be on triangles or tetrahedra, got {element.cell_type}")
+    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
+        raise ValueError(
+            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
+        )
+    if penalty_degree is not None and quadrature_degree is not None:
+        if int(penalty_degree) != int(quadrature_degree):
+            raise ValueError(
+                f"penalty_degree={penalty_degree} and quadrature_degree={quadrature_degree} "
+                "name the same rule: pass only penalty_degree"
+            )
+    degree_arg = penalty_degree if penalty_degree is not None else quadrature_degree
     tdim = tdims[element.cell_type]
     geometry_element: _Element | None = None
     cell_deformation: npt.NDArray[np.float64] | None = None
@@ -506,11 +714,13 @@ def patch_penalty_matrices(
         raise ValueError("max_newton_iterations must be >= 0 and newton_tolerance > 0")
 
     k = element.degree
-    if quadrature_degree is None:
-        quadrature_degree = 2 * k
+    if degree_arg is None:
+        degree_arg = 2 * k
         if geometry_element is not None:
-            quadrature_degree += tdim * (geometry_element.degree - 1)
-    points, weights = _positive_quadrature(element.cell_type, int(quadrature_degree))
+            degree_arg += tdim * (geometry_element.degree - 1)
+    if int(degree_arg) < 0:
+        raise ValueError(f"penalty_degree must be >= 0 (the paper uses 2k), got {degree_arg}")
+    points, weights = _positive_quadrature(element.cell_type, int(degree_arg))
 
     n = vertices.shape[0]
     nd = element.dim
@@ -521,12 +731,12 @@ def patch_penalty_matrices(
         chunk_size = max(1, _CHUNK_ENTRIES // (2 * points.shape[0] * width))
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    matrices = np.empty((n, 2 * nd, 2 * nd))
-    num_failed = 0
-    max_residual = 0.0
-    for start in range(0, n, chunk_size):
-        stop = min(start + chunk_size, n)
-        chunk, failed, residual = _patch_matrices_chunk(
+    matrices = np.empty((n, 2 * nd, 2 * nd)).view(PenaltyMatrices)
+    num_folded = 0
+    chunks = [(start, min(start + chunk_size, n)) for start in range(0, n, chunk_size)]
+    failures = []
+    for start, stop in chunks:
+        chunk, chunk_failures, folded = _patch_matrices_chunk(
             element,
             vertices[start:stop],
             points,
@@ -537,31 +747,89 @@ def patch_penalty_matrices(
             max_iterations=max_newton_iterations,
         )
         matrices[start:stop] = chunk
-        num_failed += failed
-        max_residual = max(max_residual, residual)
-    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
-        raise ValueError(
-            f"on_newton_failure must be 'raise', 'affine' or 'affine_quiet', "
-            f"got {on_newton_failure!r}"
+        num_folded += folded
+        if chunk_failures:
+            chunk_failures["sides"] = chunk_failures["sides"] + 2 * start  # patch-global
+            failures.append(chunk_failures)
+    counts = np.array([0, 0, num_folded], dtype=np.int64)  # failed, recovered, folded
+    max_residual = 0.0
+    failed: dict[str, npt.NDArray] = {}
+    if failures:
+        failed = {key: np.concatenate([f[key] for f in failures]) for key in failures[0]}
+    if failed and failed["sides"].size:
+        assert geometry_element is not None
+        # Newton from the affine start failed: continue from the affine map, all at once
+        x_cont, state = _continued_pull_back(
+            geometry_element,
+            failed["jac"],
+            failed["deformation"],
+            failed["target"],
+            failed["start"],
+            failed["h"],
+            tolerance=newton_tolerance,
         )
-    if report is not None:
-        report["failed_points"] = 0
-        report["max_residual_over_h"] = 0.0
+        ok = state == 1
+        counts[:2] = (int(np.sum(~ok)), int(np.sum(ok)))
+        # the residual |Phi_o(X) - y| / h of the affine pull-back where it stays: how far
+        # the point used is from a preimage
+        affine = failed["affine"][~ok]
+        values, _ = _values_and_gradients(geometry_element, affine, failed["deformation"][~ok])
+        residual = np.einsum("pgt,pt->pg", failed["jac"][~ok], affine) + values
+        residual -= failed["target"][~ok]
+        ratio = np.linalg.norm(residual, axis=1) / failed["h"][~ok]
+        max_residual = float(ratio.max(initial=0.0))
+        # recompute the patches with a continued pull-back point
+        sides, qpoints, x_ok = failed["sides"][ok], failed["points"][ok], x_cont[ok]
+        for start, stop in chunks:
+            here = (sides >= 2 * start) & (sides < 2 * stop)
+            if not here.any():
+                continue
+            patches_here = np.unique(sides[here] // 2)
+            local = np.searchsorted(patches_here, sides[here] // 2)
+            chunk, _, _ = _patch_matrices_chunk(
+                element,
+                vertices[patches_here],
+                points,
+                weights,
+                geometry_element,
+                None if cell_deformation is None else cell_deformation[patches_here],
+                tolerance=newton_tolerance,
+                max_iterations=max_newton_iterations,
+                override=(2 * local + sides[here] % 2, qpoints[here], x_ok[here]),
+            )
+            matrices[patches_here] = chunk
     if comm is not None:
-        total = comm.allreduce(num_failed, op=MPI.SUM)
-        if total > 0:
-            worst = comm.allreduce(max_residual, op=MPI.MAX)
-            if report is not None:
-                report["failed_points"] = total
-                report["max_residual_over_h"] = worst
-            if on_newton_failure == "raise":
-                raise PatchNewtonError(total, worst)
-            if on_newton_failure == "affine" and comm.rank == 0:
-                warnings.warn(
-                    f"deformed patch pull-back did not converge at {total} point(s) "
-                    f"(largest residual / h = {worst:.2e}); the affine pull-back is used there",
-                    stacklevel=2,
-                )
+        counts = comm.allreduce(counts, op=MPI.SUM)
+        max_residual = comm.allreduce(max_residual, op=MPI.MAX)
+    matrices.failed_points = int(counts[0])
+    matrices.recovered_points = int(counts[1])
+    matrices.folded_points = int(counts[2])
+    matrices.max_residual_over_h = float(max_residual)
+    if report is not None:
+        report["failed_points"] = matrices.failed_points
+        report["max_residual_over_h"] = matrices.max_residual_over_h
+        report["recovered_points"] = matrices.recovered_points
+        report["folded_points"] = matrices.folded_points
+    if matrices.failed_points > 0:
+        if on_newton_failure == "raise":
+            raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
+        warnings.warn(
+            f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
+            f"{matrices.failed_points} quadrature point(s) (it folds there); the affine "
+            f"pull-back is used, with residual / h up to {matrices.max_residual_over_h:.2e}. "
+            "Refine the mesh or reduce the deformation (e.g. a wider smooth blending).",
+            UserWarning,
+            stacklevel=2,
+        )
+    if matrices.folded_points > 0:
+        warnings.warn(
+            f"deformed patch pull-back: at {matrices.folded_points} quadrature point(s) "
+            "Newton converged to a preimage where the neighbour's deformed map is folded "
+            "(det D Phi_o of the wrong sign); that preimage is used. Refine the mesh or "
+            "reduce the deformation.",
+            UserWarning,
+            stacklevel=2,
+        )
     return matrices
 
 
@@ -598,45 +866,3 @@ def _patch_matrix_reference(
         b[:, o * nd : (o + 1) * nd] = -transfer if j == 0 else transfer
         blocks.append(det[j] * b.T @ mass @ b)
     return blocks[0] + blocks[1]
-
-
-def assemble_ghost_penalty_coo(
-    space: fem.FunctionSpace | BackgroundSpace,
-    cell_pairs: npt.NDArray[np.int32],
-    local_matrices: npt.NDArray[np.float64],
-) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32], npt.NDArray[np.float64]]:
-    r"""COO triplets of :math:`J_s` in the local dof numbering of a scalar space.
-
-    Entry ``(i, j)`` of ``local_matrices[f]`` goes to the local dofs
-    ``[dofs(T_1), dofs(T_2)][i], [...][j]``. Duplicate ``(row, col)`` pairs occur (dofs
-    shared by :math:`T_1` and :math:`T_2`, and by several patches) and must be summed
-    (``ADD_VALUES``, ``scipy.sparse.coo_array``). Map to global indices with
-    ``space.dofmap.index_map.local_to_global``.
-
-    Args:
-        space: The scalar P^k space of :math:`u` (or a :class:`BackgroundSpace`, whose
-            ``scalar_space`` is used).
-        cell_pairs: Local cells :math:`(T_1, T_2)`, shape ``(n, 2)``.
-        local_matrices: From :func:`patch_penalty_matrices`, ``(n, 2 ndofs, 2 ndofs)``.
-
-    Returns:
-        ``(rows, cols, values)``, each of shape ``(n (2 ndofs)^2,)``.
-
-    Raises:
-        ValueError: Blocked space, or shapes that do not match.
-    """
-    V = space.scalar_space if isinstance(space, BackgroundSpace) else space
-    if V.dofmap.index_map_bs != 1:
-        raise ValueError("assemble_ghost_penalty_coo needs a scalar space (block size 1)")
-    pairs = np.asarray(cell_pairs, dtype=np.int32).reshape(-1, 2)
-    dofmap = np.asarray(V.dofmap.list)
-    nd = dofmap.shape[1]
-    A = np.asarray(local_matrices, dtype=np.float64)
-    if A.shape != (pairs.shape[0], 2 * nd, 2 * nd):
-        raise ValueError(
-            f"local_matrices must have shape {(pairs.shape[0], 2 * nd, 2 * nd)}, got {A.shape}"
-        )
-    dofs = dofmap[pairs].reshape(-1, 2 * nd)
-    rows = np.repeat(dofs, 2 * nd, axis=1).astype(np.int32)
-    cols = np.tile(dofs, (1, 2 * nd)).astype(np.int32)
-    return rows.ravel(), cols.ravel(), A.reshape(-1)

@@ -1,4 +1,5 @@
-"""Tests for ghost_penalty: the direct facet-patch ghost penalty J_s (SPEC §8)."""
+"""Tests for ghost_penalty: the direct facet-patch ghost penalty J_s (paper: eq. of the
+direct ghost penalty on facet patches, section on the stabilised L² projection)."""
 
 from __future__ import annotations
 
@@ -15,11 +16,12 @@ from dolfinx import fem
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.discretisation.ghost_penalty import (
     PatchNewtonError,
+    PenaltyMatrices,
     _patch_matrix_reference,
-    assemble_ghost_penalty_coo,
     band_facets,
     patch_penalty_matrices,
 )
+from dolfinx_st.discretisation.projection import _sum_blocks
 from dolfinx_st.geometry.space import BackgroundSpace
 
 EPS = np.finfo(np.float64).eps
@@ -257,15 +259,21 @@ def test_band_facets_needs_shared_facet_ghosts(comm) -> None:
 
 
 def _global_penalty(comm, dim: int, k: int, f) -> tuple[float, float, float, float]:
-    """J(u, u) over all interior facets via COO and via the local matrices, a rounding
-    scale sum_F |A_F|_2 |u_F|^2, and max |J 1| / max |A_ij|."""
+    """J(u, u) over all interior facets via the sums per dof pair that the projection
+    assembles (``_sum_blocks``) and via the local matrices, a rounding scale
+    sum_F |A_F|_2 |u_F|^2, and max |J 1| / max |A_ij|."""
     mesh = _mesh(comm, dim, 4 if dim == 2 else 2)
     patch_space = BackgroundSpace(mesh, 1)
     V = fem.functionspace(mesh, ("Lagrange", k))
     everything = np.ones(patch_space.num_cells, dtype=np.bool_)
     _, pairs = band_facets(mesh, everything, everything)
     A = patch_penalty_matrices(V.element.basix_element, patch_space, pairs)
-    rows, cols, values = assemble_ghost_penalty_coo(V, pairs, A)
+    nd = V.dofmap.list.shape[1]
+    num_dofs = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
+    patch_dofs = np.asarray(V.dofmap.list)[pairs].reshape(len(pairs), 2 * nd).astype(np.int64)
+    keys, sums = _sum_blocks([patch_dofs], [A[..., None]], num_dofs)
+    rows, cols = np.divmod(keys, num_dofs)
+    values = sums[:, 0]
     u = fem.Function(V)
     u.interpolate(f)
     u.x.scatter_forward()
@@ -301,16 +309,6 @@ def test_assembled_penalty(comm, dim: int, k: int) -> None:
     poly_value, _, poly_scale, _ = _global_penalty(comm, dim, k, poly)
     assert abs(poly_value) <= 1e-13 * poly_scale
     assert A1 <= 1e-12
-
-
-def test_coo_arguments(comm) -> None:
-    mesh = _mesh(comm, 2, 2)
-    space = BackgroundSpace(mesh, 2)
-    pairs = np.array([[0, 1]], dtype=np.int32)
-    with pytest.raises(ValueError, match="local_matrices"):
-        assemble_ghost_penalty_coo(space, pairs, np.zeros((1, 6, 6)))
-    with pytest.raises(ValueError, match="scalar"):
-        assemble_ghost_penalty_coo(space.vector_space, pairs, np.zeros((1, 12, 12)))
 
 
 # --- deformed patches -----------------------------------------------------------------
@@ -419,18 +417,99 @@ def test_general_deformation_psd_and_constants(comm, dim: int, qs: int, k: int) 
         assert np.max(np.abs(A - A0)) > 1e-6 * np.max(np.abs(A0))
 
 
+def _bumps(space, amplitude: float):
+    """A piecewise (not global) polynomial perturbation of the nodal values."""
+    x = space.dof_coordinates
+    return amplitude * np.sin(37.0 * x[:, ::-1] + 11.0 * x[:, :2])
+
+
+def test_continuation_recovers_where_newton_is_cut_short(comm) -> None:
+    """No Newton step allowed: the continuation from the affine map finds the same
+    pull-back Phi_o^{-1}(Phi_j(X)) as Newton does (unique near the affine one), so the
+    matrices agree to rounding, and every such point is counted as recovered."""
+    space, pairs = _deformed_setup(comm, 2, 2)
+    element = _element(2, 2)
+    D = _quadratic_deformation(space.dof_coordinates) + _bumps(space, 1e-3)
+    A = patch_penalty_matrices(element, space, pairs, deformation_values=D)
+    A0 = patch_penalty_matrices(
+        element, space, pairs, deformation_values=D, max_newton_iterations=0
+    )
+    assert isinstance(A0, PenaltyMatrices)
+    assert A.failed_points == A.recovered_points == A.folded_points == 0
+    assert A0.failed_points == 0 and A0.max_residual_over_h == 0.0
+    nq = len(basix.make_quadrature(CELLS[2], 2 * 2 + 2 * (2 - 1))[1])  # 2k + d(q_s - 1)
+    assert A0.recovered_points == comm.allreduce(len(pairs), op=MPI.SUM) * 2 * nq
+    assert np.max(np.abs(A - A0), initial=0.0) <= 1e-12 * np.max(np.abs(A), initial=1.0)
+
+
+def test_fold_is_counted_warned_and_raised_everywhere(comm) -> None:
+    """A deformation that folds the neighbour's map (|grad D| ~ 1 at a high frequency):
+    no inverse there; "affine" warns on every rank, the result carries the global count
+    and the largest residual |Phi_o(X) - y| / h of the affine point used, "raise" raises
+    PatchNewtonError with that count on every rank; the count is the serial one."""
+    space, pairs = _deformed_setup(comm, 2, 2)
+    element = _element(2, 2)
+    D = _bumps(space, 0.05)
+    report: dict[str, float] = {}
+    with pytest.warns(UserWarning) as record:
+        A = patch_penalty_matrices(
+            element, space, pairs, deformation_values=D, on_newton_failure="affine", report=report
+        )
+    messages = [str(w.message) for w in record]
+    assert any(f"no inverse at {A.failed_points} quadrature" in m for m in messages)
+    assert any(f"at {A.folded_points} quadrature point(s) Newton converged" in m for m in messages)
+    assert A.failed_points > 0 and A.folded_points > 0
+    assert A.max_residual_over_h > 1e-3
+    assert report["failed_points"] == A.failed_points
+    assert report["max_residual_over_h"] == A.max_residual_over_h
+    assert comm.allgather(A.failed_points) == [A.failed_points] * comm.size
+    assert A[:1].failed_points == A.failed_points  # views carry the report
+    eigenvalues = np.linalg.eigvalsh(A)
+    assert np.all(eigenvalues[:, 0] >= -1e-12 * eigenvalues[:, -1])
+    with pytest.raises(PatchNewtonError) as info:
+        patch_penalty_matrices(element, space, pairs, deformation_values=D)
+    assert info.value.total == A.failed_points
+    serial_space, serial_pairs = _deformed_setup(MPI.COMM_SELF, 2, 2)
+    with pytest.warns(UserWarning):
+        serial = patch_penalty_matrices(
+            element,
+            serial_space,
+            serial_pairs,
+            deformation_values=_bumps(serial_space, 0.05),
+            on_newton_failure="affine",
+        )
+    assert serial.failed_points == A.failed_points
+    assert serial.max_residual_over_h == pytest.approx(A.max_residual_over_h, rel=1e-10)
+
+
+def test_penalty_degree(comm) -> None:
+    """penalty_degree is the spatial degree of the rule: 2k is exact on the undeformed
+    patch (any higher degree gives the same matrices); it is the old quadrature_degree."""
+    space, pairs = _deformed_setup(comm, 2, 2)
+    element = _element(2, 3)
+    A = patch_penalty_matrices(element, space, pairs)
+    A6 = patch_penalty_matrices(element, space, pairs, penalty_degree=6)
+    A9 = patch_penalty_matrices(element, space, pairs, penalty_degree=9)
+    scale = np.max(np.abs(A), initial=1.0)
+    assert np.max(np.abs(A6 - A), initial=0.0) <= 1e-13 * scale
+    assert np.max(np.abs(A9 - A), initial=0.0) <= 1e-12 * scale
+    D = _quadratic_deformation(space.dof_coordinates)
+    Ad = patch_penalty_matrices(element, space, pairs, deformation_values=D, penalty_degree=6)
+    Aq = patch_penalty_matrices(element, space, pairs, deformation_values=D, quadrature_degree=6)
+    assert np.array_equal(Ad, Aq)
+    with pytest.raises(ValueError, match="only penalty_degree"):
+        patch_penalty_matrices(element, space, pairs, penalty_degree=6, quadrature_degree=8)
+    with pytest.raises(ValueError, match="penalty_degree must be >= 0"):
+        patch_penalty_matrices(element, space, pairs, penalty_degree=-1)
+
+
 def test_newton_failure_raises_everywhere(comm) -> None:
     space, pairs = _deformed_setup(comm, 2, 2)
     element = _element(2, 2)
     D = _quadratic_deformation(space.dof_coordinates)
     with pytest.raises(ValueError, match="deformation_values"):
         patch_penalty_matrices(element, space, pairs, deformation_values=D[:-1])
-    # A global polynomial D is inverted exactly by the start F_o^{-1}(F_j(X)); a piecewise
-    # one (the nodal values perturbed) needs Newton steps, and none are allowed here.
-    bumps = 1e-3 * np.sin(
-        37.0 * space.dof_coordinates[:, :1] + 11.0 * space.dof_coordinates[:, 1:2]
-    )
-    with pytest.raises(PatchNewtonError):
+    with pytest.raises(ValueError, match="on_newton_failure"):
         patch_penalty_matrices(
-            element, space, pairs, deformation_values=D + bumps, max_newton_iterations=0
+            element, space, pairs, deformation_values=D, on_newton_failure="ignore"
         )
