@@ -24,8 +24,8 @@ demo: setup
 	DOLFINX_ST_DEMO_ORDERS=2 DOLFINX_ST_DEMO_LEVELS=5 $(PY) demos/demo_l2_projection.py
 
 lint: setup
-	$(PY) -m ruff --version >/dev/null 2>&1 || $(PY) -m pip install -q ruff
 	$(PY) -m ruff check .
+	$(PY) -m mypy dolfinx_st
 
 clean:
 	rm -rf build results .pytest_cache out_*/ *.bp/ dolfinx_st.egg-info

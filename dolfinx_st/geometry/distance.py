@@ -174,7 +174,9 @@ def solve_distance_reference(
     d = 0.0
     tdim = reference_point.size
     for _ in range(max_iterations):
-        tab = element.tabulate(1, (reference_point + d * reference_direction)[None, :])[:, 0, :, 0]
+        tab = np.asarray(element.tabulate(1, (reference_point + d * reference_direction)[None, :]))[
+            :, 0, :, 0
+        ]
         g = float(tab[0] @ dof_values) - target
         slope = float(sum(reference_direction[k] * (tab[1 + k] @ dof_values) for k in range(tdim)))
         step = -g / slope

@@ -77,7 +77,7 @@ def evaluate_vector_field(
         ``(values, gradients)`` of shapes ``(m, gdim)`` and ``(m, gdim, gdim)`` (or None).
     """
     tdim = space.tdim
-    tab = space.element.tabulate(1 if gradient else 0, reference_points)[..., 0]
+    tab = np.asarray(space.element.tabulate(1 if gradient else 0, reference_points))[..., 0]
     local = dof_values[space.cell_dofs[cells]]  # (m, ndofs, gdim)
     values = np.einsum("mk,mkg->mg", tab[0], local)
     if not gradient:
@@ -91,7 +91,8 @@ def _interface_rule(
     tdim: int, degree: int
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     cell = basix.CellType.interval if tdim == 2 else basix.CellType.triangle
-    return basix.make_quadrature(cell, degree)
+    points, weights = basix.make_quadrature(cell, degree)
+    return np.asarray(points), np.asarray(weights)
 
 
 def _geometry_error_local(
@@ -245,12 +246,12 @@ def _mapping_errors_local(
     phi_h = mapping.levelset
     taus = slab_time_samples(slab.time_degree) if tau is None else np.atleast_1d(tau)
     celltype = getattr(basix.CellType, space.mesh.topology.cell_type.name)
-    ref, _ = basix.make_quadrature(celltype, quadrature_degree or space.degree + 1)
+    ref = np.asarray(basix.make_quadrature(celltype, quadrature_degree or space.degree + 1)[0])
     cells = mapping.owned_active_cells
     result = {"mapping_error": 0.0, "deformation_gradient": 0.0, "mapping_time_derivative": 0.0}
     if cells.size:
         # D_i and grad D_i at the fixed reference points of every active cell, once per slab
-        tab = space.element.tabulate(1, ref)[..., 0]  # (1 + tdim, nq, ndofs)
+        tab = np.asarray(space.element.tabulate(1, ref))[..., 0]  # (1 + tdim, nq, ndofs)
         # (T, nc, ndofs, gdim)
         local = mapping.geometry.deformation_values[:, space.cell_dofs[cells]]
         values = np.einsum("qk,tckg->tcqg", tab[0], local, optimize=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from functools import cached_property
+from typing import cast
 
 from mpi4py import MPI
 
@@ -126,7 +127,9 @@ class SpaceTimeLevelSet:
         else:
             self.nodal_values = np.stack(
                 [
-                    evaluate_levelset(levelset, space.dof_coordinates, t, comm=comm)
+                    evaluate_levelset(
+                        cast(SpaceTimeCallable, levelset), space.dof_coordinates, t, comm=comm
+                    )
                     for t in slab.time_nodes
                 ]
             )

@@ -107,7 +107,7 @@ class BackgroundSpace:
         multi-indices of :func:`derivative_multi_indices` up to order :math:`q_s`. Shape
         ``(comb(q_s + tdim, tdim), num_nodes, num_dofs)``.
         """
-        return self.element.tabulate(self.degree, self.reference_nodes)[..., 0]
+        return np.asarray(self.element.tabulate(self.degree, self.reference_nodes))[..., 0]
 
     @cached_property
     def taylor_weights(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:

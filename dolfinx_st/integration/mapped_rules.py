@@ -61,7 +61,7 @@ def _mapped_jacobian(
             # space-time tensor rule: the same q spatial points at every time, so D_i and
             # its gradient are tabulated at q points, not p = m q
             m = p // q
-            tab = space.element.tabulate(1, shared[:q])[..., 0]  # (1+tdim, q, ndofs)
+            tab = np.asarray(space.element.tabulate(1, shared[:q]))[..., 0]  # (1+tdim, q, ndofs)
             values = np.einsum("qa,tcag->tcqg", tab[0], loc, optimize=True)
             grads = np.einsum("kqa,tcag->tcqgk", tab[1:], loc, optimize=True)
             b = basis_in_time[:, c].reshape(basis_in_time.shape[0], c.size, m, q)[..., 0]
@@ -69,7 +69,7 @@ def _mapped_jacobian(
             grad_ref = np.einsum("tcm,tcqgk->cmqgk", b, grads).reshape(c.size, p, gdim, tdim)
             jac = np.einsum("cpgk,cki->cpgi", grad_ref, inverse_jacobians[c]) + np.eye(gdim)
             return (c,), disp, jac
-        tab = space.element.tabulate(1, shared)[..., 0]  # (1+tdim, p, ndofs)
+        tab = np.asarray(space.element.tabulate(1, shared))[..., 0]  # (1+tdim, p, ndofs)
         b = basis_in_time[:, c]  # (T, nc, p)
         values = np.einsum("pa,tcag->tcpg", tab[0], loc, optimize=True)
         grads = np.einsum("kpa,tcag->tcpgk", tab[1:], loc, optimize=True)
@@ -83,7 +83,7 @@ def _mapped_jacobian(
     for start in range(0, cells.size, chunk):
         part = slice(start, start + chunk)
         c, q = cells[part], points[part]
-        tab = space.element.tabulate(1, rule.points[c, q].reshape(-1, tdim))[..., 0]
+        tab = np.asarray(space.element.tabulate(1, rule.points[c, q].reshape(-1, tdim)))[..., 0]
         loc = np.einsum("tN,tNag->Nag", basis_in_time[:, c, q], local[:, c], optimize=True)
         disp[part] = np.einsum("Na,Nag->Ng", tab[0], loc)
         grad_ref = np.einsum("kNa,Nag->Ngk", tab[1:], loc)

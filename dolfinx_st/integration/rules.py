@@ -104,10 +104,11 @@ def simplex_rule(tdim: int, degree: int) -> tuple[npt.NDArray[np.float64], npt.N
     """
     cell = basix.CellType.triangle if tdim == 2 else basix.CellType.tetrahedron
     for trial in range(max(degree, 1), max(degree, 1) + 3):
-        points, weights = basix.make_quadrature(cell, trial)
+        points, weights = map(np.asarray, basix.make_quadrature(cell, trial))
         if np.all(weights > 0):
             return points, weights
-    return basix.make_quadrature(cell, max(degree, 1), rule=basix.QuadratureType.gauss_jacobi)
+    jacobi = basix.make_quadrature(cell, max(degree, 1), rule=basix.QuadratureType.gauss_jacobi)
+    return np.asarray(jacobi[0]), np.asarray(jacobi[1])
 
 
 def _rule_on_simplices(
