@@ -1,3 +1,17 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: light
+#       format_version: '1.5'
+#       jupytext_version: 1.16.4
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
 # # Blending functions and deformation magnitudes on the kite
 #
 # This demo draws the paper's figure `fig:blending_def_examples`:
@@ -143,9 +157,6 @@ for blending in blendings:
 
 # +
 if comm.rank == 0:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.tri import LinearTriInterpolator, Triangulation
 

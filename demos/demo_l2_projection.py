@@ -1,3 +1,17 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: light
+#       format_version: '1.5'
+#       jupytext_version: 1.16.4
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
 # # Stabilised space-time L² projection on the kite
 #
 # This demo reproduces the paper's table `num_res2` (section "Interpolation Quality"):
@@ -9,7 +23,7 @@
 #   $u = \cos(\pi r)\sin(\pi t)$, $J$ the direct (facet-patch) ghost penalty with
 #   $\gamma = 0.05$ and the factor $1 + \Delta t/h$;
 # - the errors $\|u - u_h\|_{L^2(\Omega_h(T))}$ and $\|u - u_h\|_{L^2(Q_h)}$ with EOCs, next
-#   to the paper's values (`shared/reference/paper_results.json` where available).
+#   to the paper's values (`tests/data/paper_results.json` where available).
 #
 # The default size runs levels 0–3 at $k = 2$ (well under a minute). Set
 # `DOLFINX_ST_DEMO_LEVELS` (number of levels) and `DOLFINX_ST_DEMO_ORDERS` (e.g. `2,4`)
@@ -22,7 +36,11 @@ from pathlib import Path
 from mpi4py import MPI
 
 from dolfinx_st import FEBlending, SmoothBlending, load_case
-from dolfinx_st.app.cli import format_projection_table, plot_projection
+
+try:  # the table formatters move from app.cli to app.report
+    from dolfinx_st.app.report import format_projection_table, plot_projection
+except ImportError:
+    from dolfinx_st.app.cli import format_projection_table, plot_projection
 from dolfinx_st.app.studies import projection_study
 
 num_levels = int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "4"))
@@ -38,10 +56,14 @@ blendings = (
 )
 # -
 
-# The paper's numbers (`tests/data/paper_results.json`), for the comparison column.
+# The paper's numbers (`tests/data/paper_results.json`, or the file named by
+# `DOLFINX_ST_PAPER_RESULTS`), for the comparison column; without it the column is empty.
 
 # +
-paper_file = Path(__file__).resolve().parents[1] / "tests" / "data" / "paper_results.json"
+# $DOLFINX_ST_PAPER_RESULTS, else tests/data/ of the repository when run from its root
+paper_file = Path(
+    os.environ.get("DOLFINX_ST_PAPER_RESULTS", Path("tests") / "data" / "paper_results.json")
+)
 paper = {}
 if paper_file.exists():
     import json

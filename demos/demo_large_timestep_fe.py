@@ -1,3 +1,17 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: light
+#       format_version: '1.5'
+#       jupytext_version: 1.16.4
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
 # # FE blending with a large time step: $\nabla\tilde\Psi$ against $\nabla\Theta_h$
 #
 # This demo reproduces the paper's figure `fig:PsiTheta_bound_exps` (section "Boundedness
@@ -192,9 +206,6 @@ if comm.rank == 0:
 
 # +
 if comm.rank == 0:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(studies), figsize=(5.2 * len(studies), 4.2), sharey=True)

@@ -1,3 +1,17 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: light
+#       format_version: '1.5'
+#       jupytext_version: 1.16.4
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
 # # A moving, deforming sphere in 3D
 #
 # This demo runs the two studies of the kite demos on the 3D case `sphere3d`:
@@ -32,7 +46,11 @@ import warnings
 from mpi4py import MPI
 
 from dolfinx_st import FEBlending, geometry_study, load_case
-from dolfinx_st.app.cli import format_geometry_table, format_projection_table
+
+try:  # the table formatters move from app.cli to app.report
+    from dolfinx_st.app.report import format_geometry_table, format_projection_table
+except ImportError:
+    from dolfinx_st.app.cli import format_geometry_table, format_projection_table
 from dolfinx_st.app.studies import projection_study
 
 small = os.environ.get("DOLFINX_ST_DEMO_SMALL") == "1"

@@ -10,7 +10,14 @@ import pytest
 
 DEMO_DIR = Path(__file__).parent
 DEMOS = sorted(DEMO_DIR.glob("demo_*.py"))
-SMALL = {"DOLFINX_ST_DEMO_LEVELS": "3", "DOLFINX_ST_DEMO_ORDERS": "2", "DOLFINX_ST_DEMO_SMALL": "1"}
+SMALL = {
+    "DOLFINX_ST_DEMO_LEVELS": "3",
+    "DOLFINX_ST_DEMO_ORDERS": "2",
+    "DOLFINX_ST_DEMO_SMALL": "1",
+    # the demos run in a temporary directory: name the paper's table, plot without a display
+    "DOLFINX_ST_PAPER_RESULTS": str(DEMO_DIR.parent / "tests" / "data" / "paper_results.json"),
+    "MPLBACKEND": "Agg",
+}
 
 
 def _run(cmd: list[str], tmp_path: Path) -> None:
