@@ -35,6 +35,7 @@ from dolfinx_st.geometry.mapping import IdentityMapping, SlabGeometry, SpaceTime
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.io import MovingDomainWriter
 
 __all__ = [
     "BackgroundSpace",
@@ -42,6 +43,7 @@ __all__ = [
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
+    "MovingDomainWriter",
     "SlabGeometry",
     "SmoothBlending",
     "SpaceTimeLevelSet",
