@@ -1,25 +1,57 @@
-r"""UFL front end: space-time integrals over :math:`Q_h^n` assembled by dolfinx (SPEC §6).
+r"""Space-time variational forms in UFL on the mapped domain :math:`Q_h^n`, compiled by dolfinx.
 
-Route: moment fitting on a fixed rule. Per slab, the time points are the Gauss–Legendre
-points :math:`\tau_j` of :math:`I_n` and the spatial points the basix default rule of degree
-:math:`2p` on every cell. On each cut cell, weights :math:`W_{j,q}` on these points are
-fitted to the moments of :math:`Q^{lin} \cap (T \times I_n)` (from the subdivision rule of
-:func:`~dolfinx_st.integration.rules.cut_cell_rule`), so that
-:math:`\sum_{j,q} W_{j,q}\,\hat x_q^\alpha \tau_j^\beta` equals the integral of
-:math:`\hat x^\alpha\tau^\beta` over the cut part for :math:`|\alpha| \le p`,
-:math:`\beta < n_t`. Cells inside for the whole slab get the plain tensor weights, cells
-outside zero. The weights of time point ``j`` live in a ``quadrature_element`` Function,
-and the user's UFL integrand is assembled with dolfinx's own assembler (and MPI) once per
-time point, with the deformation :math:`D(t_j)` and the time :math:`t_j` updated in place:
+The discrete space of a slab :math:`I_n` is
 
 .. math::
-    \int_{I_n}\int_{\Omega_h(t)} f\,dy\,dt \approx \sum_j \int_{\Omega} W_j\,
-    f\big(x + D(t_j), t_j\big)\,|\det(I + \nabla D(t_j))|\,dx.
+    V_h^n = \big(P^{k_s}(\mathcal{T}^n) \otimes P^{k_t}(I_n)\big) \circ (\Theta_h^n)^{-1},
+    \qquad \hat v(\hat x, \tau) = \sum_{m=0}^{k_t} \hat v_m(\hat x)\,\psi_m(\tau),
+
+with :math:`\psi_m` the Lagrange basis of the Gauss–Lobatto nodes of the slab. Its
+coefficients :math:`(\hat v_0, \dots, \hat v_{k_t})` are one blocked dolfinx Function of
+block size :math:`k_t + 1`; the space-time matrix is a PETSc matrix of that block size.
+
+A form is written once in UFL at a generic time point :math:`t = t_{n-1} + \tau\Delta t`
+of the slab, with the mapped operators of the paper's parametric approach:
+
+- :meth:`SpaceTimeFunctionSpace.grad`: :math:`\nabla v = (\nabla\Theta_h)^{-T}\hat\nabla\hat v`;
+- :meth:`SpaceTimeFunctionSpace.dt`:
+  :math:`D_t v = \partial_t\hat v - \partial_t\Theta_h\cdot\nabla v`;
+- :attr:`SpaceTimeFunctionSpace.x`: the physical point :math:`\Theta_h(\hat x, t) = \hat x + D(t)`;
+- :attr:`SpaceTimeFunctionSpace.t`: the time; :meth:`~SpaceTimeFunctionSpace.coefficient`
+  turns a callable ``f(x, t)`` into values at the physical quadrature points.
+
+and the measures :attr:`~SpaceTimeFunctionSpace.dQ` (:math:`Q_h^n`),
+:attr:`~SpaceTimeFunctionSpace.dOmega_start` / :attr:`~SpaceTimeFunctionSpace.dOmega_end`
+(:math:`\Omega_h^n(t_{n-1})`, :math:`\Omega_h^n(t_n)`) and
+:attr:`~SpaceTimeFunctionSpace.dGamma` (:math:`\int_{I_n}\int_{\Gamma_h(t)} \cdot\,ds\,dt`,
+with the normal :attr:`~SpaceTimeFunctionSpace.n`).
+
+How it is integrated (route chosen, measured in ``benchmarks/forms.py``): each measure is
+split into cells entirely inside :math:`\Omega^{lin}` (plain Gauss rule of the spatial
+degree, Gauss–Legendre in time) and cut cells. On cut cells the weights on a fixed rule —
+basix's rule of twice the degree in space times Gauss–Legendre in time — are *fitted* to
+the moments of the cut part of :math:`T \times I_n` (computed by the subdivision rules of
+:mod:`dolfinx_st.integration.rules`, Gauss per time piece), so that they integrate every
+polynomial of the spatial degree in :math:`\hat x` and of degree ``n_t - 1`` in
+:math:`\tau` exactly. The weights live in a ``quadrature_element`` Function. The form is
+compiled by ffcx once, and assembled by dolfinx once per time point with the deformation
+:math:`D(t_j) = \sum_i \ell_i(\tau_j) D_i`, the time basis values and the weights as
+Constants and coefficients: the integral
+
+.. math::
+    \int_{I_n}\int_{\Omega_h(t)} g\,dy\,dt
+    = \sum_j \int_{\Omega} W_j\, g\big(\hat x + D(t_j), t_j\big)\,
+      |\det(I + \hat\nabla D(t_j))|\,d\hat x.
+
+The rule is exact for the mapped integrand where it is a polynomial of the degrees asked
+for (e.g. mass matrices of undeformed cells); the fitted weights can be negative (their
+signs and sizes: :meth:`SpaceTimeFunctionSpace.weight_statistics`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,225 +59,727 @@ from mpi4py import MPI
 
 import basix
 import basix.ufl
-import dolfinx
-import dolfinx.fem.petsc
 import numpy as np
 import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
+from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.geometry.space import derivative_multi_indices
-from dolfinx_st.integration.rules import cut_cell_rule
+from dolfinx_st.geometry.slab import TimeSlab
+from dolfinx_st.geometry.space import BackgroundSpace, derivative_multi_indices
+from dolfinx_st.integration.measures import evaluate_at_points
+from dolfinx_st.integration.rules import (
+    CellRule,
+    cut_cell_rule,
+    interface_rule,
+    spatial_rule_at,
+)
 
-__all__ = ["SpaceTimeIntegrator", "TimePoint"]
+__all__ = [
+    "SpaceTimeForm",
+    "SpaceTimeFunction",
+    "SpaceTimeFunctionSpace",
+    "SpaceTimeMeasure",
+    "assemble_scalar",
+]
+
+MEASURES = ("Q", "start", "end", "interface")
+_INSIDE, _CUT, _FIXED = 1, 2, 3  # deformed inside cells, cut cells, undeformed inside cells
 
 
-@dataclass
-class TimePoint:
-    r"""What a UFL integrand may use at one time point :math:`t_j` of the slab.
+def gauss_legendre_unit(n: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Gauss–Legendre points and weights on [0, 1] (``n`` points)."""
+    g, w = np.polynomial.legendre.leggauss(int(n))
+    return 0.5 * (g + 1.0), 0.5 * w
 
-    Attributes:
-        t: Physical time :math:`t_j` as a dolfinx Constant.
-        tau: Reference time :math:`\tau_j` (float).
-        deformation: :math:`D(t_j) = \Theta_h(\cdot, t_j) - \mathrm{id}` (vector Function).
-        x: Mapped coordinate :math:`\Theta_h(x, t_j) = x + D(t_j)` (UFL expression).
-        index: ``j``.
+
+@functools.cache
+def _unit_slab(degree: int) -> TimeSlab:
+    return TimeSlab(0.0, 1.0, degree)
+
+
+def _time_basis(degree: int, tau: npt.ArrayLike) -> tuple[npt.NDArray, npt.NDArray]:
+    r"""Lagrange basis :math:`\psi_m(\tau)` of P^{k_t} (Gauss–Lobatto nodes) and :math:`\psi_m'`.
+
+    Returns:
+        Values and reference derivatives, each of shape ``(k_t + 1, len(tau))``.
+    """
+    tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
+    if degree == 0:
+        return np.ones((1, tau.size)), np.zeros((1, tau.size))
+    slab = _unit_slab(degree)
+    return slab.basis(tau), slab.basis_derivative(tau)
+
+
+def _weighted_moments(
+    points: npt.NDArray[np.float64], weights: npt.NDArray[np.float64], alphas: npt.NDArray[np.int64]
+) -> npt.NDArray[np.float64]:
+    r"""Per block :math:`\sum_p w_p \hat x_p^\alpha`: points ``(K, p, tdim)``, weights ``(K, p)``.
+
+    Formed from the powers of each coordinate as one contraction per dimension (no
+    gather of all monomials at all points). Returns shape ``(K, len(alphas))``.
+    """
+    degree = int(alphas.max(initial=0))
+    tdim = points.shape[-1]
+    powers = np.ones((*points.shape, degree + 1))
+    for p in range(1, degree + 1):
+        powers[..., p] = powers[..., p - 1] * points
+    if tdim == 2:
+        table = np.einsum(
+            "kp,kpi,kpj->kij", weights, powers[..., 0, :], powers[..., 1, :], optimize=True
+        )
+        return table[:, alphas[:, 0], alphas[:, 1]]
+    table = np.einsum(
+        "kp,kpi,kpj,kpl->kijl",
+        weights,
+        powers[..., 0, :],
+        powers[..., 1, :],
+        powers[..., 2, :],
+        optimize=True,
+    )
+    return table[:, alphas[:, 0], alphas[:, 1], alphas[:, 2]]
+
+
+def _monomials(points: npt.NDArray[np.float64], alphas: npt.NDArray[np.int64]) -> npt.NDArray:
+    r"""Monomials :math:`\hat x^\alpha` at points ``(..., tdim)``, shape ``(..., len(alphas))``."""
+    degree = int(alphas.max(initial=0))
+    powers = np.ones((*points.shape, degree + 1))
+    for p in range(1, degree + 1):
+        powers[..., p] = powers[..., p - 1] * points
+    out = powers[..., 0, alphas[:, 0]]
+    for d in range(1, points.shape[-1]):
+        out = out * powers[..., d, alphas[:, d]]
+    return out
+
+
+@dataclass(frozen=True)
+class SpaceTimeMeasure:
+    """One of the measures of a slab; ``integrand * measure`` is a :class:`SpaceTimeForm`."""
+
+    kind: str
+
+    def __rmul__(self, integrand: Any) -> SpaceTimeForm:
+        """``integrand * dQ``."""
+        return SpaceTimeForm({self.kind: ufl.as_ufl(integrand)})
+
+
+class SpaceTimeForm:
+    r"""A sum of integrals over the measures of a slab (``Q``, ``start``, ``end``, ``interface``).
+
+    Built as ``integrand * st.dQ + ...``; the integrands are UFL expressions at a generic
+    time point of the slab. Supports ``+``, ``-`` and multiplication by numbers.
     """
 
-    t: fem.Constant
-    tau: float
-    deformation: fem.Function
-    x: Any
-    index: int
+    def __init__(self, integrands: dict[str, Any]):
+        """Wrap ``{measure: integrand}``."""
+        unknown = set(integrands) - set(MEASURES)
+        if unknown:
+            raise ValueError(f"unknown space-time measure(s) {sorted(unknown)}; use {MEASURES}")
+        self.integrands = dict(integrands)
+
+    def __add__(self, other: Any) -> SpaceTimeForm:
+        """Sum of two forms (or ``form + 0``)."""
+        if isinstance(other, (int, float)) and other == 0:
+            return self
+        if not isinstance(other, SpaceTimeForm):
+            return NotImplemented
+        merged = dict(self.integrands)
+        for kind, e in other.integrands.items():
+            merged[kind] = merged[kind] + e if kind in merged else e
+        return SpaceTimeForm(merged)
+
+    __radd__ = __add__
+
+    def __neg__(self) -> SpaceTimeForm:
+        """``-form``."""
+        return SpaceTimeForm({k: -e for k, e in self.integrands.items()})
+
+    def __sub__(self, other: SpaceTimeForm) -> SpaceTimeForm:
+        """Difference of two forms."""
+        return self + (-other)
+
+    def __mul__(self, c: float) -> SpaceTimeForm:
+        """Form times a number."""
+        return SpaceTimeForm({k: c * e for k, e in self.integrands.items()})
+
+    __rmul__ = __mul__
+
+    @property
+    def rank(self) -> int:
+        """0 (functional), 1 (linear) or 2 (bilinear)."""
+        ranks = {len(ufl.algorithms.extract_arguments(e)) for e in self.integrands.values()}
+        if len(ranks) != 1:
+            raise ValueError(f"integrands of one form have different arities {sorted(ranks)}")
+        return ranks.pop()
 
 
-class SpaceTimeIntegrator:
-    r"""Assemble :math:`\int_{I_n}\int_{\Omega_h(t)} (\dots)` for UFL integrands.
+class _CallableCoefficient:
+    """A callable ``f(x, t)`` sampled at the physical quadrature points of each part."""
+
+    def __init__(self, f: SpaceTimeCallable, spaces: dict[int, fem.FunctionSpace]):
+        self.callable = f
+        self.functions = {part: fem.Function(V) for part, V in spaces.items()}
+
+    @property
+    def placeholder(self) -> fem.Function:
+        return self.functions[_CUT]
+
+
+class SpaceTimeFunction:
+    r"""A function of :math:`V_h^n`: blocked coefficients :math:`(\hat u_0, \dots, \hat u_{k_t})`.
+
+    Attributes:
+        coefficients: The blocked dolfinx Function (block size :math:`k_t + 1`).
+        value: UFL expression of :math:`u` at the current time point of the forms.
+    """
+
+    def __init__(self, space: SpaceTimeFunctionSpace, name: str = "u"):
+        """Zero function of ``space``."""
+        self.space = space
+        self.coefficients = fem.Function(space.V, name=f"{name}_coefficients")
+        self.value = ufl.dot(space.time_basis_values, self.coefficients)
+        self.name = name
+
+    def values_at(self, tau: float) -> npt.NDArray[np.float64]:
+        r"""Dof values of :math:`\hat u(\cdot, \tau)` (local, ghosts included), shape ``(n,)``."""
+        psi, _ = _time_basis(self.space.time_degree, np.array([tau]))
+        return self.coefficients.x.array.reshape(-1, self.space.num_time_dofs) @ psi[:, 0]
+
+    def at(self, t: float) -> fem.Function:
+        r""":math:`\hat u(\cdot, t)` as a scalar P^{k_s} Function on the background mesh.
+
+        Composed with :math:`\Theta_h(\cdot, t)^{-1}` it is :math:`u_h(\cdot, t)`: use it on
+        ``mapping.deformed_mesh(t)`` (which shares the dofmap) to evaluate physically.
+        """
+        slab = self.space.mapping.current_slab()
+        f = fem.Function(self.space.scalar_space, name=self.name)
+        f.x.array[:] = self.values_at(float(slab.to_reference(t)))
+        return f
+
+
+class SpaceTimeFunctionSpace:
+    r"""The space-time space :math:`V_h^n` of a mapping, its mapped operators and measures.
 
     Args:
-        mapping: Mapping after :meth:`SpaceTimeMapping.update` (call :meth:`update` after
-            every mapping update).
-        degree: Spatial polynomial degree :math:`p` for which the fitted weights are exact
-            on cut cells (the fixed rule has degree :math:`2p`).
-        time_points: Gauss points :math:`n_t` in time (exact for degree :math:`n_t - 1`
-            in :math:`\tau` in the fit).
-        moment_time_points: Gauss points per time piece for the reference moments.
+        mapping: The space-time mapping :math:`\Theta_h`; call :meth:`update` after each
+            ``mapping.update(levelset, slab)``.
+        degree: Spatial order :math:`k_s \ge 1`.
+        time_degree: Temporal order :math:`k_t \ge 0`.
+        quadrature_degree: Spatial degree of exactness of the rules (default
+            :math:`2k_s + 2`, the degree of :math:`u v \det\nabla\Theta_h` for
+            :math:`q_s \le 2` in 2D plus one).
+        time_points: Gauss–Legendre points in time on cells inside for the whole slab
+            (default :math:`k_t + q_t + 2`).
+        cut_time_points: Points in time of the fitted rule on cut cells; it is exact for
+            degree ``cut_time_points - 1`` in :math:`\tau` (default :math:`2k_t + q_t + 1`).
+        moment_time_points: Gauss points per time piece for the moments of the cut parts
+            (default ``cut_time_points + q_t``).
     """
 
     def __init__(
         self,
         mapping: SpaceTimeMapping,
-        *,
         degree: int,
-        time_points: int,
+        time_degree: int,
+        *,
+        quadrature_degree: int | None = None,
+        time_points: int | None = None,
+        cut_time_points: int | None = None,
         moment_time_points: int | None = None,
     ):
-        """Create the weight Functions; :meth:`update` fills them for the current slab."""
-        if degree < 0 or time_points < 1:
-            raise ValueError(f"need degree >= 0 and time_points >= 1, got {degree}, {time_points}")
+        """Create the blocked space, the symbolic operators and the weight Functions."""
+        if int(degree) != degree or degree < 1:
+            raise ValueError(f"spatial degree k_s must be an integer >= 1, got {degree}")
+        if int(time_degree) != time_degree or time_degree < 0:
+            raise ValueError(f"time degree k_t must be an integer >= 0, got {time_degree}")
         self.mapping = mapping
-        self.degree = int(degree)
-        self.time_points = int(time_points)
-        self.moment_time_points = moment_time_points or self.time_points + 2 * mapping.time_degree
         mesh = mapping.mesh
-        self.rule_degree = max(2 * self.degree, 1)
-        element = basix.ufl.quadrature_element(
-            mesh.basix_cell(), value_shape=(), scheme="default", degree=self.rule_degree
+        self.mesh = mesh
+        self.degree = int(degree)
+        self.time_degree = int(time_degree)
+        self.num_time_dofs = self.time_degree + 1
+        qt = mapping.time_degree
+        self.quadrature_degree = int(quadrature_degree or 2 * self.degree + 2)
+        self.time_points = int(time_points or self.time_degree + qt + 2)
+        self.cut_time_points = int(cut_time_points or 2 * self.time_degree + qt + 1)
+        self.moment_time_points = int(moment_time_points or self.cut_time_points + qt)
+        for name in ("quadrature_degree", "time_points", "cut_time_points", "moment_time_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        self.space = (
+            mapping.space if self.degree == mapping.degree else BackgroundSpace(mesh, self.degree)
         )
-        self.weight_space = fem.functionspace(mesh, element)
-        self.points, self.reference_weights = basix.make_quadrature(
-            getattr(basix.CellType, mesh.topology.cell_type.name), self.rule_degree
-        )
-        self.weights = [fem.Function(self.weight_space) for _ in range(self.time_points)]
-        self.weight = fem.Function(self.weight_space, name="W")
-        self.deformation = fem.Function(mapping.space.vector_space, name="D")
-        self.time = fem.Constant(mesh, 0.0)
-        self.dx = ufl.Measure(
-            "dx",
-            domain=mesh,
-            metadata={"quadrature_degree": self.rule_degree, "quadrature_rule": "default"},
-        )
-        x = ufl.SpatialCoordinate(mesh)
-        identity = ufl.Identity(mesh.geometry.dim)
-        self.jacobian_determinant = abs(ufl.det(identity + ufl.grad(self.deformation)))
-        self.mapped_x = x + self.deformation
-        g, gw = np.polynomial.legendre.leggauss(self.time_points)
-        self.tau = 0.5 * (g + 1.0)
-        self.tau_weights = 0.5 * gw
+        self.scalar_space = self.space.scalar_space
+        self.V = fem.functionspace(mesh, ("Lagrange", self.degree, (self.num_time_dofs,)))
+        gdim = mesh.geometry.dim
+        self.gdim = gdim
 
-    def _fit_cut_weights(self, cells: npt.NDArray[np.int32]) -> npt.NDArray[np.float64]:
-        r"""Moment-fitted weights on the cut cells, shape ``(n, n_t, n_s)`` (physical)."""
-        phi = self.mapping.levelset
-        assert phi is not None
-        space = self.mapping.space
-        rule = cut_cell_rule(
-            phi, cells, degree=self.degree + 2, time_points=self.moment_time_points
-        )
-        alphas = np.array(derivative_multi_indices(space.tdim, self.degree))  # (N_a, tdim)
-        spatial_basis = np.prod(rule.points[:, :, None, :] ** alphas[None, None], axis=-1)
-        time_basis = np.polynomial.legendre.legvander(2 * rule.tau - 1, self.time_points - 1)
-        moments = np.einsum("cp,cpa,cpb->cab", rule.weights, spatial_basis, time_basis)
-        # fixed tensor rule: P (n_s, N_a), Q (n_t, N_b); W = pinv(P^T) M pinv(Q)
-        fixed_p = np.prod(self.points[:, None, :] ** alphas[None], axis=-1)
-        fixed_q = np.polynomial.legendre.legvander(2 * self.tau - 1, self.time_points - 1)
-        left = np.linalg.pinv(fixed_p.T)  # (n_s, N_a)
-        right = np.linalg.pinv(fixed_q)  # (N_b, n_t)
-        return np.einsum("sa,cab,bt->cts", left, moments, right)
+        # quadrature spaces: plain rule (inside cells) and the fitted rule's points (cut)
+        cell = mesh.basix_cell()
+        self.rule_degrees = {_INSIDE: self.quadrature_degree, _CUT: 2 * self.quadrature_degree}
+        self._quadrature_spaces = {}
+        self._reference_points = {}
+        self._reference_weights = {}
+        for part, deg in self.rule_degrees.items():
+            element = basix.ufl.quadrature_element(
+                cell, value_shape=(), scheme="default", degree=deg
+            )
+            self._quadrature_spaces[part] = fem.functionspace(mesh, element)
+            pts, wts = basix.make_quadrature(
+                getattr(basix.CellType, mesh.topology.cell_type.name), deg
+            )
+            self._reference_points[part] = pts
+            self._reference_weights[part] = wts
+        self._reference_points[_FIXED] = self._reference_points[_INSIDE]
+        self._reference_weights[_FIXED] = self._reference_weights[_INSIDE]
+        self._dx = {
+            part: ufl.Measure(
+                "dx",
+                domain=mesh,
+                metadata={"quadrature_degree": deg, "quadrature_rule": "default"},
+            )
+            for part, deg in self.rule_degrees.items()
+        }
+        self._dx[_FIXED] = self._dx[_INSIDE]
 
-    def update(self) -> SpaceTimeIntegrator:
-        """Fit the weights of the mapping's current slab (after ``mapping.update``)."""
+        # Constants set per time point
+        ng = qt + 1
+        self.time_basis_values = fem.Constant(mesh, np.zeros(self.num_time_dofs))
+        self.time_basis_derivatives = fem.Constant(mesh, np.zeros(self.num_time_dofs))
+        self._geometry_basis = fem.Constant(mesh, np.zeros(ng))
+        self._geometry_basis_derivative = fem.Constant(mesh, np.zeros(ng))
+        self._scale = fem.Constant(mesh, 0.0)
+        self.t = fem.Constant(mesh, 0.0)
+        """The time :math:`t` of the current time point (a dolfinx Constant)."""
+        self._weight = fem.Function(self._quadrature_spaces[_CUT], name="fitted_weight")
+        self._deformations = [
+            fem.Function(mapping.space.vector_space, name=f"D_{i}") for i in range(ng)
+        ]
+        p1 = fem.functionspace(mesh, ("Lagrange", 1))
+        self._phi_lin = [fem.Function(p1, name=f"phi_lin_{i}") for i in range(ng)]
+
+        D = sum(c * d for c, d in zip(self._geometry_basis, self._deformations, strict=True))
+        D_t = sum(
+            c * d for c, d in zip(self._geometry_basis_derivative, self._deformations, strict=True)
+        )
+        self.deformation = D
+        r""":math:`D(t) = \Theta_h(\cdot, t) - \mathrm{id}` at the current time point (UFL)."""
+        self.deformation_velocity = D_t
+        r""":math:`\partial_t\Theta_h` at the current time point (UFL vector)."""
+        identity = ufl.Identity(gdim)
+        self.deformation_gradient = identity + ufl.grad(D)
+        self._inverse_gradient = ufl.inv(self.deformation_gradient)
+        self.jacobian = abs(ufl.det(self.deformation_gradient))
+        self.x = ufl.SpatialCoordinate(mesh) + D
+        r"""The physical point :math:`\Theta_h(\hat x, t)` (UFL vector)."""
+        phi_lin = sum(c * f for c, f in zip(self._geometry_basis, self._phi_lin, strict=True))
+        grad_lin = ufl.grad(phi_lin)
+        mapped = ufl.dot(ufl.transpose(self._inverse_gradient), grad_lin)
+        self.n = mapped / ufl.sqrt(ufl.dot(mapped, mapped))
+        r"""Unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0`:
+        :math:`(\nabla\Theta_h)^{-T}\nabla\phi^{lin}`, normalised."""
+        self._nanson = ufl.sqrt(ufl.dot(mapped, mapped)) / ufl.sqrt(ufl.dot(grad_lin, grad_lin))
+
+        self.dQ = SpaceTimeMeasure("Q")
+        self.dOmega_start = SpaceTimeMeasure("start")
+        self.dOmega_end = SpaceTimeMeasure("end")
+        self.dGamma = SpaceTimeMeasure("interface")
+        self._callables: list[_CallableCoefficient] = []
+        self._state: dict[str, Any] | None = None
+
+    # -- arguments and operators --------------------------------------------------------
+    def trial_function(self) -> ufl.core.expr.Expr:
+        r"""Trial function :math:`u = \sum_m \psi_m(\tau)\hat u_m` at the current time point."""
+        return ufl.dot(self.time_basis_values, ufl.TrialFunction(self.V))
+
+    def test_function(self) -> ufl.core.expr.Expr:
+        r"""Test function :math:`v = \sum_m \psi_m(\tau)\hat v_m` at the current time point."""
+        return ufl.dot(self.time_basis_values, ufl.TestFunction(self.V))
+
+    def function(self, name: str = "u") -> SpaceTimeFunction:
+        """A (zero) function of the space; its ``.value`` goes into forms."""
+        return SpaceTimeFunction(self, name)
+
+    def grad(self, e: Any) -> ufl.core.expr.Expr:
+        r"""Physical gradient :math:`(\nabla\Theta_h)^{-T}\hat\nabla e`.
+
+        Shape ``(gdim,)`` for a scalar ``e``, ``(..., gdim)`` otherwise.
+        """
+        e = ufl.as_ufl(e)
+        g = ufl.grad(e)
+        if e.ufl_shape == ():
+            return ufl.dot(ufl.transpose(self._inverse_gradient), g)
+        return ufl.dot(g, self._inverse_gradient)
+
+    def div(self, w: Any) -> ufl.core.expr.Expr:
+        r"""Physical divergence :math:`\operatorname{tr}(\hat\nabla w\,(\nabla\Theta_h)^{-1})`."""
+        return ufl.tr(self.grad(w))
+
+    def dt(self, e: Any) -> ufl.core.expr.Expr:
+        r"""Time derivative :math:`D_t v = \partial_t\hat v - \partial_t\Theta_h\cdot\nabla v`.
+
+        ``e`` is a trial or test function or a :class:`SpaceTimeFunction`'s ``value``
+        (anything linear in the time basis).
+        """
+        e = ufl.as_ufl(e)
+        d_hat = ufl.replace(e, {self.time_basis_values: self.time_basis_derivatives})
+        return d_hat - ufl.dot(self.deformation_velocity, self.grad(e))
+
+    def coefficient(self, f: SpaceTimeCallable) -> fem.Function:
+        """A callable ``f(x, t)`` (``x`` of shape ``(3, n)``) at the physical quadrature points.
+
+        The returned Function stands for ``f(Θ_h(x̂, t), t)`` in forms of this space; it is
+        re-evaluated at every time point of every assembly.
+        """
+        coefficient = _CallableCoefficient(f, self._quadrature_spaces)
+        self._callables.append(coefficient)
+        return coefficient.placeholder
+
+    # -- slab data ----------------------------------------------------------------------
+    def update(self) -> SpaceTimeFunctionSpace:
+        """Take the mapping's current slab: deformations, cells of each measure, fitted weights."""
         mapping = self.mapping
         slab = mapping.current_slab()
-        space = mapping.space
+        phi = mapping.levelset
+        for d, source in zip(self._deformations, mapping.deformation, strict=True):
+            d.x.array[:] = source.x.array
+        for i, f in enumerate(self._phi_lin):
+            f.x.array[:] = phi.linear_function(i).x.array
+        space = self.space
         owned = np.arange(space.num_owned_cells, dtype=np.int32)
         cut = owned[mapping.cut_cells[owned]]
         inside = owned[(mapping.inside_cells & ~mapping.cut_cells)[owned]]
-        dofs = self.weight_space.dofmap.list
-        values = np.zeros(
-            (
-                self.time_points,
-                self.weight_space.dofmap.index_map.size_local
-                + self.weight_space.dofmap.index_map.num_ghosts,
+        state: dict[str, Any] = {
+            "slab": slab,
+            "cells": {},
+            "weights": {},
+            "times": {},
+            "fits": {},
+            "points": {},
+        }
+        tau_in, w_in = gauss_legendre_unit(self.time_points)
+        tau_cut, _ = gauss_legendre_unit(self.cut_time_points)
+        degree, moment_points = self.quadrature_degree, self.moment_time_points
+        local = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
+        deformed = np.any(local[:, mapping.space.cell_dofs] != 0.0, axis=(0, 2, 3))
+        state["cells"][("Q", _INSIDE)] = inside[deformed[inside]]
+        state["cells"][("Q", _FIXED)] = inside[~deformed[inside]]
+        for part in (_INSIDE, _FIXED):
+            state["times"][("Q", part)] = (tau_in, w_in * slab.dt)
+        for kind, rule_of in (("Q", cut_cell_rule), ("interface", interface_rule)):
+            state["cells"][(kind, _CUT)] = cut
+            state["times"][(kind, _CUT)] = (tau_cut, np.ones_like(tau_cut))
+            state["fits"][(kind, _CUT)] = functools.partial(
+                lambda rule_of: self._fitted_weights(
+                    rule_of(phi, cut, degree=degree, time_points=moment_points), cut, tau_cut
+                ),
+                rule_of,
             )
-        )
-        # dolfinx multiplies by w_q |det J|: store W / (w_q |det J|)
-        scale = self.reference_weights[None, :]
-        if inside.size:
-            values[:, dofs[inside]] = (
-                slab.dt * self.tau_weights[:, None, None] * np.ones((1, inside.size, 1))
+        band = owned[(mapping.cut_cells | mapping.inside_cells)[owned]]
+        for kind, tau in (("start", 0.0), ("end", 1.0)):
+            values = phi.vertex_values_at([tau])[0][band]
+            full = np.all(values < 0.0, axis=1)
+            partial = np.any(values < 0.0, axis=1) & ~full
+            state["cells"][(kind, _INSIDE)] = band[full & deformed[band]]
+            state["cells"][(kind, _FIXED)] = band[full & ~deformed[band]]
+            state["cells"][(kind, _CUT)] = band[partial]
+            for part in (_INSIDE, _FIXED, _CUT):
+                state["times"][(kind, part)] = (np.array([tau]), np.ones(1))
+            state["fits"][(kind, _CUT)] = functools.partial(
+                lambda tau, cells: self._fitted_weights(
+                    spatial_rule_at(phi, tau, degree=degree, cells=cells)[0], cells, None
+                ),
+                tau,
+                band[partial],
             )
-        if cut.size:
-            fitted = self._fit_cut_weights(cut)  # physical weights (dt and |det J| included)
-            det = np.abs(np.linalg.det(space.jacobians[cut]))
-            values[:, dofs[cut]] = np.moveaxis(fitted, 1, 0) / (scale[None] * det[None, :, None])
-        for j in range(self.time_points):
-            self.weights[j].x.array[:] = values[j]
+        self._state = state
         return self
 
-    def time_point(self, j: int) -> TimePoint:
-        """Set ``W``, ``D`` and ``t`` to time point ``j`` and describe it."""
-        mapping = self.mapping
-        slab = mapping.current_slab()
-        self.weight.x.array[:] = self.weights[j].x.array
-        self.deformation.x.array[:] = mapping.deformation_values_at([self.tau[j]])[0].ravel()
-        self.time.value = float(slab.to_physical(self.tau[j]))
-        return TimePoint(self.time, float(self.tau[j]), self.deformation, self.mapped_x, j)
+    def _weights(self, kind: str, part: int) -> npt.NDArray[np.float64] | None:
+        """Fitted weight factors of a measure part (computed on first use per slab)."""
+        state = self._require_state()
+        key = (kind, part)
+        if key not in state["fits"]:
+            return None
+        if key not in state["weights"]:
+            state["weights"][key] = state["fits"][key]()
+        return state["weights"][key]
 
-    def form(self, integrand: Callable[[TimePoint], Any]) -> fem.Form:
-        """Compile ``integrand(point) * W * |det(I + grad D)| * dx`` once.
-
-        The integrand must build its expression from ``point.t``, ``point.x`` and
-        ``point.deformation`` (updated in place per time point), not from their values.
-        """
-        point = self.time_point(0)
-        return fem.form(integrand(point) * self.weight * self.jacobian_determinant * self.dx)
-
-    def assemble_scalar(self, integrand: Callable[[TimePoint], Any]) -> float:
-        r""":math:`\int_{I_n}\int_{\Omega_h(t)} f` for a scalar UFL integrand ``f(point)``."""
-        compiled = self.form(integrand)
-        total = 0.0
-        for j in range(self.time_points):
-            self.time_point(j)
-            total += fem.assemble_scalar(compiled)
-        return float(self.mapping.mesh.comm.allreduce(total, op=MPI.SUM))
-
-    def assemble_vector(
+    def _fitted_weights(
         self,
-        integrand: Callable[[TimePoint], Any],
-        time_basis: npt.NDArray[np.float64] | None = None,
-    ) -> list[npt.NDArray[np.float64]]:
-        r"""Space-time load vectors :math:`b_{a,l} = \int_{I_n}\int f\,v_a\,\psi_l`.
+        rule: CellRule,
+        cells: npt.NDArray[np.int32],
+        tau: npt.NDArray[np.float64] | None,
+    ) -> npt.NDArray[np.float64]:
+        r"""Weight factors on the fixed rule, fitted to the moments of ``rule``.
 
-        Args:
-            integrand: Returns a linear form integrand (with a TestFunction) at a point.
-            time_basis: :math:`\psi_l(\tau_j)`, shape ``(m, n_t)``; default ``ones``.
+        :math:`\sum_{j,q} W_{jq}\,\hat w_q |\det J_T|\,\hat x_q^\alpha P_\beta(\tau_j)` equals
+        the rule's :math:`\sum w\,\hat x^\alpha P_\beta(\tau)` for :math:`|\alpha| \le p`,
+        :math:`\beta < n_t` (Legendre :math:`P_\beta`); the least-norm solution.
 
         Returns:
-            ``m`` arrays of dof values (owned and ghost entries, ghosts accumulated on
-            their owners).
+            Shape ``(n_t, n, n_q)`` (``n_t = 1`` for a spatial rule, ``tau is None``): the
+            factors that multiply dolfinx's :math:`\hat w_q |\det J_T|`.
         """
-        compiled = self.form(integrand)
-        psi = np.ones((1, self.time_points)) if time_basis is None else time_basis
-        out = None
-        for j in range(self.time_points):
-            self.time_point(j)
-            vec = fem.assemble_vector(compiled)
-            vec.scatter_reverse(dolfinx.la.InsertMode.add)
-            if out is None:
-                out = [np.zeros_like(vec.array) for _ in range(psi.shape[0])]
-            for ell in range(psi.shape[0]):
-                out[ell] += psi[ell, j] * vec.array
-        assert out is not None
+        points = self._reference_points[_CUT]
+        ref_w = self._reference_weights[_CUT]
+        nt = 1 if tau is None else tau.size
+        n = cells.size
+        if n == 0:
+            return np.zeros((nt, 0, points.shape[0]))
+        alphas = np.array(derivative_multi_indices(self.space.tdim, self.quadrature_degree))
+        fixed_p = _monomials(points, alphas) * ref_w[:, None]
+        left = np.linalg.pinv(fixed_p.T)  # (n_q, N_a)
+        det = np.abs(np.linalg.det(self.space.jacobians[cells]))
+        # the rule comes in blocks of points sharing one time; skip the padding blocks
+        ppt = rule.points_per_time or 1
+        num_blocks = rule.weights.shape[1] // ppt
+        w_blocks = rule.weights.reshape(n * num_blocks, ppt)
+        keep = np.flatnonzero(np.any(w_blocks != 0.0, axis=1))
+        cell_of = keep // num_blocks
+        pts = rule.points.reshape(n * num_blocks, ppt, -1)[keep]
+        spatial = _weighted_moments(pts, w_blocks[keep], alphas)  # (K, N_a)
+        counts = np.bincount(cell_of, minlength=n)
+        filled = np.flatnonzero(counts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[filled]
+        if tau is None:
+            moments = np.zeros((n, alphas.shape[0]))
+            moments[filled] = np.add.reduceat(spatial, starts, axis=0)
+            return np.einsum("sa,ca->cs", left, moments / det[:, None])[None]
+        block_tau = rule.tau.reshape(n * num_blocks, ppt)[keep, 0]
+        time_b = np.polynomial.legendre.legvander(2 * block_tau - 1, nt - 1)  # (K, N_b)
+        moments = np.zeros((n, alphas.shape[0], nt))
+        moments[filled] = np.add.reduceat(spatial[:, :, None] * time_b[:, None, :], starts, axis=0)
+        fixed_q = np.polynomial.legendre.legvander(2 * tau - 1, nt - 1)  # (n_t, N_b)
+        right = np.linalg.pinv(fixed_q)  # (N_b, n_t)
+        return np.einsum("sa,cab,bt->tcs", left, moments / det[:, None, None], right, optimize=True)
+
+    def _statistics(self, state: dict[str, Any]) -> dict[str, float]:
+        """Signs and sizes of the fitted weight factors of this rank (then reduced)."""
+        comm = self.mesh.comm
+        values = [w.ravel() for w in state["weights"].values() if w.size]
+        allw = np.concatenate(values) if values else np.zeros(0)
+        local = np.array(
+            [
+                allw.size,
+                np.count_nonzero(allw < 0),
+                -np.min(allw, initial=0.0),
+                np.max(allw, initial=0.0),
+            ]
+        )
+        total = np.array(comm.allreduce(local[:2], op=MPI.SUM))
+        extremes = np.array(comm.allreduce(local[2:], op=MPI.MAX))
+        return {
+            "num_weights": float(total[0]),
+            "num_negative": float(total[1]),
+            "most_negative": float(-extremes[0]),
+            "largest": float(extremes[1]),
+        }
+
+    def weight_statistics(self) -> dict[str, float]:
+        r"""Number of fitted weight factors, how many are negative, the extremes (all ranks).
+
+        A factor multiplies the plain rule's weight :math:`\\hat w_q |\\det J_T|`; factors of
+        cells inside for the whole slab are 1, outside 0.
+        """
+        state = self._require_state()
+        for kind, part in list(state["fits"]):
+            self._weights(kind, part)
+        return self._statistics(state)
+
+    def _require_state(self) -> dict[str, Any]:
+        if self._state is None:
+            raise RuntimeError(
+                "call SpaceTimeFunctionSpace.update() after mapping.update(levelset, slab)"
+            )
+        if self._state["slab"] is not self.mapping.current_slab():
+            raise RuntimeError(
+                "the mapping moved to another slab: call SpaceTimeFunctionSpace.update() again"
+            )
+        return self._state
+
+    # -- evaluation at time points ------------------------------------------------------
+    def set_time(self, tau: float, scale: float = 1.0) -> None:
+        r"""Set the Constants to reference time :math:`\tau` of the current slab."""
+        slab = self.mapping.current_slab()
+        psi, dpsi = _time_basis(self.time_degree, np.array([tau]))
+        self.time_basis_values.value[:] = psi[:, 0]
+        self.time_basis_derivatives.value[:] = dpsi[:, 0] / slab.dt
+        self._geometry_basis.value[:] = slab.basis(np.array([tau]))[:, 0]
+        self._geometry_basis_derivative.value[:] = slab.basis_derivative(np.array([tau]))[:, 0]
+        self.t.value = float(slab.to_physical(tau))
+        self._scale.value = float(scale)
+
+    def _physical_points(self, kind: str, part: int, tau: float) -> npt.NDArray[np.float64]:
+        r"""Physical points :math:`\hat x_q + D(\hat x_q, t)` of a part's rule, ``(n, q, gdim)``.
+
+        The affine images and the :math:`D_i` at the points are kept per slab and part.
+        """
+        state = self._require_state()
+        key = (kind, part)
+        if key not in state["points"]:
+            mspace = self.mapping.space
+            cells = state["cells"][key]
+            ref = self._reference_points[part]
+            x = mspace.push_forward(cells, ref)
+            tab = mspace.element.tabulate(0, ref)[0, :, :, 0]  # (q, ndofs)
+            dofs = mspace.cell_dofs[cells]
+            d = [f.x.array.reshape(-1, self.gdim)[dofs] for f in self._deformations]
+            moved = [np.einsum("qk,ckg->cqg", tab, di) for di in d if np.any(di)]
+            state["points"][key] = (
+                x,
+                np.stack([np.einsum("qk,ckg->cqg", tab, di) for di in d]) if moved else None,
+            )
+        x, d_points = state["points"][key]
+        if d_points is None:
+            return x
+        basis = self.mapping.current_slab().basis(np.array([tau]))[:, 0]
+        return x + np.einsum("t,tcqg->cqg", basis, d_points)
+
+    def _evaluate_callables(self, kind: str, part: int, tau: float) -> None:
+        if not self._callables:
+            return
+        cells = self.cells_of(kind, part)
+        slab = self.mapping.current_slab()
+        y = self._physical_points(kind, part, tau)
+        t = np.full(y.shape[:2], float(slab.to_physical(tau)))
+        for c in self._callables:
+            f = c.functions[_CUT if part == _CUT else _INSIDE]
+            dofs = f.function_space.dofmap.list
+            f.x.array[:] = 0.0
+            if cells.size:
+                f.x.array[dofs[cells].ravel()] = evaluate_at_points(c.callable, y, t).ravel()
+
+    def time_points_of(
+        self, kind: str, part: int
+    ) -> Iterator[tuple[float, float, npt.NDArray | None]]:
+        """Iterate ``(tau, scale, weights)`` of a measure part of the current slab."""
+        state = self._require_state()
+        tau, scale = state["times"][(kind, part)]
+        weights = self._weights(kind, part)
+        for j in range(tau.size):
+            yield float(tau[j]), float(scale[j]), (None if weights is None else weights[j])
+
+    def prepare(
+        self, kind: str, part: int, tau: float, scale: float, weights: npt.NDArray | None
+    ) -> None:
+        """Set Constants, weights and sampled callables for one time point of a part."""
+        state = self._require_state()
+        self.set_time(tau, scale)
+        cells = state["cells"][(kind, part)]
+        if weights is not None:
+            dofs = self._weight.function_space.dofmap.list
+            self._weight.x.array[:] = 0.0
+            if cells.size:
+                self._weight.x.array[dofs[cells].ravel()] = weights.ravel()
+        self._evaluate_callables(kind, part, tau)
+
+    def cells_of(self, kind: str, part: int) -> npt.NDArray[np.int32]:
+        """Owned cells of a measure part of the current slab."""
+        return self._require_state()["cells"][(kind, part)]
+
+    def integral(self, kind: str, part: int, integrand: Any) -> ufl.Form:
+        """The UFL form of one measure part: integrand, Jacobian, weights and measure."""
+        e = ufl.as_ufl(integrand)
+        factor = self.jacobian * self._scale
+        if kind == "interface":
+            factor = factor * self._nanson
+        if part == _CUT:
+            factor = factor * self._weight
+        e = e * factor
+        if part != _CUT:
+            e = ufl.replace(e, {c.placeholder: c.functions[_INSIDE] for c in self._callables})
+        if part == _FIXED:
+            # Theta_h = id on these cells: ffcx gets the integrand without D (cheaper kernel)
+            zero = ufl.as_vector([0.0] * self.gdim)
+            e = ufl.replace(e, {d: zero for d in self._deformations})
+        return e * self._dx[part](part)
+
+    def parts(self, kind: str) -> tuple[int, ...]:
+        """The parts (inside, cut) a measure is split into."""
+        return (_CUT,) if kind == "interface" else (_FIXED, _INSIDE, _CUT)
+
+    def active_cells(self) -> npt.NDArray[np.int32]:
+        """Owned cells that carry unknowns in this slab (cut or inside at some time)."""
+        state = self._require_state()
+        return np.unique(
+            np.concatenate([state["cells"][("Q", p)] for p in (_FIXED, _INSIDE, _CUT)])
+        )
+
+
+@dataclass
+class _CompiledPart:
+    kind: str
+    part: int
+    compiled: Any
+
+
+class CompiledSpaceTimeForm:
+    """A :class:`SpaceTimeForm` compiled by ffcx once; per slab :meth:`forms` are its Forms."""
+
+    def __init__(
+        self,
+        st: SpaceTimeFunctionSpace,
+        form: SpaceTimeForm,
+        *,
+        jit_options=None,
+        form_compiler_options=None,
+    ):
+        """JIT-compile one ufcx form per measure part."""
+        self.space = st
+        self.rank = form.rank
+        self.parts: list[_CompiledPart] = []
+        comm = st.mesh.comm
+        for kind, integrand in form.integrands.items():
+            for part in st.parts(kind):
+                ufl_form = st.integral(kind, part, integrand)
+                compiled = fem.compile_form(
+                    comm,
+                    ufl_form,
+                    form_compiler_options=form_compiler_options,
+                    jit_options=jit_options,
+                )
+                self.parts.append(_CompiledPart(kind, part, compiled))
+
+    def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
+        """Dolfinx Forms on the current slab's cells (one per part)."""
+        st = self.space
+        out = []
+        for p in self.parts:
+            ufl_form = p.compiled.ufl_form
+            spaces = [a.ufl_function_space() for a in ufl_form.arguments()]
+            coefficients = {c: c for c in ufl_form.coefficients()}
+            constants = {c: c for c in ufl_form.constants()}
+            cells = st.cells_of(p.kind, p.part)
+            form = fem.create_form(
+                p.compiled,
+                spaces,
+                st.mesh,
+                {fem.IntegralType.cell: [(p.part, cells)]},
+                coefficients,
+                constants,
+            )
+            out.append((p, form))
         return out
 
-    def assemble_matrix(
-        self, integrand: Callable[[TimePoint], Any], time_basis: npt.NDArray[np.float64]
-    ) -> list[list[Any]]:
-        r"""Space-time matrix blocks :math:`A_{jl} = \int_{I_n}\int a(u, v)\,\psi_j\psi_l`.
+    def evaluations(self) -> Iterator[tuple[fem.Form, int]]:
+        """Every (Form, count) to assemble: the Constants are set before each is yielded."""
+        st = self.space
+        for p, form in self.forms():
+            for tau, scale, weights in st.time_points_of(p.kind, p.part):
+                st.prepare(p.kind, p.part, tau, scale, weights)
+                yield form, p.part
 
-        Args:
-            integrand: Returns a bilinear form integrand (Trial- and TestFunction).
-            time_basis: :math:`\psi_l(\tau_j)` at :attr:`tau`, shape ``(m, n_t)``.
 
-        Returns:
-            ``m x m`` nested list of assembled PETSc matrices (one sparsity pattern), e.g.
-            for ``PETSc.Mat().createNest``.
-        """
-        compiled = self.form(integrand)
-        m = time_basis.shape[0]
-        blocks: list[list[Any]] = [[None] * m for _ in range(m)]
-        for j in range(self.time_points):
-            self.time_point(j)
-            matrix = dolfinx.fem.petsc.assemble_matrix(compiled)
-            matrix.assemble()
-            for a in range(m):
-                for b in range(m):
-                    c = float(time_basis[a, j] * time_basis[b, j])
-                    if blocks[a][b] is None:
-                        blocks[a][b] = matrix.copy()
-                        blocks[a][b].scale(c)
-                    else:
-                        blocks[a][b].axpy(c, matrix)
-            matrix.destroy()
-        return blocks
+def assemble_scalar(
+    st: SpaceTimeFunctionSpace, form: SpaceTimeForm | CompiledSpaceTimeForm
+) -> float:
+    r"""Value of a functional (rank-0 :class:`SpaceTimeForm`) on the current slab, all ranks."""
+    compiled = form if isinstance(form, CompiledSpaceTimeForm) else CompiledSpaceTimeForm(st, form)
+    if compiled.rank != 0:
+        raise ValueError(f"assemble_scalar needs a functional, got a form of rank {compiled.rank}")
+    total = 0.0
+    for f, _ in compiled.evaluations():
+        total += fem.assemble_scalar(f)
+    return float(st.mesh.comm.allreduce(total, op=MPI.SUM))

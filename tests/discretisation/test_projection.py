@@ -1,4 +1,4 @@
-"""Tests for projection: the stabilised space-time L2 projection (SPEC §8).
+"""Tests for projection: the stabilised space-time L2 projection (paper table num_res2).
 
 The system matrix is not exposed by the library; the tests that need it capture the
 operator (and ``b . x``) by replacing ``PETSc.KSP`` in the module by a subclass whose
@@ -16,7 +16,7 @@ from petsc4py import PETSc
 import numpy as np
 import pytest
 
-import dolfinx_st.discretisation.projection as projection_module
+import dolfinx_st.discretisation.assembly as assembly_module
 from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.studies import projection_study
@@ -37,23 +37,16 @@ class _Captured(list):
 
 @pytest.fixture
 def captured(monkeypatch):
-    """Replace ``PETSc.KSP`` inside dolfinx_st.discretisation.projection by a recording subclass."""
+    """Record the active-dof system of every SpaceTimeLinearProblem solve."""
     records = _Captured()
+    original = assembly_module.SpaceTimeLinearProblem.solve
 
-    class RecordingKSP(PETSc.KSP):
-        def solve(self, b, x):
-            matrix = self.getOperators()[0].duplicate(copy=True)
-            out = super().solve(b, x)
-            records.append({"A": matrix, "bx": b.dot(x)})
-            return out
+    def recording_solve(self):
+        out = original(self)
+        records.append({"A": self.A.duplicate(copy=True), "bx": self.b.dot(self.x)})
+        return out
 
-    class PETScProxy:
-        KSP = RecordingKSP
-
-        def __getattr__(self, name):
-            return getattr(PETSc, name)
-
-    monkeypatch.setattr(projection_module, "PETSc", PETScProxy())
+    monkeypatch.setattr(assembly_module.SpaceTimeLinearProblem, "solve", recording_solve)
     yield records
     for record in records:
         record["A"].destroy()
@@ -173,7 +166,7 @@ def test_isoparametric_linear_functions_need_the_deformed_patch(captured, blendi
     On the deformed patch, E_1 u = E_2 u = a + b.y, so J(u, .) = 0 and u_h = u. On the
     undeformed patch the two polynomial extensions of Theta_h differ (D is only
     piecewise polynomial), J(u, .) != 0 and the projection is not exact: an O(h^{5/2})
-    consistency error (SPEC §8 asks for the deformed patch).
+    consistency error (the paper's deformed patch).
     """
     u = lambda x, t: 1.0 + 2.0 * x[0] - x[1] + t  # noqa: E731
     errors = {}
@@ -221,16 +214,11 @@ def test_parallel_equals_serial(blending, deformed_penalty):
     ids=["identity", "fe", "smooth", "fe-deformed"],
 )
 def test_matrix_is_symmetric_positive_definite(captured, blending, deformed_penalty):
-    # the full (AIJ) matrix: the default SBAIJ keeps the upper blocks only
     if blending is None:
-        projection = _identity_projection(
-            MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2, matrix_type="aij"
-        )
+        projection = _identity_projection(MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2)
     else:
         mapping = _kite_mapping(MPI.COMM_SELF, 1, blending=blending)
-        projection = SpaceTimeL2Projection(
-            mapping, 2, 2, deformed_penalty=deformed_penalty, matrix_type="aij"
-        )
+        projection = SpaceTimeL2Projection(mapping, 2, 2, deformed_penalty=deformed_penalty)
     projection.solve(KITE.solution)
     matrix = captured[-1]["A"]
     dense = _dense(matrix.duplicate(copy=True))
@@ -385,67 +373,3 @@ def test_fill_reducing_ordering_does_not_change_the_solution() -> None:
         assert np.max(np.abs(other - solutions[0])) <= 1e-12 * scale
     with pytest.raises(ValueError, match="mumps_ordering"):
         SpaceTimeL2Projection(mapping, 2, 2, mumps_ordering="rcm")
-
-
-@pytest.mark.parametrize("blending", [FEBlending(), SmoothBlending(0.1, 4)], ids=["fe", "smooth"])
-def test_symmetric_block_format_equals_full_format(captured, blending) -> None:
-    # SBAIJ (upper time blocks) and AIJ (all entries) are the same operator and solution
-    solutions, mappings = [], []  # the mappings keep the matrices' communicators alive
-    for matrix_type in ("sbaij", "aij"):
-        mapping = _kite_mapping(MPI.COMM_WORLD, 2, blending=blending)
-        mappings.append(mapping)
-        projection = SpaceTimeL2Projection(mapping, 2, 2, matrix_type=matrix_type)
-        projection.solve(KITE.solution)
-        solutions.append(projection.solution)
-    sbaij, aij = captured[-2]["A"], captured[-1]["A"]
-    x = aij.createVecRight()
-    x.setArray(np.sin(np.arange(x.getOwnershipRange()[0], x.getOwnershipRange()[1])))
-    y_sbaij, y_aij = sbaij.createVecLeft(), aij.createVecLeft()
-    sbaij.mult(x, y_sbaij)
-    aij.mult(x, y_aij)
-    y_sbaij.axpy(-1.0, y_aij)
-    assert y_sbaij.norm() <= 1e-13 * y_aij.norm()
-    scale = np.max(np.abs(solutions[1]))
-    assert np.max(np.abs(solutions[0] - solutions[1])) <= 1e-11 * scale
-    with pytest.raises(ValueError, match="matrix_type"):
-        SpaceTimeL2Projection(mapping, 2, 2, matrix_type="dense")
-
-
-def test_block_sums_merge_equals_one_sort() -> None:
-    # summing two sorted, unique block lists by merging equals summing their concatenation
-    rng = np.random.default_rng(3)
-    parts = [(rng.integers(0, 2500, size), rng.random((size, 4))) for size in (400, 300)]
-    summed = [projection_module._sum_keyed(k, b) for k, b in parts]
-    merged = projection_module._merge_sorted(*summed[0], *summed[1])
-    reference = projection_module._sum_keyed(
-        np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-    )
-    assert np.array_equal(merged[0], reference[0])
-    assert np.allclose(merged[1], reference[1], rtol=1e-14, atol=1e-14)
-    assert np.all(np.diff(merged[0]) > 0)  # sorted, each pair once
-
-
-def test_rows_sent_to_owners_sum_like_serial() -> None:
-    # every rank contributes blocks to rows of every rank; after the exchange each rank
-    # holds exactly the serial sums of its own rows
-    comm = MPI.COMM_WORLD
-    num_dofs, width = 40, 3
-    bounds = np.linspace(0, num_dofs, comm.size + 1).astype(np.int64)
-    offset = int(bounds[comm.rank])
-    rng = np.random.default_rng(10 + comm.rank)
-    keys = rng.integers(0, num_dofs * num_dofs, 200)
-    summed = projection_module._sum_keyed(keys, rng.random((200, width)))
-    mine = projection_module._rows_to_owners(comm, *summed, offset, num_dofs)
-    everything = [np.concatenate(part) for part in zip(*comm.allgather(summed), strict=True)]
-    reference = projection_module._sum_keyed(*everything)
-    rows = reference[0] // num_dofs
-    own = (rows >= offset) & (rows < bounds[comm.rank + 1])
-    assert np.array_equal(mine[0], reference[0][own])
-    assert np.allclose(mine[1], reference[1][own], rtol=1e-14, atol=1e-14)
-
-
-def test_block_sums_of_nothing_are_empty() -> None:
-    # a rank with no blocks (or that receives none) gets empty, well-shaped arrays
-    keys, blocks = projection_module._sum_keyed(np.zeros(0, dtype=np.int64), np.zeros((0, 9)))
-    assert keys.shape == (0,)
-    assert blocks.shape == (0, 9)

@@ -1,0 +1,443 @@
+r"""Space-time linear systems on the active dofs of a slab, like dolfinx's ``LinearProblem``.
+
+:class:`SpaceTimeLinearProblem` assembles a bilinear and a linear
+:class:`~dolfinx_st.integration.forms.SpaceTimeForm` with dolfinx (ffcx kernels, one
+assembly per time point into one PETSc matrix of block size :math:`k_t + 1`), adds the
+library's deformed-patch ghost penalty :class:`PatchGhostPenalty`
+
+.. math::
+    J(u, v) = \gamma\,(1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_{F \in \mathcal{F}^n}
+    \int_{\omega_F} (\mathcal{E}_1 u - \mathcal{E}_2 u)(\mathcal{E}_1 v - \mathcal{E}_2 v),
+
+restricts the system to the dofs of the active cells (``A``, ``b``) and solves it with a
+PETSc KSP configured by ``petsc_options`` under an options prefix. One KSP is reused for
+every slab and every PETSc object the problem creates is destroyed by it (in parallel
+petsc4py defers the destruction of collective objects until
+``PETSc.garbage_cleanup``, which runs at the end of each slab).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import warnings
+from typing import Any
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import dolfinx
+import dolfinx.fem.petsc
+import numpy as np
+import numpy.typing as npt
+import ufl
+from dolfinx import fem
+
+from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+from dolfinx_st.integration.forms import (
+    CompiledSpaceTimeForm,
+    SpaceTimeForm,
+    SpaceTimeFunction,
+    SpaceTimeFunctionSpace,
+    _time_basis,
+    gauss_legendre_unit,
+)
+
+__all__ = ["PatchGhostPenalty", "SpaceTimeLinearProblem"]
+
+_counter = itertools.count()
+
+
+class PatchGhostPenalty:
+    r"""The direct (facet-patch) ghost penalty :math:`J` on the deformed patches.
+
+    Args:
+        space: The space-time space of the unknowns.
+        gamma: :math:`\gamma` (paper: 0.05).
+        h_power: :math:`p` of :math:`h_F^{-2p}` (0 for the L² projection, 1 for the
+            convection–diffusion problem).
+        dt_over_h_factor: Multiply by :math:`1 + \Delta t/h_F`.
+        time_points: Gauss points in time (default :math:`k_t + 1`: exact for
+            :math:`\psi_j\psi_l` on a fixed patch; each costs one patch assembly).
+        deformed: Integrate on the deformed patch (default) or on the background patch.
+        penalty_degree: Spatial degree of the patch rule (default: the library's rule).
+    """
+
+    def __init__(
+        self,
+        space: SpaceTimeFunctionSpace,
+        gamma: float = 0.05,
+        *,
+        h_power: float = 0.0,
+        dt_over_h_factor: bool = True,
+        time_points: int | None = None,
+        deformed: bool = True,
+        penalty_degree: int | None = None,
+    ):
+        """Store the parameters; :meth:`blocks` computes the patch matrices per slab."""
+        if not gamma > 0:
+            raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
+        self.space = space
+        self.gamma = float(gamma)
+        self.h_power = float(h_power)
+        self.dt_over_h_factor = dt_over_h_factor
+        self.time_points = int(time_points or space.time_degree + 1)
+        self.deformed = deformed
+        self.penalty_degree = penalty_degree
+        self.affine_points = 0
+        self.max_residual = 0.0
+
+    def facet_pairs(self) -> npt.NDArray[np.int32]:
+        """Cell pairs ``(n, 2)`` of the penalty facets owned by this rank."""
+        mapping = self.space.mapping
+        band = mapping.cut_cells | mapping.inside_cells
+        _, pairs = band_facets(mapping.mesh, mapping.cut_cells, band)
+        return pairs
+
+    def facets(self) -> npt.NDArray[np.int32]:
+        """Owned facets of the penalty (local indices)."""
+        mapping = self.space.mapping
+        band = mapping.cut_cells | mapping.inside_cells
+        facets, _ = band_facets(mapping.mesh, mapping.cut_cells, band)
+        return facets
+
+    def blocks(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64]] | None:
+        r"""Patch dofs and space-time patch matrices (collective).
+
+        Returns:
+            ``(dofs, matrices)``: local spatial dofs ``(n, 2 nd)`` of each patch and its
+            matrix ``(n, 2 nd, 2 nd, nt, nt)``, or None where no rank has a facet.
+        """
+        st = self.space
+        mapping = st.mapping
+        slab = mapping.current_slab()
+        pairs = self.facet_pairs()
+        comm = mapping.mesh.comm
+        if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
+            return None
+        g, gw = gauss_legendre_unit(self.time_points)
+        gw = gw * slab.dt
+        psi, _ = _time_basis(st.time_degree, g)
+        element = st.space.element
+        options: dict[str, Any] = {}
+        if self.penalty_degree is not None:
+            options["penalty_degree"] = self.penalty_degree
+        affine = 0
+        max_residual = 0.0
+        if self.deformed:
+            deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
+            geometry_basis = slab.basis(g)
+            spatial = []
+            for q in range(g.size):
+                d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
+                m = patch_penalty_matrices(
+                    element,
+                    mapping.space,
+                    pairs,
+                    deformation_values=d_q,
+                    on_newton_failure="affine_quiet",
+                    **options,
+                )
+                # the counts of the result are global (collective call)
+                affine += int(getattr(m, "failed_points", 0))
+                max_residual = max(max_residual, float(getattr(m, "max_residual_over_h", 0.0)))
+                spatial.append(np.asarray(m))
+            time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
+            matrices = np.tensordot(np.stack(spatial, axis=-1), time_factors, axes=1)
+        else:
+            m = np.asarray(patch_penalty_matrices(element, mapping.space, pairs, **options))
+            matrices = np.multiply.outer(m, np.einsum("q,jq,lq->jl", gw, psi, psi))
+        h = np.max(mapping.space.cell_diameters[pairs], axis=1)
+        scale = self.gamma * h ** (-2.0 * self.h_power)
+        if self.dt_over_h_factor:
+            scale = scale * (1.0 + slab.dt / h)
+        matrices *= scale[:, None, None, None, None]
+        dofs = np.concatenate(
+            [st.space.cell_dofs[pairs[:, 0]], st.space.cell_dofs[pairs[:, 1]]], axis=1
+        )
+        self.affine_points = affine
+        self.max_residual = max_residual
+        if self.affine_points:
+            warnings.warn(
+                f"ghost penalty: the deformed-patch pull-back did not converge at "
+                f"{self.affine_points} quadrature points (largest residual "
+                f"{self.max_residual:.2e} h); the affine pull-back was used there",
+                stacklevel=2,
+            )
+        return dofs, matrices
+
+
+def _blocks_to_csr(
+    row_dofs: npt.NDArray[np.int64],
+    col_dofs: npt.NDArray[np.int64],
+    blocks: npt.NDArray[np.float64],
+    num_dofs: int,
+    nt: int,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """CSR arrays of summed blocks sorted by (row, col), without a sort.
+
+    ``row_dofs`` are local row numbers in ``[0, num_dofs)``, ``col_dofs`` global ones,
+    ``blocks`` the time blocks, shape ``(m, nt * nt)``.
+
+    Row ``(r, j)`` holds, for each block ``(r, c)`` in column order, the entries
+    ``(c, l)``; its position follows from the block counts per row dof.
+    """
+    m = blocks.shape[0]
+    count = np.bincount(row_dofs, minlength=num_dofs)  # blocks per row dof
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])  # first block of each row dof
+    within = np.arange(m) - first[row_dofs]  # block rank inside its row dof
+    width = count[row_dofs] * nt  # entries per space-time row of that row dof
+    base = first[row_dofs] * nt * nt
+    j = np.arange(nt)
+    position = (
+        base[:, None, None]
+        + j[None, :, None] * width[:, None, None]
+        + within[:, None, None] * nt
+        + j[None, None, :]
+    )
+    indices = np.empty(m * nt * nt, dtype=np.int64)
+    data = np.empty(m * nt * nt)
+    indices[position.ravel()] = np.broadcast_to(
+        col_dofs[:, None, None] * nt + j[None, None, :], (m, nt, nt)
+    ).ravel()
+    data[position.ravel()] = blocks.ravel()
+    row_width = np.repeat(count * nt, nt)
+    indptr = np.concatenate([[0], np.cumsum(row_width)])
+    return indptr, indices, data
+
+
+def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
+    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``."""
+    indptr = A.indptr
+    num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
+    row_of = np.repeat(np.arange(indptr.size - 1, dtype=np.int64), np.diff(indptr))
+    keys = row_of * num_cols + A.indices
+    wanted = rows.astype(np.int64) * num_cols + cols
+    position = np.searchsorted(keys, wanted)
+    if np.any(position >= keys.size) or np.any(keys[np.minimum(position, keys.size - 1)] != wanted):
+        raise RuntimeError("ghost-penalty block outside the sparsity pattern")
+    return position
+
+
+def _add_patch_blocks(
+    A: dolfinx.la.MatrixCSR, row_map: Any, dofs: npt.NDArray, matrices: npt.NDArray
+) -> None:
+    """Add patch matrices ``(n, L, L, nt, nt)`` on local dofs ``(n, L)`` into ``A``."""
+    n, L = dofs.shape
+    nt = matrices.shape[-1]
+    col_map = A.index_map(1)
+    local_cols = col_map.global_to_local(row_map.local_to_global(dofs.ravel().astype(np.int32)))
+    rows = np.repeat(dofs, L, axis=1).ravel()
+    cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
+    position = _block_positions(A, rows, cols)
+    data = A.data.reshape(-1, nt, nt)
+    np.add.at(data, position, matrices.reshape(n * L * L, nt, nt))
+
+
+class SpaceTimeLinearProblem:
+    r"""Assemble and solve :math:`a(u, v) + J(u, v) = L(v)` on the active dofs of a slab.
+
+    Args:
+        a: Bilinear :class:`~dolfinx_st.integration.forms.SpaceTimeForm`.
+        L: Linear :class:`~dolfinx_st.integration.forms.SpaceTimeForm`.
+        space: Their :class:`~dolfinx_st.integration.forms.SpaceTimeFunctionSpace`.
+        penalty: Optional :class:`PatchGhostPenalty` added to the matrix.
+        u: Solution :class:`~dolfinx_st.integration.forms.SpaceTimeFunction` (created if
+            None).
+        petsc_options: PETSc options of the KSP (default: MUMPS LU, ``ksp_type preonly``).
+        petsc_options_prefix: Options prefix (default: a unique ``dolfinx_st_problem_N_``).
+
+    Per slab: ``mapping.update(...)``, ``space.update()``, then :meth:`solve` (or
+    :meth:`assemble` to inspect ``A`` and ``b``). ``A`` and ``b`` are the system on the
+    active dofs (dofs of cells that are cut or inside at some time of the slab); the
+    other coefficients of ``u`` are zero.
+    """
+
+    def __init__(
+        self,
+        a: SpaceTimeForm,
+        L: SpaceTimeForm,
+        space: SpaceTimeFunctionSpace,
+        *,
+        penalty: PatchGhostPenalty | None = None,
+        u: SpaceTimeFunction | None = None,
+        petsc_options: dict[str, Any] | None = None,
+        petsc_options_prefix: str | None = None,
+        jit_options: dict[str, Any] | None = None,
+    ):
+        """Compile the forms (ffcx, once) and create the solver."""
+        self.space = space
+        self._a = CompiledSpaceTimeForm(space, a, jit_options=jit_options)
+        self._L = CompiledSpaceTimeForm(space, L, jit_options=jit_options)
+        if self._a.rank != 2 or self._L.rank != 1:
+            raise ValueError(
+                f"need a bilinear a and a linear L, got ranks {self._a.rank}, {self._L.rank}"
+            )
+        self.penalty = penalty
+        self.u = u if u is not None else space.function("u")
+        V = space.V
+        if not np.array_equal(V.dofmap.list, space.scalar_space.dofmap.list):
+            raise RuntimeError("blocked and scalar dofmaps differ; cannot add the ghost penalty")
+        mesh = space.mesh
+        zero = fem.Constant(mesh, 0.0)
+        u_, v_ = ufl.TrialFunction(V), ufl.TestFunction(V)
+        pattern = zero * ufl.inner(u_, v_) * ufl.dx(1) + zero * ufl.inner(
+            ufl.avg(u_), ufl.avg(v_)
+        ) * ufl.dS(2)
+        self._pattern = fem.compile_form(mesh.comm, pattern, jit_options=jit_options)
+        self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
+        options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+        options.update(petsc_options or {})
+        self.petsc_options = options
+        opts = PETSc.Options()
+        for key, value in options.items():
+            opts[f"{self.petsc_options_prefix}{key}"] = value
+        self.solver = PETSc.KSP().create(mesh.comm)
+        self.solver.setOptionsPrefix(self.petsc_options_prefix)
+        self.solver.setFromOptions()
+        self.A: PETSc.Mat | None = None
+        self.b: PETSc.Vec | None = None
+        self.x: PETSc.Vec | None = None
+        self._active_local = np.zeros(0, dtype=np.int64)
+        self.seconds: dict[str, float] = {}
+        self.num_active_dofs = 0
+
+    def _destroy_slab_objects(self) -> None:
+        for obj in (self.A, self.b, self.x):
+            if obj is not None:
+                obj.destroy()
+        self.A = self.b = self.x = None
+
+    def _pattern_form(self) -> fem.Form:
+        st = self.space
+        mesh = st.mesh
+        cells = st.active_cells()
+        subdomains: dict[Any, list] = {fem.IntegralType.cell: [(1, cells)]}
+        facets = self.penalty.facets() if self.penalty is not None else np.zeros(0, np.int32)
+        mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
+        domains = fem.compute_integration_domains(
+            fem.IntegralType.interior_facet, mesh.topology, facets
+        )
+        subdomains[fem.IntegralType.interior_facet] = [(2, domains)]
+        ufl_form = self._pattern.ufl_form
+        spaces = [arg.ufl_function_space() for arg in ufl_form.arguments()]
+        return fem.create_form(
+            self._pattern, spaces, mesh, subdomains, {}, {c: c for c in ufl_form.constants()}
+        )
+
+    def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
+        """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).
+
+        The forms are assembled with dolfinx into its own block CSR matrix (one
+        assembly per time point), the ghost penalty is added to the same blocks, ghost
+        rows are sent to their owners, and the rows and columns of the active dofs are
+        expanded into one PETSc AIJ matrix.
+        """
+        st = self.space
+        comm = st.mesh.comm
+        nt = st.num_time_dofs
+        self._destroy_slab_objects()
+        seconds: dict[str, float] = {}
+        tic = time.perf_counter()
+        A = fem.create_matrix(self._pattern_form())
+        imap = st.V.dofmap.index_map
+        b = dolfinx.la.vector(imap, bs=nt)
+        b.array[:] = 0.0
+        seconds["sparsity"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        for form, _ in self._a.evaluations():
+            fem.assemble_matrix(A, form)
+        for form, _ in self._L.evaluations():
+            fem.assemble_vector(b.array, form)
+        seconds["assembly"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        if self.penalty is not None:
+            blocks = self.penalty.blocks()
+            if blocks is not None:
+                _add_patch_blocks(A, imap, *blocks)
+        seconds["ghost_penalty"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        A.scatter_reverse()
+        b.scatter_reverse(dolfinx.la.InsertMode.add)
+        # active dofs: owned rows with entries; number them contiguously across ranks
+        n_owned = imap.size_local
+        indptr = A.indptr[: n_owned + 1].astype(np.int64)
+        counts = np.diff(indptr)
+        active = np.flatnonzero(counts > 0)
+        n_active = active.size
+        offset = comm.exscan(n_active) or 0
+        total = comm.allreduce(n_active)
+        col_map = A.index_map(1)
+        numbers = dolfinx.la.vector(col_map, bs=1)
+        numbers.array[:] = -1.0
+        numbers.array[active] = offset + np.arange(n_active)
+        numbers.scatter_forward()
+        col_numbers = np.rint(numbers.array).astype(np.int64)
+        rows = np.repeat(np.arange(n_owned, dtype=np.int64), counts)
+        cols = col_numbers[A.indices[: indptr[-1]]]
+        if np.any(cols < 0):
+            raise RuntimeError("a matrix entry couples to a dof without a row; report this bug")
+        row_active = np.full(n_owned, -1, dtype=np.int64)
+        row_active[active] = np.arange(n_active)
+        order = np.lexsort((cols, rows))
+        data = A.data[: indptr[-1] * nt * nt].reshape(-1, nt * nt)[order]
+        csr = _blocks_to_csr(row_active[rows[order]], cols[order], data, n_active, nt)
+        size = (n_active * nt, total * nt)
+        self.A = PETSc.Mat().createAIJ(
+            size=(size, size),
+            csr=(csr[0].astype(PETSc.IntType), csr[1].astype(PETSc.IntType), csr[2]),
+            comm=comm,
+        )
+        self.A.assemble()
+        self.b = self.A.createVecLeft()
+        self.b.array[:] = b.array.reshape(-1, nt)[active].ravel()
+        self._active_local = active
+        self.num_active_dofs = total * nt
+        seconds["petsc_matrix"] = time.perf_counter() - tic
+        self.seconds = seconds
+        return self.A, self.b
+
+    def solve(self) -> SpaceTimeFunction:
+        """Assemble, solve and scatter the solution into ``u`` (all local dofs)."""
+        A, b = self.assemble()
+        tic = time.perf_counter()
+        # a new operator of new (local) sizes each slab: reset the one KSP, keep its options
+        self.solver.reset()
+        self.solver.setOptionsPrefix(self.petsc_options_prefix)
+        self.solver.setFromOptions()
+        self.solver.setOperators(A)
+        x = A.createVecRight()
+        self.solver.solve(b, x)
+        reason = self.solver.getConvergedReason()
+        if reason < 0:
+            raise RuntimeError(
+                f"space-time solve failed (KSP converged reason {reason}); check "
+                f"petsc_options (prefix {self.petsc_options_prefix!r})"
+            )
+        nt = self.space.num_time_dofs
+        values = self.u.coefficients.x.array.reshape(-1, nt)
+        values[:] = 0.0
+        values[self._active_local] = x.array_r.reshape(-1, nt)
+        self.u.coefficients.x.scatter_forward()
+        self.x = x
+        self.seconds["solve"] = time.perf_counter() - tic
+        PETSc.garbage_cleanup(self.space.mesh.comm)
+        return self.u
+
+    def destroy(self) -> None:
+        """Destroy the PETSc objects (the KSP included) and remove the options."""
+        self._destroy_slab_objects()
+        self.solver.destroy()
+        opts = PETSc.Options()
+        for key in self.petsc_options:
+            opts.delValue(f"{self.petsc_options_prefix}{key}")
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        """Destroy the slab's PETSc objects."""
+        try:
+            opts = PETSc.Options()
+            for key in self.petsc_options:
+                opts.delValue(f"{self.petsc_options_prefix}{key}")
+            self._destroy_slab_objects()
+        except Exception:
+            pass
