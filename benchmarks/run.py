@@ -33,7 +33,14 @@ def _run_here(args: argparse.Namespace, out: Path) -> None:
         info = geometry_study(case, args.k, args.levels, comm=comm, blending=blending)
     else:
         info = projection_study(
-            case, args.k, args.levels, comm=comm, blending=blending, solver=args.solver
+            case,
+            args.k,
+            args.levels,
+            comm=comm,
+            blending=blending,
+            solver=args.solver,
+            error_degree=args.error_degree,
+            penalty_degree=args.penalty_degree,
         )
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     info["memory_peak_mb_per_rank"] = comm.allreduce(peak_mb, op=MPI.MAX)
@@ -103,6 +110,8 @@ def main() -> None:
     parser.add_argument("--wb", type=float, default=0.1)
     parser.add_argument("--ranks", type=int, nargs="+", default=[1])
     parser.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
+    parser.add_argument("--error-degree", type=int, default=None)
+    parser.add_argument("--penalty-degree", type=int, default=None)
     parser.add_argument("--child-output", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child_output:

@@ -1,168 +1,197 @@
-"""Command line: ``dolfinx-st geometry`` and ``dolfinx-st project`` (convergence studies)."""
+"""Command line: ``dolfinx-st geometry`` and ``dolfinx-st project`` (convergence studies).
+
+Each level's table row is printed and the JSON (``--json``) rewritten as the level
+finishes, so a study stopped at level 4 keeps levels 0-3; ``--resume`` skips the levels
+already in the JSON. An exception on any rank ends every rank: the study raises it on
+every rank after each level (:func:`~dolfinx_st.app.studies.collective`), and
+:func:`main` prints it on the rank(s) where it happened and calls ``MPI.Abort`` under
+``mpiexec`` (so no rank waits forever in a collective call).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
+import traceback
 from typing import Any
 
 from mpi4py import MPI
 
 from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.report import (
+    format_geometry_table,
+    format_projection_table,
+    geometry_header,
+    geometry_row,
+    plot_projection,
+    projection_header,
+    projection_row,
+    stage_seconds,
+)
 from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
 
+# format_geometry_table, format_projection_table and plot_projection live in
+# dolfinx_st.app.report; they stay importable from here for existing scripts
 __all__ = ["format_geometry_table", "format_projection_table", "main", "plot_projection"]
 
 
-def format_geometry_table(info: dict[str, Any]) -> str:
-    """Plain-text table of a geometry study (one row per level, with EOCs)."""
-    head = (
-        f"case={info['case']} k={info['k']} blending={info['blending']}"
-        + (f" wb={info['wb']} s={info['s']}" if "wb" in info else "")
-        + f" search={info['search_direction']} mesh={info['mesh']}"
-    )
-    rows = [
-        head,
-        f"{'i':>2} {'h':>9} {'dt':>9} {'slabs':>5} {'cells':>8} {'active':>7} "
-        f"{'dist*':>10} {'eoc':>5} {'|Th-Psi|':>10} {'|grad D|':>9} {'|dtTh|':>9} "
-        f"{'solves/s':>9} {'sec':>7}",
-    ]
-    for r in info["levels"]:
-        rate = "" if r["eoc"] is None else f"{r['eoc']:.2f}"
-        rows.append(
-            f"{r['level']:>2} {r['h']:>9.3e} {r['dt']:>9.3e} {r['n_slabs']:>5} {r['n_cells']:>8} "
-            f"{r['n_active_cells']:>7} {r['geometry_error']:>10.3e} {rate:>5} "
-            f"{r['mapping_error']:>10.3e} {r['deformation_gradient']:>9.3e} "
-            f"{r['mapping_time_derivative']:>9.3e} {r['distance_solves_per_second']:>9.2e} "
-            f"{r['seconds']['total']:>7.2f}"
-        )
-    stages = [k for k in info["levels"][-1]["seconds"] if k != "total"] if info["levels"] else []
-    rows.append("seconds per stage: " + ", ".join(stages))
-    for r in info["levels"]:
-        rows.append(f"  i={r['level']}: " + " ".join(f"{r['seconds'][k]:.3f}" for k in stages))
-    return "\n".join(rows)
-
-
-def format_projection_table(info: dict[str, Any]) -> str:
-    """Table in the layout of the paper's ``num_res2``: err L2(T), L2(Q_h), (eoc)."""
-    head = (
-        f"case={info['case']} k={info['k']} blending={info['blending']}"
-        + (f" wb={info['wb']} s={info['s']}" if "wb" in info else "")
-        + f" gamma={info['gamma']} quadrature degree={info['quadrature_degree']}"
-    )
-    rows = [
-        head,
-        f"{'k':>2} {'i':>2} {'err L2(T)':>10} {'L2(Q_h)':>10} {'(eoc)':>6} {'ndofs':>8} {'sec':>8}",
-    ]
-    for r in info["levels"]:
-        rate = "" if r["eoc_Q"] is None else f"({r['eoc_Q']:.1f})"
-        rows.append(
-            f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
-            f"{r['ndofs']:>8} {r['seconds']['total']:>8.2f}"
-        )
-    if info["levels"]:
-        stages = [k for k in info["levels"][-1]["seconds"] if k != "total"]
-        rows.append("seconds per stage: " + ", ".join(stages))
-        for r in info["levels"]:
-            rows.append(f"  i={r['level']}: " + " ".join(f"{r['seconds'][k]:.3f}" for k in stages))
-    return "\n".join(rows)
-
-
-def plot_projection(info: dict[str, Any], path: str) -> None:
-    """Convergence plot (PNG) of err_T and err_Q against h with the slope h^(k+1)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    h = [r["h"] for r in info["levels"]]
-    fig, ax = plt.subplots(figsize=(5, 4))
-    ax.loglog(h, [r["err_T"] for r in info["levels"]], "o-", label=r"$L^2(\Omega_h(T))$")
-    ax.loglog(h, [r["err_Q"] for r in info["levels"]], "s-", label=r"$L^2(Q_h)$")
-    k = info["k"]
-    ref = [info["levels"][-1]["err_Q"] * (x / h[-1]) ** (k + 1) for x in h]
-    ax.loglog(h, ref, "k--", label=f"$h^{{{k + 1}}}$")
-    ax.set_xlabel("h")
-    ax.set_ylabel("error")
-    ax.set_title(f"{info['case']}, k={k}, {info['blending']} blending")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dolfinx-st", description=__doc__)
+    parser = argparse.ArgumentParser(prog="dolfinx-st", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     geo = sub.add_parser("geometry", help="geometry error study over refinement levels")
-    geo.add_argument("--case", required=True, help="kite, sphere3d, or a path to a case file")
-    geo.add_argument("--k", type=int, required=True, help="order k = q_s = q_t")
-    geo.add_argument("--levels", type=int, nargs="+", required=True)
-    geo.add_argument("--blending", choices=["fe", "smooth"], default="fe")
-    geo.add_argument("--wb", type=float, default=0.1, help="smooth blending width w_b")
-    geo.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
-    geo.add_argument("--search-direction", choices=["averaged", "cellwise"], default="averaged")
-    geo.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
-    geo.add_argument("--json", help="write the results to this JSON file")
-    geo.add_argument("--quiet", action="store_true", help="no progress output")
     proj = sub.add_parser("project", help="stabilised space-time L2 projection study")
-    proj.add_argument("--case", required=True, help="kite, sphere3d, or a path to a case file")
-    proj.add_argument("--k", type=int, required=True, help="order k = k_s = k_t = q_s = q_t")
-    proj.add_argument("--levels", type=int, nargs="+", required=True)
-    proj.add_argument("--blending", choices=["fe", "smooth"], default="fe")
-    proj.add_argument("--wb", type=float, default=0.1, help="smooth blending width w_b")
-    proj.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
+    for p, order in ((geo, "k = q_s = q_t"), (proj, "k = k_s = k_t = q_s = q_t")):
+        p.add_argument("--case", required=True, help="kite, sphere3d, or a path to a case file")
+        p.add_argument("--k", type=int, required=True, help=f"order {order}")
+        p.add_argument("--levels", type=int, nargs="+", required=True)
+        p.add_argument("--blending", choices=["fe", "smooth"], default="fe")
+        p.add_argument("--wb", type=float, default=0.1, help="smooth blending width w_b")
+        p.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
+        p.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
+        p.add_argument("--json", help="write the results to this JSON file (after each level)")
+        p.add_argument(
+            "--resume", action="store_true", help="skip the levels already in the --json file"
+        )
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+    geo.add_argument("--search-direction", choices=["averaged", "cellwise"], default="averaged")
     proj.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
-    proj.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
     proj.add_argument("--quadrature-degree", type=int, default=None)
-    proj.add_argument("--json", help="write the results to this JSON file")
+    proj.add_argument(
+        "--error-degree",
+        type=int,
+        default=None,
+        help="spatial quadrature degree of the errors (the paper: 2k)",
+    )
+    proj.add_argument(
+        "--penalty-degree",
+        type=int,
+        default=None,
+        help="spatial quadrature degree of the ghost penalty (the paper: 2k)",
+    )
+    proj.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
-    proj.add_argument("--quiet", action="store_true", help="no progress output")
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``dolfinx-st``."""
-    args = _parser().parse_args(argv)
-    comm = MPI.COMM_WORLD
+def _previous(comm: MPI.Comm, args: argparse.Namespace) -> dict[str, Any] | None:
+    """The earlier results for ``--resume`` (read on rank 0, broadcast), or ``None``."""
+    if not args.resume:
+        return None
+    if not args.json:
+        raise SystemExit("dolfinx-st: --resume needs --json PATH (the results to resume)")
+    data: dict[str, Any] | None = None
+    error = None
+    if comm.rank == 0 and os.path.exists(args.json):
+        try:
+            with open(args.json) as f:
+                data = json.load(f)
+        except (OSError, ValueError) as exc:
+            error = f"dolfinx-st: cannot resume from {args.json}: {exc}; remove it or drop --resume"
+    data, error = comm.bcast((data, error), root=0)
+    if error:
+        raise SystemExit(error)
+    return data
+
+
+def _write_json(path: str, info: dict[str, Any]) -> None:
+    """Write atomically: a study killed while writing keeps the previous file."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(info, f, indent=1)
+    os.replace(tmp, path)
+
+
+def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
     if args.k < 1:
         raise SystemExit("dolfinx-st: --k must be >= 1")
     case = load_case(args.case)
     blending = make_blending(args.blending, args.wb, args.s)
-    if args.command == "geometry":
+    previous = _previous(comm, args)
+    geometry = args.command == "geometry"
+    header = geometry_header if geometry else projection_header
+    printed_header = False
+
+    def on_level(info: dict[str, Any], row: dict[str, Any]) -> None:
+        nonlocal printed_header
+        if comm.rank != 0:
+            return
+        if not printed_header:
+            print(header(info), flush=True)
+            for old in info["levels"]:  # resumed levels first
+                if old is not row:
+                    print(geometry_row(old) if geometry else projection_row(info, old))
+            printed_header = True
+        print(geometry_row(row) if geometry else projection_row(info, row), flush=True)
+        if args.json:
+            _write_json(args.json, info)
+
+    common = {
+        "comm": comm,
+        "blending": blending,
+        "mesh_kind": args.mesh,
+        "progress": not args.quiet,
+        "on_level": on_level,
+        "previous": previous,
+    }
+    if geometry:
         info = geometry_study(
-            case,
-            args.k,
-            args.levels,
-            comm=comm,
-            blending=blending,
-            search_direction=args.search_direction,
-            mesh_kind=args.mesh,
-            progress=not args.quiet,
+            case, args.k, args.levels, search_direction=args.search_direction, **common
         )
-        table = format_geometry_table(info)
     else:
         info = projection_study(
             case,
             args.k,
             args.levels,
-            comm=comm,
-            blending=blending,
             gamma=args.gamma,
-            mesh_kind=args.mesh,
             quadrature_degree=args.quadrature_degree,
-            progress=not args.quiet,
+            error_degree=args.error_degree,
+            penalty_degree=args.penalty_degree,
+            solver=args.solver,
+            **common,
         )
-        table = format_projection_table(info)
     if comm.rank == 0:
-        print(table, flush=True)
+        if not printed_header:  # every level was resumed
+            print(format_geometry_table(info) if geometry else format_projection_table(info))
+        else:
+            print(stage_seconds(info), flush=True)
         if args.json:
-            with open(args.json, "w") as f:
-                json.dump(info, f, indent=1)
-        if args.command == "project" and args.plot:
+            _write_json(args.json, info)
+        if not geometry and args.plot:
             plot_projection(info, args.plot)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``dolfinx-st``.
+
+    An exception is printed (with its traceback) on the rank(s) where it happened; with
+    more than one rank the job is then ended by ``MPI.Abort(1)`` so that no rank hangs.
+    """
+    args = _parser().parse_args(argv)
+    comm = MPI.COMM_WORLD
+    try:
+        return _run(args, comm)
+    except SystemExit:
+        raise
+    except Exception as exc:
+        if comm.size == 1:
+            raise
+        from dolfinx_st.app.studies import StudyError
+
+        if not isinstance(exc, StudyError):  # this rank is where it happened
+            sys.stderr.write(f"dolfinx-st: rank {comm.rank} of {comm.size}: error\n")
+            traceback.print_exc()
+            sys.stderr.flush()
+        else:  # the failing rank aborts too; leave it the time to print its traceback
+            if comm.rank == 0:
+                sys.stderr.write(f"dolfinx-st: {exc}\n")
+                sys.stderr.flush()
+            time.sleep(2.0)
+        comm.Abort(1)
+        return 1  # not reached
 
 
 if __name__ == "__main__":

@@ -1,11 +1,19 @@
-r"""Convergence studies over refinement levels: the geometry study (``fig:geom_approx_conv``)."""
+r"""Convergence studies over refinement levels.
+
+:func:`geometry_study` measures the geometry errors of the paper's figure
+``fig:geom_approx_conv`` (:math:`\max_t \mathrm{dist}^*`, :math:`\|\Theta_h - \Psi\|_\infty`),
+:func:`projection_study` the stabilised L² projection of table ``num_res2``. Both stream:
+``on_level`` is called as each level finishes (the CLI writes the JSON and prints the row
+there, so a killed study keeps its finished levels), ``previous`` resumes from an earlier
+result (its levels are skipped), and each level is one collective error check: an
+exception on one rank is raised on every rank (with the failing ranks and message).
+"""
 
 from __future__ import annotations
 
-import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 from mpi4py import MPI
@@ -14,6 +22,7 @@ import numpy as np
 
 from dolfinx_st.app.cases import Case
 from dolfinx_st.app.meshes import create_box_mesh
+from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.geometry.errors import eoc, geometry_error, mapping_errors
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
@@ -24,7 +33,93 @@ from dolfinx_st.integration.measures import (
     spacetime_volume,
 )
 
-__all__ = ["geometry_study", "make_blending", "projection_study"]
+__all__ = ["StudyError", "collective", "geometry_study", "make_blending", "projection_study"]
+
+LevelCallback = Callable[[dict[str, Any], dict[str, Any]], None]
+"""``on_level(info, row)``: called on every rank after each level with the study so far
+(``info["levels"]`` includes ``row``, EOCs updated)."""
+
+
+class StudyError(RuntimeError):
+    """An exception on some rank(s) of a study, raised on the other ranks too."""
+
+
+def collective[T](comm: MPI.Comm, work: Callable[[], T], what: str, wait: float = 10.0) -> T:
+    """Run ``work()`` on every rank; if it raises on any rank, raise on every rank.
+
+    The rank that failed re-raises its own exception; the others raise
+    :class:`StudyError` naming the failing ranks and their messages. The check runs on a
+    duplicate of ``comm``, so it never mixes with a collective call inside ``work``: if a
+    rank fails while the others wait in such a call (they never reach the check), the
+    failing rank re-raises after ``wait`` seconds, and the CLI ends the job with
+    ``MPI.Abort`` (:func:`dolfinx_st.app.cli.main`).
+    """
+    check = comm.Dup()
+    error: BaseException | None = None
+    value = None
+    try:
+        value = work()
+    except Exception as exc:  # re-raised below, on every rank
+        error = exc
+    flags = np.zeros(comm.size, dtype=np.int32)
+    request = check.Iallgather(np.array([error is not None], dtype=np.int32), flags)
+    if error is None:
+        request.Wait()
+    else:
+        deadline = time.monotonic() + wait
+        while not request.Test():
+            if time.monotonic() > deadline:
+                raise error  # the others are stuck elsewhere: the caller must abort
+            time.sleep(0.01)
+    messages = check.allgather(None if error is None else f"{type(error).__name__}: {error}")
+    check.Free()
+    if error is not None:
+        raise error
+    if flags.any():
+        failed = np.flatnonzero(flags)
+        ranks = ", ".join(str(rank) for rank in failed)
+        raise StudyError(f"{what} failed on rank(s) {ranks}: {messages[failed[0]]}")
+    return value  # type: ignore[return-value]
+
+
+def _check_previous(previous: dict[str, Any] | None, info: dict[str, Any]) -> list[dict]:
+    """Levels of an earlier result of the same study (``--resume``), or ``[]``.
+
+    Raises:
+        ValueError: The earlier result was made with other parameters.
+    """
+    if previous is None:
+        return []
+    keys = [k for k in info if k != "levels"]
+    different = {k: (previous.get(k), info[k]) for k in keys if previous.get(k) != info[k]}
+    if different or "levels" not in previous:
+        detail = ", ".join(
+            f"{k}: {old!r} there, {new!r} now" for k, (old, new) in different.items()
+        )
+        raise ValueError(
+            "cannot resume: the earlier results were made with other parameters ("
+            + (detail or "no levels")
+            + "); use the same arguments, or another --json file, or drop --resume"
+        )
+    return [dict(r) for r in previous["levels"]]
+
+
+def _add_level(
+    info: dict[str, Any],
+    row: dict[str, Any],
+    error_keys: Sequence[tuple[str, str]],
+    on_level: LevelCallback | None,
+) -> None:
+    """Insert ``row`` (levels sorted), update the EOCs, call ``on_level``."""
+    levels = [r for r in info["levels"] if r["level"] != row["level"]] + [row]
+    levels.sort(key=lambda r: r["level"])
+    sizes = [r["h"] for r in levels]
+    for key, name in error_keys:
+        for r, rate in zip(levels, eoc([r[key] for r in levels], sizes), strict=True):
+            r[name] = None if np.isnan(rate) else float(rate)
+    info["levels"] = levels
+    if on_level is not None:
+        on_level(info, row)
 
 
 def make_blending(name: str, width: float = 0.1, smoothness: int = 4) -> Blending:
@@ -46,6 +141,8 @@ def geometry_study(
     search_direction: Literal["averaged", "cellwise"] = "averaged",
     mesh_kind: Literal["unstructured", "structured"] = "unstructured",
     progress: bool = False,
+    on_level: LevelCallback | None = None,
+    previous: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     r"""Geometry error study with :math:`k = q_s = q_t` over all slabs of :math:`[0, T]`.
 
@@ -58,100 +155,131 @@ def geometry_study(
     stage and distance solves per second; ``active_cell_slabs_per_rank`` (owned active
     cells summed over the slabs, one entry per rank) measures the partition balance.
 
+    Args:
+        case: The case (level set, box, :math:`h_0`, :math:`\Delta t_0`, :math:`T`).
+        degree: :math:`k = q_s = q_t`.
+        levels: Refinement levels :math:`i`.
+        comm: Communicator of the meshes.
+        blending: FE (default) or smooth blending.
+        search_direction: ``"averaged"`` (Oswald-averaged gradients) or ``"cellwise"``.
+        mesh_kind: ``"unstructured"`` (gmsh) or ``"structured"``.
+        progress: A progress bar over the slabs (rank 0, terminals only).
+        on_level: Called after each level, see :data:`LevelCallback`.
+        previous: An earlier result of the same study: its levels are kept and skipped.
+
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
+
+    Raises:
+        ValueError: ``previous`` was made with other parameters.
     """
     blending = FEBlending() if blending is None else blending
-    results: list[dict[str, Any]] = []
-    for level in levels:
-        h = case.mesh_size(level)
-        dt = case.time_step(level)
-        n_slabs = case.num_slabs(level)
-        seconds: dict[str, float] = {}
-        tic = time.perf_counter()
-        mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
-        seconds["mesh"] = time.perf_counter() - tic
-        mapping = SpaceTimeMapping(
-            mesh, degree, degree, blending=blending, search_direction=search_direction
-        )
-        geom = 0.0
-        measures = {
-            "mapping_error": 0.0,
-            "deformation_gradient": 0.0,
-            "mapping_time_derivative": 0.0,
-        }
-        solves = 0
-        active = 0
-        local_active = 0  # this rank's owned active cells, summed over slabs
-        volume = 0.0
-        wall = time.perf_counter()
-        for slab in time_slabs(case.t_end, n_slabs, degree):
-            mapping.update(case.levelset, slab)
-            for key, value in mapping.timings.items():
-                seconds[key] = seconds.get(key, 0.0) + value
-            solves += mapping.num_distance_solves
-            local_active += mapping.owned_active_cells.size
-            active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
-            tic = time.perf_counter()
-            geom = max(geom, geometry_error(mapping, case.levelset))
-            seconds["geometry_error"] = (
-                seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
-            )
-            tic = time.perf_counter()
-            slab_measures = mapping_errors(mapping, case.levelset, case.levelset_gradient)
-            measures = {key: max(measures[key], slab_measures[key]) for key in measures}
-            seconds["mapping_error"] = seconds.get("mapping_error", 0.0) + time.perf_counter() - tic
-            tic = time.perf_counter()
-            volume += spacetime_volume(mapping)
-            seconds["measures"] = seconds.get("measures", 0.0) + time.perf_counter() - tic
-            if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
-                print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
-        tic = time.perf_counter()
-        final_area = domain_measure_at(mapping, 1.0)
-        final_interface = interface_measure_at(mapping, 1.0)
-        seconds["measures"] += time.perf_counter() - tic
-        seconds["total"] = time.perf_counter() - wall + seconds["mesh"]
-        solves = comm.allreduce(solves, op=MPI.SUM)
-        num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
-        active_per_rank = [int(v) for v in comm.allgather(local_active)]
-        distance_seconds = comm.allreduce(seconds["distance"], op=MPI.MAX)
-        results.append(
-            {
-                "level": int(level),
-                "h": h,
-                "dt": dt,
-                "n_slabs": n_slabs,
-                "n_cells": int(num_cells),
-                "n_active_cells": int(active),
-                "active_cell_slabs": sum(active_per_rank),
-                "active_cell_slabs_per_rank": active_per_rank,
-                "geometry_error": geom,
-                **measures,
-                "spacetime_volume": volume,
-                "final_area": final_area,
-                "interface_measure_final": final_interface,
-                "distance_solves": int(solves),
-                "distance_solves_per_second": solves / max(distance_seconds, 1e-300),
-                "ranks": comm.size,
-                "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
-            }
-        )
-    errors = [r["geometry_error"] for r in results]
-    sizes = [r["h"] for r in results]
-    for r, rate in zip(results, eoc(errors, sizes), strict=True):
-        r["eoc"] = None if np.isnan(rate) else float(rate)
     info: dict[str, Any] = {
         "case": case.name,
         "k": degree,
         "blending": blending.name,
         "search_direction": search_direction,
         "mesh": mesh_kind,
-        "levels": results,
     }
     if isinstance(blending, SmoothBlending):
         info["wb"] = blending.width
         info["s"] = blending.smoothness
+    info["levels"] = _check_previous(previous, info)
+    done = {r["level"] for r in info["levels"]}
+    for level in levels:
+        if int(level) in done:
+            continue
+        row = collective(
+            comm,
+            lambda level=level: _geometry_level(
+                case, degree, level, comm, blending, search_direction, mesh_kind, progress
+            ),
+            f"geometry study, level {level}",
+        )
+        _add_level(info, row, [("geometry_error", "eoc")], on_level)
     return info
+
+
+def _geometry_level(
+    case: Case,
+    degree: int,
+    level: int,
+    comm: MPI.Comm,
+    blending: Blending,
+    search_direction: Literal["averaged", "cellwise"],
+    mesh_kind: Literal["unstructured", "structured"],
+    progress: bool,
+) -> dict[str, Any]:
+    """One level of :func:`geometry_study`: its row of ``info["levels"]``."""
+    h = case.mesh_size(level)
+    dt = case.time_step(level)
+    n_slabs = case.num_slabs(level)
+    seconds: dict[str, float] = {}
+    tic = time.perf_counter()
+    mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
+    seconds["mesh"] = time.perf_counter() - tic
+    mapping = SpaceTimeMapping(
+        mesh, degree, degree, blending=blending, search_direction=search_direction
+    )
+    geom = 0.0
+    measures = {
+        "mapping_error": 0.0,
+        "deformation_gradient": 0.0,
+        "mapping_time_derivative": 0.0,
+    }
+    solves = 0
+    active = 0
+    local_active = 0  # this rank's owned active cells, summed over slabs
+    volume = 0.0
+    wall = time.perf_counter()
+    bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
+    for slab in time_slabs(case.t_end, n_slabs, degree):
+        mapping.update(case.levelset, slab)
+        for key, value in mapping.timings.items():
+            seconds[key] = seconds.get(key, 0.0) + value
+        solves += mapping.num_distance_solves
+        local_active += mapping.owned_active_cells.size
+        active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
+        tic = time.perf_counter()
+        geom = max(geom, geometry_error(mapping, case.levelset))
+        seconds["geometry_error"] = seconds.get("geometry_error", 0.0) + time.perf_counter() - tic
+        tic = time.perf_counter()
+        slab_measures = mapping_errors(mapping, case.levelset, case.levelset_gradient)
+        measures = {key: max(measures[key], slab_measures[key]) for key in measures}
+        seconds["mapping_error"] = seconds.get("mapping_error", 0.0) + time.perf_counter() - tic
+        tic = time.perf_counter()
+        volume += spacetime_volume(mapping)
+        seconds["measures"] = seconds.get("measures", 0.0) + time.perf_counter() - tic
+        bar.update()
+    bar.close()
+    tic = time.perf_counter()
+    final_area = domain_measure_at(mapping, 1.0)
+    final_interface = interface_measure_at(mapping, 1.0)
+    seconds["measures"] += time.perf_counter() - tic
+    seconds["total"] = time.perf_counter() - wall + seconds["mesh"]
+    solves = comm.allreduce(solves, op=MPI.SUM)
+    num_cells = mesh.topology.index_map(mesh.topology.dim).size_global
+    active_per_rank = [int(v) for v in comm.allgather(local_active)]
+    distance_seconds = comm.allreduce(seconds["distance"], op=MPI.MAX)
+    return {
+        "level": int(level),
+        "h": h,
+        "dt": dt,
+        "n_slabs": n_slabs,
+        "n_cells": int(num_cells),
+        "n_active_cells": int(active),
+        "active_cell_slabs": sum(active_per_rank),
+        "active_cell_slabs_per_rank": active_per_rank,
+        "geometry_error": geom,
+        **measures,
+        "spacetime_volume": volume,
+        "final_area": final_area,
+        "interface_measure_final": final_interface,
+        "distance_solves": int(solves),
+        "distance_solves_per_second": solves / max(distance_seconds, 1e-300),
+        "ranks": comm.size,
+        "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
+    }
 
 
 def projection_study(
@@ -164,8 +292,12 @@ def projection_study(
     gamma: float = 0.05,
     mesh_kind: Literal["unstructured", "structured"] = "unstructured",
     quadrature_degree: int | None = None,
+    error_degree: int | None = None,
+    penalty_degree: int | None = None,
     progress: bool = False,
     solver: Literal["mumps", "asm", "cg"] = "mumps",
+    on_level: LevelCallback | None = None,
+    previous: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
@@ -175,83 +307,36 @@ def projection_study(
     ``solver`` is that of :class:`~dolfinx_st.discretisation.projection.SpaceTimeL2Projection`;
     ``active_cell_slabs_per_rank`` and ``cut_cell_slabs_per_rank`` (owned band and cut cells
     summed over the slabs, one entry per rank) measure the partition balance.
+    ``penalty_affine_points`` counts the ghost-penalty quadrature points where the
+    deformed pull-back does not exist and the affine one was used (all slabs).
+
+    Args:
+        case: The case; it must define the solution :math:`u(x, t)`.
+        degree: :math:`k = k_s = k_t = q_s = q_t`.
+        levels: Refinement levels :math:`i`.
+        comm: Communicator of the meshes.
+        blending: FE (default) or smooth blending.
+        gamma: Ghost-penalty parameter :math:`\gamma` (paper: 0.05).
+        mesh_kind: ``"unstructured"`` (gmsh) or ``"structured"``.
+        solver: ``"mumps"``, ``"asm"`` or ``"cg"``.
+        quadrature_degree: Spatial degree of the assembly rule (default :math:`2k + 2`).
+        error_degree: Spatial degree of the rule of the errors (the paper measured with
+            :math:`2k`); passed on to the projection only when given.
+        penalty_degree: Spatial degree of the ghost-penalty rule (the paper's :math:`2k`);
+            passed on only when given.
+        progress: A progress bar over the slabs (rank 0, terminals only).
+        on_level: Called after each level, see :data:`LevelCallback`.
+        previous: An earlier result of the same study: its levels are kept and skipped.
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
-    """
-    from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 
+    Raises:
+        ValueError: No solution in the case, or ``previous`` made with other parameters.
+    """
     if case.solution is None:
         raise ValueError(f"case {case.name!r} defines no solution u(x, t) to project")
     blending = FEBlending() if blending is None else blending
-    results: list[dict[str, Any]] = []
-    for level in levels:
-        h = case.mesh_size(level)
-        n_slabs = case.num_slabs(level)
-        seconds: dict[str, float] = {}
-        wall = time.perf_counter()
-        mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
-        seconds["mesh"] = time.perf_counter() - wall
-        mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
-        projection = SpaceTimeL2Projection(
-            mapping,
-            degree,
-            degree,
-            gamma=gamma,
-            quadrature_degree=quadrature_degree,
-            solver=solver,
-        )
-        err_q = 0.0
-        max_dofs = 0
-        affine_points = 0
-        local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
-        for slab in time_slabs(case.t_end, n_slabs, degree):
-            tic = time.perf_counter()
-            mapping.update(case.levelset, slab)
-            seconds["mapping"] = seconds.get("mapping", 0.0) + time.perf_counter() - tic
-            result = projection.solve(case.solution)
-            for key, value in result.seconds.items():
-                seconds[key] = seconds.get(key, 0.0) + value
-            err_q += result.error_squared
-            max_dofs = max(max_dofs, result.num_dofs)
-            affine_points += result.penalty_affine_points
-            owned = mapping.space.num_owned_cells
-            band = (mapping.cut_cells | mapping.inside_cells)[:owned]
-            local_band += int(band.sum())
-            local_cut += int(mapping.cut_cells[:owned].sum())
-            if progress and comm.rank == 0 and n_slabs >= 32 and slab.index % (n_slabs // 4) == 0:
-                print(f"  level {level}: slab {slab.index}/{n_slabs}", file=sys.stderr, flush=True)
-        seconds["total"] = time.perf_counter() - wall
-        band_per_rank = [int(v) for v in comm.allgather(local_band)]
-        if affine_points and comm.rank == 0:
-            warnings.warn(
-                f"level {level}: the deformed-patch pull-back of the ghost penalty did not "
-                f"converge at {affine_points} quadrature point(s) over all slabs; the affine "
-                "pull-back was used there (coarse mesh, large deformation)",
-                stacklevel=2,
-            )
-        results.append(
-            {
-                "level": int(level),
-                "h": h,
-                "dt": case.time_step(level),
-                "n_slabs": n_slabs,
-                "n_cells": int(mesh.topology.index_map(mesh.topology.dim).size_global),
-                "err_T": float(np.sqrt(result.final_error_squared)),
-                "err_Q": float(np.sqrt(err_q)),
-                "ndofs": int(max_dofs),
-                "active_cell_slabs": sum(band_per_rank),
-                "active_cell_slabs_per_rank": band_per_rank,
-                "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
-                "penalty_affine_points": int(affine_points),
-                "ranks": comm.size,
-                "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
-            }
-        )
-    sizes = [r["h"] for r in results]
-    for key in ("err_T", "err_Q"):
-        for r, rate in zip(results, eoc([r[key] for r in results], sizes), strict=True):
-            r[f"eoc_{key[4:]}"] = None if np.isnan(rate) else float(rate)
     info: dict[str, Any] = {
         "case": case.name,
         "k": degree,
@@ -259,9 +344,111 @@ def projection_study(
         "gamma": gamma,
         "mesh": mesh_kind,
         "quadrature_degree": quadrature_degree or 2 * degree + 2,
-        "levels": results,
+        "error_degree": error_degree,
+        "penalty_degree": penalty_degree,
+        "solver": solver,
     }
     if isinstance(blending, SmoothBlending):
         info["wb"] = blending.width
         info["s"] = blending.smoothness
+    info["levels"] = _check_previous(previous, info)
+    done = {r["level"] for r in info["levels"]}
+    options: dict[str, Any] = {"quadrature_degree": quadrature_degree, "solver": solver}
+    # only when given: SpaceTimeL2Projection takes error_degree / penalty_degree once the
+    # projection's form layer has them
+    if error_degree is not None:
+        options["error_degree"] = error_degree
+    if penalty_degree is not None:
+        options["penalty_degree"] = penalty_degree
+    for level in levels:
+        if int(level) in done:
+            continue
+        row = collective(
+            comm,
+            lambda level=level: _projection_level(
+                case, degree, level, comm, blending, gamma, mesh_kind, options, progress
+            ),
+            f"projection study, level {level}",
+        )
+        _add_level(info, row, [("err_T", "eoc_T"), ("err_Q", "eoc_Q")], on_level)
     return info
+
+
+def _projection_level(
+    case: Case,
+    degree: int,
+    level: int,
+    comm: MPI.Comm,
+    blending: Blending,
+    gamma: float,
+    mesh_kind: Literal["unstructured", "structured"],
+    options: dict[str, Any],
+    progress: bool,
+) -> dict[str, Any]:
+    """One level of :func:`projection_study`: its row of ``info["levels"]``."""
+    from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+
+    assert case.solution is not None
+    h = case.mesh_size(level)
+    n_slabs = case.num_slabs(level)
+    seconds: dict[str, float] = {}
+    wall = time.perf_counter()
+    mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
+    seconds["mesh"] = time.perf_counter() - wall
+    mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
+    try:
+        projection = SpaceTimeL2Projection(mapping, degree, degree, gamma=gamma, **options)
+    except TypeError as exc:
+        unsupported = [k for k in ("error_degree", "penalty_degree") if k in options]
+        if not unsupported or not any(k in str(exc) for k in unsupported):
+            raise
+        raise TypeError(
+            f"this SpaceTimeL2Projection does not take {' / '.join(unsupported)} yet: "
+            "drop --error-degree / --penalty-degree"
+        ) from exc
+    err_q = 0.0
+    max_dofs = 0
+    affine_points = 0
+    local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
+    bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
+    for slab in time_slabs(case.t_end, n_slabs, degree):
+        tic = time.perf_counter()
+        mapping.update(case.levelset, slab)
+        seconds["mapping"] = seconds.get("mapping", 0.0) + time.perf_counter() - tic
+        result = projection.solve(case.solution)
+        for key, value in result.seconds.items():
+            seconds[key] = seconds.get(key, 0.0) + value
+        err_q += result.error_squared
+        max_dofs = max(max_dofs, result.num_dofs)
+        affine_points += result.penalty_affine_points
+        owned = mapping.space.num_owned_cells
+        band = (mapping.cut_cells | mapping.inside_cells)[:owned]
+        local_band += int(band.sum())
+        local_cut += int(mapping.cut_cells[:owned].sum())
+        bar.update()
+    bar.close()
+    seconds["total"] = time.perf_counter() - wall
+    band_per_rank = [int(v) for v in comm.allgather(local_band)]
+    if affine_points and comm.rank == 0:
+        warnings.warn(
+            f"level {level}: the deformed-patch pull-back of the ghost penalty did not "
+            f"converge at {affine_points} quadrature point(s) over all slabs; the affine "
+            "pull-back was used there (coarse mesh, large deformation)",
+            stacklevel=3,
+        )
+    return {
+        "level": int(level),
+        "h": h,
+        "dt": case.time_step(level),
+        "n_slabs": n_slabs,
+        "n_cells": int(mesh.topology.index_map(mesh.topology.dim).size_global),
+        "err_T": float(np.sqrt(result.final_error_squared)),
+        "err_Q": float(np.sqrt(err_q)),
+        "ndofs": int(max_dofs),
+        "active_cell_slabs": sum(band_per_rank),
+        "active_cell_slabs_per_rank": band_per_rank,
+        "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
+        "penalty_affine_points": int(affine_points),
+        "ranks": comm.size,
+        "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
+    }

@@ -1,0 +1,219 @@
+r"""Reports of the studies: tables (one row per level, streamed), plots and a progress bar.
+
+The geometry table shows :math:`\max_t \mathrm{dist}^*` with its EOC, :math:`\|\Theta_h -
+\Psi\|_\infty`, :math:`\|\nabla(\Theta_h - \mathrm{id})\|_\infty`,
+:math:`\|\partial_t\Theta_h\|_\infty` (paper: figure ``fig:geom_approx_conv``); the projection
+table is the layout of the paper's table ``num_res2``: :math:`\|u - u_h\|_{L^2(\Omega_h(T))}`,
+:math:`\|u - u_h\|_{L^2(Q_h)}` and the EOC of the latter. Each table is a header
+(:func:`geometry_header`, :func:`projection_header`), one row per level
+(:func:`geometry_row`, :func:`projection_row`, printable as soon as the level is done) and a
+block of seconds per stage (:func:`stage_seconds`).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, TextIO
+
+from mpi4py import MPI
+
+__all__ = [
+    "ProgressBar",
+    "format_geometry_table",
+    "format_projection_table",
+    "geometry_header",
+    "geometry_row",
+    "plot_projection",
+    "projection_header",
+    "projection_row",
+    "stage_seconds",
+]
+
+
+def _blending(info: dict[str, Any]) -> str:
+    return f"blending={info['blending']}" + (
+        f" wb={info['wb']} s={info['s']}" if "wb" in info else ""
+    )
+
+
+def geometry_header(info: dict[str, Any]) -> str:
+    """Title and column names of the geometry table."""
+    return "\n".join(
+        [
+            f"case={info['case']} k={info['k']} {_blending(info)}"
+            f" search={info['search_direction']} mesh={info['mesh']}",
+            f"{'i':>2} {'h':>9} {'dt':>9} {'slabs':>5} {'cells':>8} {'active':>7} "
+            f"{'dist*':>10} {'eoc':>5} {'|Th-Psi|':>10} {'|grad D|':>9} {'|dtTh|':>9} "
+            f"{'solves/s':>9} {'sec':>7}",
+        ]
+    )
+
+
+def geometry_row(r: dict[str, Any]) -> str:
+    """One level of the geometry table (``r`` one entry of ``info["levels"]``)."""
+    rate = "" if r.get("eoc") is None else f"{r['eoc']:.2f}"
+    return (
+        f"{r['level']:>2} {r['h']:>9.3e} {r['dt']:>9.3e} {r['n_slabs']:>5} {r['n_cells']:>8} "
+        f"{r['n_active_cells']:>7} {r['geometry_error']:>10.3e} {rate:>5} "
+        f"{r['mapping_error']:>10.3e} {r['deformation_gradient']:>9.3e} "
+        f"{r['mapping_time_derivative']:>9.3e} {r['distance_solves_per_second']:>9.2e} "
+        f"{r['seconds']['total']:>7.2f}"
+    )
+
+
+def projection_header(info: dict[str, Any]) -> str:
+    """Title and column names of the projection table (paper's ``num_res2``)."""
+    degrees = f"quadrature degree={info['quadrature_degree']}"
+    if info.get("error_degree") is not None:
+        degrees += f" error degree={info['error_degree']}"
+    if info.get("penalty_degree") is not None:
+        degrees += f" penalty degree={info['penalty_degree']}"
+    return "\n".join(
+        [
+            f"case={info['case']} k={info['k']} {_blending(info)} gamma={info['gamma']} " + degrees,
+            f"{'k':>2} {'i':>2} {'err L2(T)':>10} {'L2(Q_h)':>10} {'(eoc)':>6} {'ndofs':>8} "
+            f"{'affine':>7} {'sec':>8}",
+        ]
+    )
+
+
+def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
+    """One level of the projection table.
+
+    Its ``affine`` column counts the ghost-penalty points where the deformed pull-back
+    does not exist and the affine one is used.
+    """
+    rate = "" if r.get("eoc_Q") is None else f"({r['eoc_Q']:.1f})"
+    return (
+        f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
+        f"{r['ndofs']:>8} {r.get('penalty_affine_points', 0):>7} {r['seconds']['total']:>8.2f}"
+    )
+
+
+def stage_seconds(info: dict[str, Any]) -> str:
+    """Seconds per stage and level (the slowest rank), one line per level."""
+    if not info["levels"]:
+        return ""
+    stages = [k for k in info["levels"][-1]["seconds"] if k != "total"]
+    rows = ["seconds per stage: " + ", ".join(stages)]
+    for r in info["levels"]:
+        rows.append(
+            f"  i={r['level']}: " + " ".join(f"{r['seconds'].get(k, 0.0):.3f}" for k in stages)
+        )
+    return "\n".join(rows)
+
+
+def format_geometry_table(info: dict[str, Any]) -> str:
+    """Plain-text table of a geometry study (one row per level, with EOCs)."""
+    rows = [geometry_header(info), *(geometry_row(r) for r in info["levels"])]
+    rows.append(stage_seconds(info) or "seconds per stage: ")
+    return "\n".join(rows)
+
+
+def format_projection_table(info: dict[str, Any]) -> str:
+    """Table in the layout of the paper's ``num_res2``: err L2(T), L2(Q_h), (eoc)."""
+    rows = [projection_header(info), *(projection_row(info, r) for r in info["levels"])]
+    if info["levels"]:
+        rows.append(stage_seconds(info))
+    return "\n".join(rows)
+
+
+def plot_projection(info: dict[str, Any], path: str) -> None:
+    """Convergence plot (PNG) of err_T and err_Q against h with the slope h^(k+1)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = [r["h"] for r in info["levels"]]
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.loglog(h, [r["err_T"] for r in info["levels"]], "o-", label=r"$L^2(\Omega_h(T))$")
+    ax.loglog(h, [r["err_Q"] for r in info["levels"]], "s-", label=r"$L^2(Q_h)$")
+    k = info["k"]
+    ref = [info["levels"][-1]["err_Q"] * (x / h[-1]) ** (k + 1) for x in h]
+    ax.loglog(h, ref, "k--", label=f"$h^{{{k + 1}}}$")
+    ax.set_xlabel("h")
+    ax.set_ylabel("error")
+    ax.set_title(f"{info['case']}, k={k}, {info['blending']} blending")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+class ProgressBar:
+    """A one-line progress bar over the slabs of a level, on rank 0 of ``comm`` only.
+
+    It draws only where it is enabled, on rank 0, and where both ``stream`` and stdout are
+    terminals (so logs and pipes get no control characters); otherwise every method does
+    nothing. No collective calls: ranks may call it in any pattern.
+
+    Args:
+        total: Number of steps (slabs).
+        label: Text before the bar, e.g. ``"level 3"``.
+        comm: Communicator; only its rank 0 draws.
+        enabled: Switch (``--quiet`` turns it off).
+        stream: Where to draw (default ``sys.stderr``).
+        width: Characters of the bar.
+    """
+
+    def __init__(
+        self,
+        total: int,
+        label: str,
+        *,
+        comm: MPI.Comm | None = None,
+        enabled: bool = True,
+        stream: TextIO | None = None,
+        width: int = 30,
+    ):
+        """Start the clock; draw the empty bar."""
+        self.total = max(int(total), 1)
+        self.label = label
+        self.stream = sys.stderr if stream is None else stream
+        self.width = width
+        self.count = 0
+        rank = 0 if comm is None else comm.rank
+        self.active = bool(enabled) and rank == 0 and _is_tty(self.stream) and _is_tty(sys.stdout)
+        self._start = time.perf_counter()
+        self._draw()
+
+    def update(self, steps: int = 1) -> None:
+        """Advance by ``steps`` and redraw."""
+        self.count = min(self.count + steps, self.total)
+        self._draw()
+
+    def close(self) -> None:
+        """Erase the bar (the caller prints its table row in its place)."""
+        if self.active:
+            self.stream.write("\r\x1b[2K")
+            self.stream.flush()
+            self.active = False
+
+    def line(self) -> str:
+        """The text of the bar, e.g. ``level 2 [#####.....] 16/32 slabs 3.1 s``."""
+        done = int(self.width * self.count / self.total)
+        seconds = time.perf_counter() - self._start
+        bar = "#" * done + "." * (self.width - done)
+        return f"{self.label} [{bar}] {self.count}/{self.total} slabs {seconds:.1f} s"
+
+    def _draw(self) -> None:
+        if self.active:
+            self.stream.write("\r" + self.line())
+            self.stream.flush()
+
+    def __enter__(self) -> ProgressBar:
+        """Use as a context manager: the bar is erased on exit, also on an exception."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Erase the bar."""
+        self.close()
+
+
+def _is_tty(stream: TextIO) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False

@@ -1,0 +1,163 @@
+"""Studies stream their levels, resume from their JSON, and fail on every rank together.
+
+The geometry study is the paper's figure ``fig:geom_approx_conv`` (max_t dist*), the
+projection study its table ``num_res2``; here on the kite at k = 1, levels 0-1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+import dolfinx_st.app.studies as studies
+from dolfinx_st.app import cli
+from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.studies import StudyError, collective, geometry_study, projection_study
+
+ROOT = Path(__file__).resolve().parents[2]
+MPIEXEC = Path(sys.executable).parent / "mpiexec"
+EXACT = ("geometry_error", "mapping_error", "spacetime_volume", "final_area")
+
+
+def test_levels_are_streamed_and_equal_the_whole_study(comm) -> None:
+    """on_level sees each level as it finishes, with the EOCs of the levels so far; the
+    streamed rows are the rows of the returned study."""
+    case = load_case("kite")
+    seen = []
+    info = geometry_study(
+        case, 1, [0, 1], comm=comm, on_level=lambda i, r: seen.append((len(i["levels"]), r))
+    )
+    assert [(n, r["level"]) for n, r in seen] == [(1, 0), (2, 1)]
+    assert seen[0][1]["eoc"] is None and seen[1][1]["eoc"] == info["levels"][1]["eoc"]
+    assert [r for _, r in seen] == info["levels"]
+
+
+def test_resume_skips_done_levels_and_gives_the_same_numbers(comm) -> None:
+    case = load_case("kite")
+    whole = geometry_study(case, 1, [0, 1], comm=comm)
+    first = geometry_study(case, 1, [0], comm=comm)
+    computed = []
+    resumed = geometry_study(
+        case, 1, [0, 1], comm=comm, previous=first, on_level=lambda i, r: computed.append(r)
+    )
+    assert [r["level"] for r in computed] == [1]  # level 0 taken from `previous`
+    assert resumed["levels"][0] == first["levels"][0]
+    for key in EXACT:  # deterministic: the same numbers as one study over both levels
+        assert [r[key] for r in resumed["levels"]] == [r[key] for r in whole["levels"]]
+    assert resumed["levels"][1]["eoc"] == whole["levels"][1]["eoc"]
+    with pytest.raises(ValueError, match=r"cannot resume.*k: 1 there, 2 now"):
+        geometry_study(case, 2, [0, 1], comm=comm, previous=first)
+
+
+def test_collective_raises_on_every_rank(comm) -> None:
+    """An exception on the last rank only: that rank re-raises it, the others raise
+    StudyError naming the rank and the message; without an error the value comes back."""
+    assert collective(comm, lambda: comm.rank + 1, "sum") == comm.rank + 1
+    last = comm.size - 1
+
+    def work() -> int:
+        if comm.rank == last:
+            raise ZeroDivisionError("only on the last rank")
+        return 1
+
+    expected = ZeroDivisionError if comm.rank == last else StudyError
+    with pytest.raises(expected, match="only on the last rank") as info:
+        collective(comm, work, "the test")
+    if comm.rank != last:
+        assert f"the test failed on rank(s) {last}" in str(info.value)
+
+
+@pytest.mark.skip_in_parallel
+def test_cli_writes_each_level_and_resumes(tmp_path, monkeypatch, capsys) -> None:
+    """A study that dies at level 1 keeps level 0 in its JSON; --resume then computes only
+    level 1, and the file equals that of an uninterrupted run (but the timings)."""
+    path = tmp_path / "geo.json"
+    args = ["geometry", "--case", "kite", "--k", "1", "--levels", "0", "1", "--json", str(path)]
+    original = studies._geometry_level
+
+    def dies_at_level_1(case, degree, level, *rest):
+        if level == 1:
+            raise KeyboardInterrupt("killed at level 1")
+        return original(case, degree, level, *rest)
+
+    monkeypatch.setattr(studies, "_geometry_level", dies_at_level_1)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(args)
+    kept = json.loads(path.read_text())
+    assert [r["level"] for r in kept["levels"]] == [0]
+    out = capsys.readouterr().out
+    assert "dist*" in out and out.strip().splitlines()[-1].split()[0] == "0"  # row printed
+
+    calls = []
+
+    def counted(case, degree, level, *rest):
+        calls.append(level)
+        return original(case, degree, level, *rest)
+
+    monkeypatch.setattr(studies, "_geometry_level", counted)
+    assert cli.main([*args, "--resume"]) == 0
+    assert calls == [1]
+    resumed = json.loads(path.read_text())
+    assert resumed["levels"][0] == kept["levels"][0]
+    whole_path = tmp_path / "whole.json"
+    cli.main([*args[:-1], str(whole_path)])
+    whole = json.loads(whole_path.read_text())
+    for key in EXACT:
+        assert [r[key] for r in resumed["levels"]] == [r[key] for r in whole["levels"]]
+    with pytest.raises(SystemExit, match="--resume needs --json"):
+        cli.main([*args[:-2], "--resume"])
+
+
+@pytest.mark.skip_in_parallel
+def test_cli_error_on_one_rank_ends_every_rank(tmp_path) -> None:
+    """phi raises on rank 1 only (inside the mapping update, while rank 0 goes on into
+    collective calls): the job ends within the timeout, nonzero, with the message."""
+    case = tmp_path / "failing_case.py"
+    case.write_text(
+        textwrap.dedent(
+            """
+            import numpy as np
+            from mpi4py import MPI
+            GDIM = 2
+            BOX = ((-1.0, -1.0), (1.0, 1.0))
+            T_END = 0.5
+            H0 = 0.5
+            DT0 = 0.25
+
+            def phi(x, t):
+                if MPI.COMM_WORLD.rank == 1:
+                    raise RuntimeError("phi fails on rank one only")
+                return np.sqrt(x[0] ** 2 + x[1] ** 2) - 0.5
+            """
+        )
+    )
+    cmd = [str(MPIEXEC), "-n", "2", sys.executable, "-m", "dolfinx_st.app.cli", "geometry"]
+    cmd += ["--case", str(case), "--k", "1", "--levels", "0", "--quiet"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert done.returncode != 0
+    assert "phi fails on rank one only" in done.stdout + done.stderr
+    assert "rank 1 of 2" in done.stdout + done.stderr
+
+
+def test_projection_study_streams_and_takes_degrees(comm) -> None:
+    """The projection study streams like the geometry study; error_degree and
+    penalty_degree are recorded and passed on (or refused clearly where the projection
+    does not take them yet)."""
+    case = load_case("kite")
+    rows = []
+    info = projection_study(case, 1, [0], comm=comm, on_level=lambda i, r: rows.append(r))
+    assert rows == info["levels"] and info["error_degree"] is None
+    assert info["levels"][0]["err_Q"] > 0
+    try:
+        degrees = projection_study(case, 1, [0], comm=comm, penalty_degree=2, error_degree=2)
+    except TypeError as exc:
+        assert "does not take" in str(exc)
+    else:
+        assert degrees["penalty_degree"] == 2 and degrees["error_degree"] == 2
