@@ -484,6 +484,7 @@ def _patch_matrices_chunk(
     *,
     tolerance: float,
     max_iterations: int,
+    reject_folded: bool = False,
     override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
     | None = None,
 ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
@@ -498,7 +499,7 @@ def _patch_matrices_chunk(
         deformation: Deformation dofs per cell, ``(n, 2, ngdofs, gdim)``, or ``None``.
         tolerance: Newton tolerance relative to the cell diameter.
         max_iterations: Newton step limit.
-
+        reject_folded: Treat converged points on a folded sheet as failed.
         override: ``(sides, points, X)``: pull-back points that replace those of Newton
             (``sides`` indexes the flattened ``(n, 2)`` pairs of patch and cell).
 
@@ -553,6 +554,9 @@ def _patch_matrices_chunk(
             tolerance=tolerance,
             max_iterations=max_iterations,
         )
+        if reject_folded:
+            failed |= folded  # a preimage on a folded sheet is no inverse: continue instead
+            folded[:] = False
         num_folded = int(folded.sum())
         # points where Newton failed keep the affine pull-back here; the caller continues
         # them from the affine map (all chunks at once) and passes ``override`` back
@@ -598,6 +602,7 @@ def patch_penalty_matrices(
     newton_tolerance: float = 1e-13,
     chunk_size: int | None = None,
     on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
+    reject_folded: bool = False,
     report: dict[str, float] | None = None,
 ) -> PenaltyMatrices:
     r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches.
@@ -651,8 +656,14 @@ def patch_penalty_matrices(
             ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
             the points where :math:`\Phi_o` has no inverse (coarse meshes with large
             deformations), and raise a ``UserWarning`` (every rank) with the count and the
-            largest residual. ``"affine_quiet"`` is kept as an alias of ``"affine"``: the
-            fallback is never silent.
+            largest residual. ``"affine_quiet"``: the same without the warnings, for a
+            caller that reports the counts of the result itself (summed over its calls,
+            as :class:`~dolfinx_st.discretisation.assembly.PatchGhostPenalty` does).
+        reject_folded: Where Newton converges to a preimage at which :math:`\det D\Phi_o`
+            has the wrong sign (a folded sheet of the extended map, often far outside
+            the patch), treat the point as failed: continue from the affine map, else
+            use the affine pull-back. Default ``False`` keeps today's values (such
+            points are counted as ``folded_points`` and warned about).
         report: If given, filled with the attributes of the result (``"failed_points"``,
             ``"max_residual_over_h"``, ``"recovered_points"``, ``"folded_points"``).
 
@@ -745,6 +756,7 @@ def patch_penalty_matrices(
             None if cell_deformation is None else cell_deformation[start:stop],
             tolerance=newton_tolerance,
             max_iterations=max_newton_iterations,
+            reject_folded=reject_folded,
         )
         matrices[start:stop] = chunk
         num_folded += folded
@@ -795,6 +807,7 @@ def patch_penalty_matrices(
                 None if cell_deformation is None else cell_deformation[patches_here],
                 tolerance=newton_tolerance,
                 max_iterations=max_newton_iterations,
+                reject_folded=reject_folded,
                 override=(2 * local + sides[here] % 2, qpoints[here], x_ok[here]),
             )
             matrices[patches_here] = chunk
@@ -810,9 +823,11 @@ def patch_penalty_matrices(
         report["max_residual_over_h"] = matrices.max_residual_over_h
         report["recovered_points"] = matrices.recovered_points
         report["folded_points"] = matrices.folded_points
+    if matrices.failed_points > 0 and on_newton_failure == "raise":
+        raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
+    if on_newton_failure == "affine_quiet":
+        return matrices
     if matrices.failed_points > 0:
-        if on_newton_failure == "raise":
-            raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
         warnings.warn(
             f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
             f"{matrices.failed_points} quadrature point(s) (it folds there); the affine "

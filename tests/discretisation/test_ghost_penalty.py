@@ -3,6 +3,7 @@ direct ghost penalty on facet patches, section on the stabilised L² projection)
 
 from __future__ import annotations
 
+import warnings
 from math import factorial
 
 from mpi4py import MPI
@@ -21,7 +22,6 @@ from dolfinx_st.discretisation.ghost_penalty import (
     band_facets,
     patch_penalty_matrices,
 )
-from dolfinx_st.discretisation.projection import _sum_blocks
 from dolfinx_st.geometry.space import BackgroundSpace
 
 EPS = np.finfo(np.float64).eps
@@ -259,8 +259,8 @@ def test_band_facets_needs_shared_facet_ghosts(comm) -> None:
 
 
 def _global_penalty(comm, dim: int, k: int, f) -> tuple[float, float, float, float]:
-    """J(u, u) over all interior facets via the sums per dof pair that the projection
-    assembles (``_sum_blocks``) and via the local matrices, a rounding scale
+    """J(u, u) over all interior facets via the local matrices added into one matrix
+    over the local dofs and via the local matrices per patch, a rounding scale
     sum_F |A_F|_2 |u_F|^2, and max |J 1| / max |A_ij|."""
     mesh = _mesh(comm, dim, 4 if dim == 2 else 2)
     patch_space = BackgroundSpace(mesh, 1)
@@ -269,11 +269,10 @@ def _global_penalty(comm, dim: int, k: int, f) -> tuple[float, float, float, flo
     _, pairs = band_facets(mesh, everything, everything)
     A = patch_penalty_matrices(V.element.basix_element, patch_space, pairs)
     nd = V.dofmap.list.shape[1]
-    num_dofs = V.dofmap.index_map.size_local + V.dofmap.index_map.num_ghosts
     patch_dofs = np.asarray(V.dofmap.list)[pairs].reshape(len(pairs), 2 * nd).astype(np.int64)
-    keys, sums = _sum_blocks([patch_dofs], [A[..., None]], num_dofs)
-    rows, cols = np.divmod(keys, num_dofs)
-    values = sums[:, 0]
+    rows = np.repeat(patch_dofs, 2 * nd, axis=1).ravel()
+    cols = np.tile(patch_dofs, (1, 2 * nd)).ravel()
+    values = np.asarray(A).ravel()
     u = fem.Function(V)
     u.interpolate(f)
     u.x.scatter_forward()
@@ -469,6 +468,12 @@ def test_fold_is_counted_warned_and_raised_everywhere(comm) -> None:
     with pytest.raises(PatchNewtonError) as info:
         patch_penalty_matrices(element, space, pairs, deformation_values=D)
     assert info.value.total == A.failed_points
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the caller reports: no warning, the same counts
+        quiet = patch_penalty_matrices(
+            element, space, pairs, deformation_values=D, on_newton_failure="affine_quiet"
+        )
+    assert np.array_equal(quiet, A) and quiet.failed_points == A.failed_points
     serial_space, serial_pairs = _deformed_setup(MPI.COMM_SELF, 2, 2)
     with pytest.warns(UserWarning):
         serial = patch_penalty_matrices(
@@ -480,6 +485,39 @@ def test_fold_is_counted_warned_and_raised_everywhere(comm) -> None:
         )
     assert serial.failed_points == A.failed_points
     assert serial.max_residual_over_h == pytest.approx(A.max_residual_over_h, rel=1e-10)
+
+
+def test_reject_folded_moves_folded_points_to_the_failures(comm) -> None:
+    """reject_folded: a converged preimage on a folded sheet counts as failed (continued,
+    else affine); patches without such points keep the same matrices."""
+    space, pairs = _deformed_setup(comm, 2, 2)
+    element = _element(2, 2)
+    D = _bumps(space, 0.05)
+    with pytest.warns(UserWarning):
+        A = patch_penalty_matrices(
+            element, space, pairs, deformation_values=D, on_newton_failure="affine"
+        )
+    with pytest.warns(UserWarning, match="no inverse"):
+        R = patch_penalty_matrices(
+            element,
+            space,
+            pairs,
+            deformation_values=D,
+            on_newton_failure="affine",
+            reject_folded=True,
+        )
+    assert R.folded_points == 0
+    assert R.failed_points + R.recovered_points == (
+        A.failed_points + A.recovered_points + A.folded_points
+    )
+    same = np.all(np.isclose(A, R, rtol=0, atol=0), axis=(1, 2))
+    assert comm.allreduce(int(np.sum(~same)), op=MPI.SUM) > 0  # the folded patches changed
+    smooth = _quadratic_deformation(space.dof_coordinates)
+    B = patch_penalty_matrices(element, space, pairs, deformation_values=smooth)
+    Br = patch_penalty_matrices(
+        element, space, pairs, deformation_values=smooth, reject_folded=True
+    )
+    assert np.array_equal(B, Br)
 
 
 def test_penalty_degree(comm) -> None:
