@@ -308,7 +308,8 @@ def projection_study(
     ``active_cell_slabs_per_rank`` and ``cut_cell_slabs_per_rank`` (owned band and cut cells
     summed over the slabs, one entry per rank) measure the partition balance.
     ``penalty_affine_points`` counts the ghost-penalty quadrature points where the
-    deformed pull-back does not exist and the affine one was used (all slabs).
+    deformed pull-back does not exist and the affine one was used (all slabs),
+    ``penalty_max_residual`` the largest :math:`|\Phi_o(\hat x) - y| / h` there.
 
     Args:
         case: The case; it must define the solution :math:`u(x, t)`.
@@ -321,9 +322,10 @@ def projection_study(
         solver: ``"mumps"``, ``"asm"`` or ``"cg"``.
         quadrature_degree: Spatial degree of the assembly rule (default :math:`2k + 2`).
         error_degree: Spatial degree of the rule of the errors (the paper measured with
-            :math:`2k`); passed on to the projection only when given.
-        penalty_degree: Spatial degree of the ghost-penalty rule (the paper's :math:`2k`);
-            passed on only when given.
+            :math:`2k`; default: ``quadrature_degree``).
+        penalty_degree: Spatial degree of the ghost-penalty rule (the paper's :math:`2k`;
+            default: that of
+            :func:`~dolfinx_st.discretisation.ghost_penalty.patch_penalty_matrices`).
         progress: A progress bar over the slabs (rank 0, terminals only).
         on_level: Called after each level, see :data:`LevelCallback`.
         previous: An earlier result of the same study: its levels are kept and skipped.
@@ -353,13 +355,12 @@ def projection_study(
         info["s"] = blending.smoothness
     info["levels"] = _check_previous(previous, info)
     done = {r["level"] for r in info["levels"]}
-    options: dict[str, Any] = {"quadrature_degree": quadrature_degree, "solver": solver}
-    # only when given: SpaceTimeL2Projection takes error_degree / penalty_degree once the
-    # projection's form layer has them
-    if error_degree is not None:
-        options["error_degree"] = error_degree
-    if penalty_degree is not None:
-        options["penalty_degree"] = penalty_degree
+    options: dict[str, Any] = {
+        "quadrature_degree": quadrature_degree,
+        "error_degree": error_degree,
+        "penalty_degree": penalty_degree,
+        "solver": solver,
+    }
     for level in levels:
         if int(level) in done:
             continue
@@ -396,19 +397,11 @@ def _projection_level(
     mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
     seconds["mesh"] = time.perf_counter() - wall
     mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
-    try:
-        projection = SpaceTimeL2Projection(mapping, degree, degree, gamma=gamma, **options)
-    except TypeError as exc:
-        unsupported = [k for k in ("error_degree", "penalty_degree") if k in options]
-        if not unsupported or not any(k in str(exc) for k in unsupported):
-            raise
-        raise TypeError(
-            f"this SpaceTimeL2Projection does not take {' / '.join(unsupported)} yet: "
-            "drop --error-degree / --penalty-degree"
-        ) from exc
+    projection = SpaceTimeL2Projection(mapping, degree, degree, gamma=gamma, **options)
     err_q = 0.0
     max_dofs = 0
     affine_points = 0
+    worst = 0.0  # largest residual / h of the affine pull-back where it is used
     local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
     for slab in time_slabs(case.t_end, n_slabs, degree):
@@ -421,6 +414,7 @@ def _projection_level(
         err_q += result.error_squared
         max_dofs = max(max_dofs, result.num_dofs)
         affine_points += result.penalty_affine_points
+        worst = max(worst, float(getattr(result, "penalty_max_residual", 0.0)))
         owned = mapping.space.num_owned_cells
         band = (mapping.cut_cells | mapping.inside_cells)[:owned]
         local_band += int(band.sum())
@@ -433,7 +427,8 @@ def _projection_level(
         warnings.warn(
             f"level {level}: the deformed-patch pull-back of the ghost penalty did not "
             f"converge at {affine_points} quadrature point(s) over all slabs; the affine "
-            "pull-back was used there (coarse mesh, large deformation)",
+            f"pull-back was used there, residual / h up to {worst:.2e} (coarse mesh, large "
+            "deformation)",
             stacklevel=3,
         )
     return {
@@ -449,6 +444,7 @@ def _projection_level(
         "active_cell_slabs_per_rank": band_per_rank,
         "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
         "penalty_affine_points": int(affine_points),
+        "penalty_max_residual": worst,
         "ranks": comm.size,
         "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
     }

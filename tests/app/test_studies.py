@@ -148,16 +148,16 @@ def test_cli_error_on_one_rank_ends_every_rank(tmp_path) -> None:
 
 def test_projection_study_streams_and_takes_degrees(comm) -> None:
     """The projection study streams like the geometry study; error_degree and
-    penalty_degree are recorded and passed on (or refused clearly where the projection
-    does not take them yet)."""
+    penalty_degree are recorded and passed on: the error rule of the assembly degree
+    (2k + 2) gives the default errors exactly, another penalty rule another solution."""
     case = load_case("kite")
     rows = []
     info = projection_study(case, 1, [0], comm=comm, on_level=lambda i, r: rows.append(r))
     assert rows == info["levels"] and info["error_degree"] is None
-    assert info["levels"][0]["err_Q"] > 0
-    try:
-        degrees = projection_study(case, 1, [0], comm=comm, penalty_degree=2, error_degree=2)
-    except TypeError as exc:
-        assert "does not take" in str(exc)
-    else:
-        assert degrees["penalty_degree"] == 2 and degrees["error_degree"] == 2
+    same = projection_study(case, 1, [0], comm=comm, error_degree=4)
+    assert same["error_degree"] == 4
+    assert same["levels"][0]["err_Q"] == info["levels"][0]["err_Q"]
+    assert same["levels"][0]["err_T"] == info["levels"][0]["err_T"]
+    other = projection_study(case, 1, [0], comm=comm, penalty_degree=2, error_degree=2)
+    assert other["penalty_degree"] == 2
+    assert other["levels"][0]["err_Q"] != info["levels"][0]["err_Q"]
