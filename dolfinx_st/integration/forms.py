@@ -214,11 +214,11 @@ class SpaceTimeForm:
         return ranks.pop()
 
 
-class _CallableCoefficient:
-    """A callable ``f(x, t)`` sampled at the physical quadrature points of each part."""
+class _QuadratureCoefficient:
+    """Values at the quadrature points of each part, from ``evaluate(cells, X, y, t)``."""
 
-    def __init__(self, f: SpaceTimeCallable, spaces: dict[int, fem.FunctionSpace]):
-        self.callable = f
+    def __init__(self, evaluate: Any, spaces: dict[int, fem.FunctionSpace]):
+        self.evaluate = evaluate
         self.functions = {part: fem.Function(V) for part, V in spaces.items()}
 
     @property
@@ -269,8 +269,11 @@ class SpaceTimeFunctionSpace:
         quadrature_degree: Spatial degree of exactness of the rules (default
             :math:`2k_s + 2`, the degree of :math:`u v \det\nabla\Theta_h` for
             :math:`q_s \le 2` in 2D plus one).
-        time_points: Gauss–Legendre points in time on cells inside for the whole slab
-            (default :math:`k_t + q_t + 2`).
+        time_points: Gauss–Legendre points in time on deformed cells inside for the whole
+            slab (default :math:`k_t + q_t + 2`).
+        fixed_time_points: Gauss–Legendre points in time on inside cells where
+            :math:`\Theta_h = \mathrm{id}` for the whole slab (default :math:`k_t + 2`:
+            exact for degree :math:`2k_t + 3` in :math:`\tau`).
         cut_time_points: Points in time of the fitted rule on cut cells; it is exact for
             degree ``cut_time_points - 1`` in :math:`\tau` (default :math:`2k_t + q_t + 1`).
         moment_time_points: Gauss points per time piece for the moments of the cut parts
@@ -285,6 +288,7 @@ class SpaceTimeFunctionSpace:
         *,
         quadrature_degree: int | None = None,
         time_points: int | None = None,
+        fixed_time_points: int | None = None,
         cut_time_points: int | None = None,
         moment_time_points: int | None = None,
     ):
@@ -302,9 +306,16 @@ class SpaceTimeFunctionSpace:
         qt = mapping.time_degree
         self.quadrature_degree = int(quadrature_degree or 2 * self.degree + 2)
         self.time_points = int(time_points or self.time_degree + qt + 2)
+        self.fixed_time_points = int(fixed_time_points or self.time_degree + 2)
         self.cut_time_points = int(cut_time_points or 2 * self.time_degree + qt + 1)
         self.moment_time_points = int(moment_time_points or self.cut_time_points + qt)
-        for name in ("quadrature_degree", "time_points", "cut_time_points", "moment_time_points"):
+        for name in (
+            "quadrature_degree",
+            "time_points",
+            "fixed_time_points",
+            "cut_time_points",
+            "moment_time_points",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         self.space = (
@@ -385,7 +396,7 @@ class SpaceTimeFunctionSpace:
         self.dOmega_start = SpaceTimeMeasure("start")
         self.dOmega_end = SpaceTimeMeasure("end")
         self.dGamma = SpaceTimeMeasure("interface")
-        self._callables: list[_CallableCoefficient] = []
+        self._callables: list[_QuadratureCoefficient] = []
         self._state: dict[str, Any] | None = None
 
     # -- arguments and operators --------------------------------------------------------
@@ -432,7 +443,22 @@ class SpaceTimeFunctionSpace:
         The returned Function stands for ``f(Θ_h(x̂, t), t)`` in forms of this space; it is
         re-evaluated at every time point of every assembly.
         """
-        coefficient = _CallableCoefficient(f, self._quadrature_spaces)
+
+        def evaluate(cells, reference_points, physical_points, t):
+            return evaluate_at_points(f, physical_points, np.full(physical_points.shape[:2], t))
+
+        return self.quadrature_coefficient(evaluate)
+
+    def quadrature_coefficient(self, evaluate: Any) -> fem.Function:
+        r"""A coefficient given by its values at the quadrature points of each time point.
+
+        ``evaluate(cells, reference_points, physical_points, t)`` gets the owned cells
+        ``(n,)``, the reference points of the rule ``(q, tdim)``, their images
+        :math:`\Theta_h(\hat x_q, t)` ``(n, q, gdim)`` and the time, and returns the values
+        ``(n, q)``. Used for values that are not a function of the physical point alone,
+        e.g. the previous slab's solution through the previous mapping.
+        """
+        coefficient = _QuadratureCoefficient(evaluate, self._quadrature_spaces)
         self._callables.append(coefficient)
         return coefficient.placeholder
 
@@ -465,8 +491,9 @@ class SpaceTimeFunctionSpace:
         deformed = np.any(local[:, mapping.space.cell_dofs] != 0.0, axis=(0, 2, 3))
         state["cells"][("Q", _INSIDE)] = inside[deformed[inside]]
         state["cells"][("Q", _FIXED)] = inside[~deformed[inside]]
-        for part in (_INSIDE, _FIXED):
-            state["times"][("Q", part)] = (tau_in, w_in * slab.dt)
+        state["times"][("Q", _INSIDE)] = (tau_in, w_in * slab.dt)
+        tau_fixed, w_fixed = gauss_legendre_unit(self.fixed_time_points)
+        state["times"][("Q", _FIXED)] = (tau_fixed, w_fixed * slab.dt)
         for kind, rule_of in (("Q", cut_cell_rule), ("interface", interface_rule)):
             state["cells"][(kind, _CUT)] = cut
             state["times"][(kind, _CUT)] = (tau_cut, np.ones_like(tau_cut))
@@ -637,19 +664,24 @@ class SpaceTimeFunctionSpace:
         basis = self.mapping.current_slab().basis(np.array([tau]))[:, 0]
         return x + np.einsum("t,tcqg->cqg", basis, d_points)
 
-    def _evaluate_callables(self, kind: str, part: int, tau: float) -> None:
-        if not self._callables:
+    def _evaluate_callables(
+        self, kind: str, part: int, tau: float, callables: list[Any] | None = None
+    ) -> None:
+        callables = self._callables if callables is None else callables
+        if not callables:
             return
         cells = self.cells_of(kind, part)
         slab = self.mapping.current_slab()
         y = self._physical_points(kind, part, tau)
-        t = np.full(y.shape[:2], float(slab.to_physical(tau)))
-        for c in self._callables:
+        t = float(slab.to_physical(tau))
+        ref = self._reference_points[part]
+        for c in callables:
             f = c.functions[_CUT if part == _CUT else _INSIDE]
             dofs = f.function_space.dofmap.list
             f.x.array[:] = 0.0
             if cells.size:
-                f.x.array[dofs[cells].ravel()] = evaluate_at_points(c.callable, y, t).ravel()
+                values = np.asarray(c.evaluate(cells, ref, y, t), dtype=np.float64)
+                f.x.array[dofs[cells].ravel()] = values.reshape(cells.size, -1).ravel()
 
     def time_points_of(
         self, kind: str, part: int
@@ -662,9 +694,18 @@ class SpaceTimeFunctionSpace:
             yield float(tau[j]), float(scale[j]), (None if weights is None else weights[j])
 
     def prepare(
-        self, kind: str, part: int, tau: float, scale: float, weights: npt.NDArray | None
+        self,
+        kind: str,
+        part: int,
+        tau: float,
+        scale: float,
+        weights: npt.NDArray | None,
+        callables: list[Any] | None = None,
     ) -> None:
-        """Set Constants, weights and sampled callables for one time point of a part."""
+        """Set Constants, weights and sampled callables for one time point of a part.
+
+        ``callables``: the quadrature coefficients the form uses (default: all).
+        """
         state = self._require_state()
         self.set_time(tau, scale)
         cells = state["cells"][(kind, part)]
@@ -673,7 +714,7 @@ class SpaceTimeFunctionSpace:
             self._weight.x.array[:] = 0.0
             if cells.size:
                 self._weight.x.array[dofs[cells].ravel()] = weights.ravel()
-        self._evaluate_callables(kind, part, tau)
+        self._evaluate_callables(kind, part, tau, callables)
 
     def cells_of(self, kind: str, part: int) -> npt.NDArray[np.int32]:
         """Owned cells of a measure part of the current slab."""
@@ -713,6 +754,7 @@ class _CompiledPart:
     kind: str
     part: int
     compiled: Any
+    callables: list[Any]
 
 
 class CompiledSpaceTimeForm:
@@ -740,7 +782,11 @@ class CompiledSpaceTimeForm:
                     form_compiler_options=form_compiler_options,
                     jit_options=jit_options,
                 )
-                self.parts.append(_CompiledPart(kind, part, compiled))
+                used = set(ufl_form.coefficients())
+                callables = [
+                    c for c in st._callables if any(f in used for f in c.functions.values())
+                ]
+                self.parts.append(_CompiledPart(kind, part, compiled, callables))
 
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""
@@ -768,7 +814,7 @@ class CompiledSpaceTimeForm:
         st = self.space
         for p, form in self.forms():
             for tau, scale, weights in st.time_points_of(p.kind, p.part):
-                st.prepare(p.kind, p.part, tau, scale, weights)
+                st.prepare(p.kind, p.part, tau, scale, weights, p.callables)
                 yield form, p.part
 
 

@@ -1,0 +1,488 @@
+r"""Unfitted space-time DG for convection–diffusion on moving domains (Heimann, Lehrenfeld & Preuß).
+
+The problem: find :math:`u` with
+
+.. math::
+    \partial_t u + w\cdot\nabla u + (\operatorname{div} w)\,u - \alpha\Delta u = f
+    \ \text{in } \Omega(t),\qquad \alpha\partial_n u = 0 \ \text{on } \partial\Omega(t),
+    \qquad u(\cdot, 0) = u_0,
+
+with :math:`w\cdot n = V_n` on the moving boundary (for :math:`f = 0` the total mass
+:math:`\int_{\Omega(t)} u` is conserved). Per slab :math:`I_n`, find
+:math:`u_h \in V_h^n = (P^{k_s}(\mathcal{T}^n) \otimes P^{k_t}(I_n))\circ(\Theta_h^n)^{-1}` with
+
+.. math::
+    \int_{Q_h^n} (D_t u_h + w\cdot\nabla u_h + (\operatorname{div} w) u_h) v_h
+        + \alpha \nabla u_h\cdot\nabla v_h
+    + \int_{\Omega_h^n(t_{n-1})} u_h^+ v_h^+ + J_n(u_h, v_h)
+    = \int_{Q_h^n} f v_h + \int_{\Omega_h^n(t_{n-1})} u_h^{n-1,-} v_h^+,
+
+:math:`D_t v = \partial_t\hat v - \partial_t\Theta_h\cdot\nabla v`, :math:`J_n` the
+deformed-patch ghost penalty with :math:`\gamma_J (1 + \Delta t/h) h^{-2}`. In the form
+layer of :mod:`dolfinx_st.integration.forms` these are the lines (see
+:class:`SpaceTimeConvectionDiffusion`)::
+
+    a = (st.dt(u) + ufl.dot(w, st.grad(u)) + div_w * u) * v * st.dQ \
+        + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ + u * v * st.dOmega_start
+    L = f * v * st.dQ + u_previous * v * st.dOmega_start
+
+**Transfer between slabs** (the upwind value :math:`u_h^{n-1,-}`): it is evaluated at each
+quadrature point :math:`y = \Theta_h^n(\hat x_q, t_{n-1})` of :math:`\Omega_h^n(t_{n-1})`
+through the inverse of the previous mapping :math:`\Theta_h^{n-1}(\cdot, t_{n-1})` on the
+same cell (Newton in reference coordinates, the cell's polynomial extension where
+:math:`y` lies just outside it): exact at the quadrature points, no projection error.
+With smooth blending the two mappings coincide at :math:`t_{n-1}` and the Newton stops
+at its start; with FE blending they differ on the cut cells and their neighbours.
+The initial value :math:`u_0` is evaluated exactly at the quadrature points.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+from mpi4py import MPI
+
+import numpy as np
+import numpy.typing as npt
+import ufl
+from ufl.algorithms.apply_derivatives import apply_derivatives
+
+from dolfinx_st._newton import batched_newton
+from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.integration.forms import (
+    CompiledSpaceTimeForm,
+    SpaceTimeFunctionSpace,
+    assemble_scalar,
+)
+
+__all__ = [
+    "NUMPY",
+    "UFL",
+    "ConvectionDiffusionCase",
+    "SlabResult",
+    "SpaceTimeConvectionDiffusion",
+    "available_dg_cases",
+    "load_dg_case",
+]
+
+NUMPY = SimpleNamespace(
+    cos=np.cos, sin=np.sin, exp=np.exp, sqrt=np.sqrt, pi=np.pi, zero=lambda x: 0.0 * x[0]
+)
+"""The numpy namespace for case functions ``g(x, t, m)``."""
+
+UFL = SimpleNamespace(
+    cos=ufl.cos, sin=ufl.sin, exp=ufl.exp, sqrt=ufl.sqrt, pi=math.pi, zero=lambda x: 0.0
+)
+"""The UFL namespace for case functions ``g(x, t, m)`` (exact values at quadrature points)."""
+
+CaseFunction = Callable[[Any, Any, SimpleNamespace], Any]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConvectionDiffusionCase:
+    r"""A convection–diffusion problem on :math:`\Omega(t) = \{\phi(\cdot, t) < 0\}`.
+
+    The functions take ``(x, t, m)``: ``x`` indexable by component (``x[0]``, ``x[1]``, ...),
+    ``t`` the time and ``m`` the namespace :data:`NUMPY` or :data:`UFL`, so that one
+    definition gives numpy values and exact UFL expressions (and derivatives).
+
+    Attributes:
+        name: Case name.
+        gdim: 2 or 3.
+        box: Background box ``(lower, upper)``.
+        t_end: Final time :math:`T`.
+        levelset: :math:`\phi(x, t, m)`.
+        velocity: :math:`w(x, t, m)` as a sequence of ``gdim`` components.
+        alpha: Diffusion :math:`\alpha > 0`.
+        solution: Exact :math:`u(x, t, m)` (for errors; default source and initial value).
+        source: :math:`f(x, t, m)`; None: derived from ``solution`` with UFL.
+        initial: :math:`u_0(x, m)`; None: ``solution`` at :math:`t = 0`.
+        h0: Mesh size of level 0; level :math:`i` has :math:`h_0 2^{-i}`.
+        dt0: Time step of level 0; level :math:`i` has :math:`\Delta t_0 2^{-i}`.
+        refine: True: the mesh of level :math:`i` is the level-0 mesh refined :math:`i`
+            times (uniformly), as ngsxfem's demo does; False: a new mesh of size
+            :math:`h_0 2^{-i}`.
+    """
+
+    name: str
+    gdim: int
+    box: tuple[tuple[float, ...], tuple[float, ...]]
+    t_end: float
+    levelset: CaseFunction
+    velocity: CaseFunction
+    alpha: float
+    solution: CaseFunction | None = None
+    source: CaseFunction | None = None
+    initial: Callable[[Any, SimpleNamespace], Any] | None = None
+    h0: float = 0.5
+    dt0: float = 0.125
+    refine: bool = False
+
+    def __post_init__(self) -> None:
+        """Check the data: one of ``solution``/``source`` and a positive ``alpha``."""
+        if not self.alpha > 0:
+            raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
+        if self.solution is None and self.source is None:
+            raise ValueError(f"case {self.name!r} needs a solution u or a source f")
+        if self.solution is None and self.initial is None:
+            raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
+        if not self.t_end > 0:
+            raise ValueError(f"case {self.name!r}: T_END must be > 0, got {self.t_end}")
+
+    def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
+        """The level set as a dolfinx-style callable ``phi(x, t)``, ``x`` of shape (3, n)."""
+        return np.asarray(self.levelset(x, t, NUMPY), dtype=np.float64) + 0.0 * x[0]
+
+    def mesh_size(self, level: int) -> float:
+        """:math:`h_0 2^{-i}`."""
+        return self.h0 * 2.0**-level
+
+    def num_slabs(self, level: int) -> int:
+        r"""Slabs of :math:`[0, T]` at level ``i`` (:math:`\Delta t \le \Delta t_0 2^{-i}`)."""
+        return max(1, math.ceil(self.t_end / (self.dt0 * 2.0**-level) - 1e-12))
+
+
+def _kite_r(x, t, m):
+    rho = (1.0 - x[1] ** 2) * t
+    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2)
+
+
+def _updown_rho(t, m):
+    return m.sin(2.0 * m.pi * t) / m.pi
+
+
+def _updown_r(x, t, m):
+    return m.sqrt(x[0] ** 2 + (x[1] - _updown_rho(t, m)) ** 2)
+
+
+def _sphere_r(x, t, m):
+    rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
+    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2 + x[2] ** 2)
+
+
+_CASES: dict[str, ConvectionDiffusionCase] = {
+    "kite": ConvectionDiffusionCase(
+        name="kite",
+        gdim=2,
+        box=((-1.6, -1.6), (2.1, 1.6)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _kite_r(x, t, m) - 1.0,
+        velocity=lambda x, t, m: (1.0 - x[1] ** 2, m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _kite_r(x, t, m)) * m.sin(m.pi * t),
+        h0=0.9,
+        dt0=0.125,
+    ),
+    "circle_updown": ConvectionDiffusionCase(
+        name="circle_updown",
+        gdim=2,
+        box=((-0.6, -1.0), (0.6, 1.0)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _updown_r(x, t, m) - 0.5,
+        velocity=lambda x, t, m: (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _updown_r(x, t, m) / 0.5) * m.sin(m.pi * t),
+        h0=0.5,
+        dt0=0.5,
+        refine=True,
+    ),
+    "sphere3d": ConvectionDiffusionCase(
+        name="sphere3d",
+        gdim=3,
+        box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _sphere_r(x, t, m) - 0.7,
+        velocity=lambda x, t, m: (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _sphere_r(x, t, m) / 0.7) * m.sin(m.pi * t),
+        h0=0.5,
+        dt0=0.125,
+    ),
+}
+
+
+def available_dg_cases() -> list[str]:
+    """Names of the built-in convection–diffusion cases."""
+    return sorted(_CASES)
+
+
+def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
+    """A built-in case by name, or a case file.
+
+    A case file defines ``GDIM``, ``BOX``, ``T_END``, ``phi(x, t, m)``, ``w(x, t, m)``
+    (``gdim`` components), ``ALPHA`` and ``u(x, t, m)`` and/or ``f(x, t, m)`` and
+    ``u0(x, m)``, optionally ``H0``, ``DT0``; ``m`` is the math namespace (``m.cos``,
+    ``m.sin``, ``m.exp``, ``m.sqrt``, ``m.pi``), so the same function gives numpy values
+    and UFL expressions (from which ``f`` is derived when it is not given).
+    """
+    if name_or_path in _CASES:
+        return _CASES[name_or_path]
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(
+            f"unknown case {name_or_path!r}: use one of {available_dg_cases()} or a case file"
+        )
+    spec = importlib.util.spec_from_file_location(f"dolfinx_st_dg_case_{path.stem}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    missing = [n for n in ("GDIM", "BOX", "T_END", "phi", "w", "ALPHA") if not hasattr(module, n)]
+    if missing:
+        raise ValueError(f"case file {path} lacks {missing}")
+    return ConvectionDiffusionCase(
+        name=path.stem,
+        gdim=int(module.GDIM),
+        box=(tuple(module.BOX[0]), tuple(module.BOX[1])),
+        t_end=float(module.T_END),
+        levelset=module.phi,
+        velocity=module.w,
+        alpha=float(module.ALPHA),
+        solution=getattr(module, "u", None),
+        source=getattr(module, "f", None),
+        initial=getattr(module, "u0", None),
+        h0=float(getattr(module, "H0", 0.5)),
+        dt0=float(getattr(module, "DT0", 0.125)),
+    )
+
+
+@dataclass
+class SlabResult:
+    r"""Results of one slab.
+
+    Attributes:
+        error_end_squared: :math:`\|u(t_n) - u_h(t_n^-)\|^2_{L^2(\Omega_h(t_n))}` (0 without u).
+        gradient_error_squared: :math:`\int_{Q_h^n} |\nabla(u - u_h)|^2` (0 without u).
+        mass_end: :math:`\int_{\Omega_h(t_n)} u_h(t_n^-)`.
+        num_dofs: Active space-time dofs.
+        slab_end_mismatch: :math:`\|\Theta_h^{n-1}(\cdot, t_{n-1}) - \Theta_h^n(\cdot,
+            t_{n-1})\|_\infty` over the dofs (0 on the first slab).
+        transfer_newton_failures: Quadrature points where the inverse of the previous
+            mapping was not found (the cell's affine start was used there).
+        seconds: Wall time per stage on this rank.
+    """
+
+    error_end_squared: float
+    gradient_error_squared: float
+    mass_end: float
+    num_dofs: int
+    slab_end_mismatch: float
+    transfer_newton_failures: int
+    seconds: dict[str, float]
+
+
+class SpaceTimeConvectionDiffusion:
+    r"""The unfitted space-time DG method of the module docstring, slab by slab.
+
+    Args:
+        mapping: Space-time mapping :math:`\Theta_h` (FE or smooth blending).
+        case: The :class:`ConvectionDiffusionCase`.
+        degree: Spatial order :math:`k_s`.
+        time_degree: Temporal order :math:`k_t`.
+        gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
+        quadrature_degree: Spatial degree of the rules (default :math:`2k_s + 2`).
+        time_points: Gauss points in time on inside cells.
+        cut_time_points: Points in time of the fitted rule on cut cells.
+        petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU;
+            e.g. ``{"ksp_type": "gmres", "pc_type": "asm", "sub_pc_type": "ilu"}``).
+        petsc_options_prefix: Options prefix.
+
+    Call :meth:`step` for each slab in order; :attr:`solution` is :math:`u_h` on the
+    current slab.
+    """
+
+    def __init__(
+        self,
+        mapping: SpaceTimeMapping,
+        case: ConvectionDiffusionCase,
+        degree: int,
+        time_degree: int,
+        *,
+        gamma: float = 0.05,
+        quadrature_degree: int | None = None,
+        time_points: int | None = None,
+        cut_time_points: int | None = None,
+        petsc_options: dict[str, Any] | None = None,
+        petsc_options_prefix: str | None = None,
+    ):
+        """Write the forms in UFL and compile them."""
+        if case.gdim != mapping.mesh.geometry.dim:
+            raise ValueError(f"case {case.name!r} is {case.gdim}D, the mesh is not")
+        self.mapping = mapping
+        self.case = case
+        st = SpaceTimeFunctionSpace(
+            mapping,
+            degree,
+            time_degree,
+            quadrature_degree=quadrature_degree,
+            time_points=time_points,
+            cut_time_points=cut_time_points,
+        )
+        self.space = st
+        X = ufl.variable(st.x)
+        T = ufl.variable(st.t)
+        w = ufl.as_vector(case.velocity(X, T, UFL))
+        div_w = apply_derivatives(ufl.tr(ufl.diff(w, X)))
+        alpha = case.alpha
+        exact = None if case.solution is None else case.solution(X, T, UFL)
+        if case.source is not None:
+            f = case.source(X, T, UFL)
+        else:
+            assert exact is not None
+            grad_exact = ufl.diff(exact, X)
+            f = (
+                ufl.diff(exact, T)
+                + ufl.dot(w, grad_exact)
+                + div_w * exact
+                - alpha * ufl.tr(ufl.diff(grad_exact, X))
+            )
+        f = apply_derivatives(f)
+        w = apply_derivatives(w)
+
+        # the method, as a user writes it
+        u, v = st.trial_function(), st.test_function()
+        u_previous = st.quadrature_coefficient(self._previous_values)
+        a = (
+            (st.dt(u) + ufl.dot(w, st.grad(u)) + div_w * u) * v * st.dQ
+            + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ
+            + u * v * st.dOmega_start
+        )
+        L = f * v * st.dQ + u_previous * v * st.dOmega_start
+        self.penalty = PatchGhostPenalty(st, gamma, h_power=1.0)
+        self.problem = SpaceTimeLinearProblem(
+            a,
+            L,
+            st,
+            penalty=self.penalty,
+            petsc_options=petsc_options,
+            petsc_options_prefix=petsc_options_prefix,
+        )
+        uh = self.problem.u.value
+        self._functionals: dict[str, CompiledSpaceTimeForm] = {
+            "mass_end": CompiledSpaceTimeForm(st, uh * st.dOmega_end)
+        }
+        if exact is not None:
+            grad_error = st.grad(uh) - apply_derivatives(ufl.diff(exact, X))
+            e = apply_derivatives(uh - exact)
+            self._functionals["error_end"] = CompiledSpaceTimeForm(st, e**2 * st.dOmega_end)
+            self._functionals["gradient_error"] = CompiledSpaceTimeForm(
+                st, ufl.inner(grad_error, grad_error) * st.dQ
+            )
+        self._previous: dict[str, Any] | None = None
+        self.transfer_failures = 0
+
+    @property
+    def solution(self):
+        """:math:`u_h` on the current slab (a SpaceTimeFunction)."""
+        return self.problem.u
+
+    def _previous_values(self, cells, reference_points, physical_points, t):
+        """:math:`u_h^{n-1,-}` (or :math:`u_0`) at the start quadrature points ``(n, q)``."""
+        if self._previous is None:
+            x = np.zeros((3, physical_points.shape[0] * physical_points.shape[1]))
+            x[: physical_points.shape[2]] = physical_points.reshape(-1, physical_points.shape[2]).T
+            case = self.case
+            if case.initial is not None:
+                values = case.initial(x, NUMPY)
+            else:
+                assert case.solution is not None
+                values = case.solution(x, t, NUMPY)
+            values = np.asarray(values, dtype=np.float64) + 0.0 * x[0]
+            if not np.all(np.isfinite(values)):
+                raise ValueError("the initial value u0 returned NaN or inf")
+            return values.reshape(physical_points.shape[:2])
+        prev = self._previous
+        n, q = physical_points.shape[:2]
+        if n == 0:
+            return np.zeros((0, q))
+        gspace = self.mapping.space
+        tdim = gspace.tdim
+        cell_of = np.repeat(cells, q)
+        y = physical_points.reshape(-1, gspace.gdim)
+        dofs_d = prev["deformation"][gspace.cell_dofs[cell_of]]  # (N, nd, gdim)
+        v0 = gspace.cell_vertices[cell_of, 0]
+        jac = gspace.jacobians[cell_of]
+        xi0 = np.tile(reference_points, (n, 1))
+        moved = np.any(dofs_d != 0.0, axis=(1, 2)) | np.any(
+            prev["current"][gspace.cell_dofs[cell_of]] != 0.0, axis=(1, 2)
+        )
+        xi = xi0.copy()
+        if np.any(moved):
+            idx = np.flatnonzero(moved)
+            element = gspace.element
+
+            def evaluate(xs, active):
+                sel = idx[active]
+                tab = element.tabulate(1, xs)[..., 0]  # (1 + tdim, m, nd)
+                disp = np.einsum("mk,mkg->mg", tab[0], dofs_d[sel])
+                grad = np.einsum("dmk,mkg->mgd", tab[1:], dofs_d[sel])
+                r = v0[sel] + np.einsum("mgd,md->mg", jac[sel], xs) + disp - y[sel]
+                return r, jac[sel] + grad
+
+            h = gspace.cell_diameters[cell_of[idx]]
+            result = batched_newton(
+                evaluate, xi0[idx], scale=np.ones(idx.size), step_tolerance=1e-13
+            )
+            ok = result.converged & (result.residual_norm <= 1e-10 * h)
+            self.transfer_failures += int(np.count_nonzero(~ok))
+            xi[idx[ok]] = result.solution[ok]
+        uspace = self.space.space
+        tab_u = uspace.element.tabulate(0, xi.reshape(-1, tdim))[0, :, :, 0]  # (N, nd_u)
+        values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])
+        return values.reshape(n, q)
+
+    def step(self, slab) -> SlabResult:
+        """Update the mapping to ``slab``, assemble, solve and measure (collective)."""
+        mapping = self.mapping
+        comm = mapping.mesh.comm
+        seconds: dict[str, float] = {}
+        mismatch = 0.0
+        if self._previous_ready:
+            gdim = mapping.space.gdim
+            self._previous = {
+                "deformation": mapping.deformation_values_at([1.0])[0].reshape(-1, gdim),
+                "top": self.problem.u.values_at(1.0).copy(),
+            }
+        tic = time.perf_counter()
+        mapping.update(self.case.phi, slab)
+        seconds["mapping"] = time.perf_counter() - tic
+        tic = time.perf_counter()
+        self.space.update()
+        seconds["quadrature"] = time.perf_counter() - tic
+        self.transfer_failures = 0
+        if self._previous is not None:
+            current = mapping.deformation_values_at([0.0])[0].reshape(-1, mapping.space.gdim)
+            self._previous["current"] = current
+            local = float(np.max(np.abs(current - self._previous["deformation"]), initial=0.0))
+            mismatch = float(comm.allreduce(local, op=MPI.MAX))
+        if comm.allreduce(self.space.active_cells().size, op=MPI.SUM) == 0:
+            raise ValueError(
+                f"the domain is empty on the slab [{slab.t_start}, {slab.t_end}]: phi > 0 at "
+                "every vertex; check the level set and the box"
+            )
+        self.problem.solve()
+        seconds.update(self.problem.seconds)
+        self._previous_ready = True
+        tic = time.perf_counter()
+        values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
+        seconds["errors"] = time.perf_counter() - tic
+        failures = int(comm.allreduce(self.transfer_failures, op=MPI.SUM))
+        return SlabResult(
+            error_end_squared=values.get("error_end", 0.0),
+            gradient_error_squared=values.get("gradient_error", 0.0),
+            mass_end=values["mass_end"],
+            num_dofs=self.problem.num_active_dofs,
+            slab_end_mismatch=mismatch,
+            transfer_newton_failures=failures,
+            seconds=seconds,
+        )
+
+    _previous_ready = False
