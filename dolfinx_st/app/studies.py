@@ -11,6 +11,7 @@ exception on one rank is raised on every rank (with the failing ranks and messag
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -191,8 +192,16 @@ def geometry_study(
             continue
         row = collective(
             comm,
-            lambda level=level: _geometry_level(
-                case, degree, level, comm, blending, search_direction, mesh_kind, progress
+            functools.partial(
+                _geometry_level,
+                case,
+                degree,
+                level,
+                comm,
+                blending,
+                search_direction,
+                mesh_kind,
+                progress,
             ),
             f"geometry study, level {level}",
         )
@@ -366,8 +375,17 @@ def projection_study(
             continue
         row = collective(
             comm,
-            lambda level=level: _projection_level(
-                case, degree, level, comm, blending, gamma, mesh_kind, options, progress
+            functools.partial(
+                _projection_level,
+                case,
+                degree,
+                level,
+                comm,
+                blending,
+                gamma,
+                mesh_kind,
+                options,
+                progress,
             ),
             f"projection study, level {level}",
         )

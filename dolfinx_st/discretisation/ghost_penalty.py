@@ -266,7 +266,9 @@ def _pull_back(
     *,
     tolerance: float,
     max_iterations: int,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+) -> tuple[
+    npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64], npt.NDArray[np.bool_]
+]:
     r"""Newton for :math:`J X + D(X) = y` (coordinates relative to the cell origin).
 
     Vectorised over cells; each iteration works only on the cells that still have a
@@ -560,16 +562,16 @@ def _patch_matrices_chunk(
         num_folded = int(folded.sum())
         # points where Newton failed keep the affine pull-back here; the caller continues
         # them from the affine map (all chunks at once) and passes ``override`` back
-        sides, points = np.nonzero(failed)
-        x_new[sides, points] = x_other.reshape(n * 2, nq, tdim)[sides, points]
+        sides, at = np.nonzero(failed)
+        x_new[sides, at] = x_other.reshape(n * 2, nq, tdim)[sides, at]
         failures = {
             "sides": sides,
-            "points": points,
+            "points": at,
             "jac": jac_o[sides],
             "deformation": def_o[sides],
-            "target": rel_o[sides, points],
-            "start": x_affine_other.reshape(n * 2, nq, tdim)[sides, points],
-            "affine": x_new[sides, points],
+            "target": rel_o[sides, at],
+            "start": x_affine_other.reshape(n * 2, nq, tdim)[sides, at],
+            "affine": x_new[sides, at],
             "h": h_o[sides],
         }
         if override is not None:
