@@ -4,6 +4,11 @@ Examples::
 
     python benchmarks/run.py --study project --case kite --k 2 --levels 3 4
     python benchmarks/run.py --study geometry --case kite --k 4 --levels 4 --ranks 1 2
+    python benchmarks/run.py --study pullback --case kite --k 4 --levels 0 1 2
+
+``--study pullback`` counts the ghost-penalty pull-back points per level (all slabs, the
+penalty's k + 1 Gauss times): failed (affine pull-back used), recovered by the continuation,
+folded (Newton converged on a folded sheet), and the seconds in ``patch_penalty_matrices``.
 
 With several ``--ranks`` each configuration runs under ``mpiexec -n R`` (a subprocess that
 writes JSON) and the figures are printed side by side with the speed-up.
@@ -18,6 +23,62 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+
+def _pullback(args: argparse.Namespace) -> None:
+    import time
+    import warnings
+
+    from mpi4py import MPI
+
+    import numpy as np
+
+    from dolfinx_st import load_case
+    from dolfinx_st.app.meshes import create_box_mesh
+    from dolfinx_st.app.studies import make_blending
+    from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+    from dolfinx_st.geometry.mapping import SpaceTimeMapping
+    from dolfinx_st.geometry.slab import time_slabs
+
+    comm = MPI.COMM_WORLD
+    case = load_case(args.case)
+    k = args.k
+    g = 0.5 * (np.polynomial.legendre.leggauss(k + 1)[0] + 1.0)
+    for level in args.levels:
+        mesh = create_box_mesh(comm, *case.box, case.mesh_size(level))
+        mapping = SpaceTimeMapping(mesh, k, k, blending=make_blending(args.blending, args.wb, 4))
+        counts = np.zeros(3, dtype=np.int64)
+        worst = seconds = 0.0
+        for slab in time_slabs(case.t_end, case.num_slabs(level), k):
+            mapping.update(case.levelset, slab)
+            band = mapping.cut_cells | mapping.inside_cells
+            _, pairs = band_facets(mesh, mapping.cut_cells, band)
+            deformation = np.stack(
+                [d.x.array.reshape(-1, mesh.geometry.dim) for d in mapping.deformation]
+            )
+            basis = slab.basis(g)
+            for q in range(g.size):
+                tic = time.perf_counter()
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    A = patch_penalty_matrices(
+                        mapping.space.element,
+                        mapping.space,
+                        pairs,
+                        deformation_values=np.einsum("t,tdg->dg", basis[:, q], deformation),
+                        on_newton_failure="affine_quiet",
+                        penalty_degree=args.penalty_degree,
+                    )
+                seconds += time.perf_counter() - tic
+                counts += (A.failed_points, A.recovered_points, A.folded_points)
+                worst = max(worst, A.max_residual_over_h)
+        if comm.rank == 0:
+            print(
+                f"{args.case} k={k} {args.blending} level {level}: failed {counts[0]} "
+                f"recovered {counts[1]} folded {counts[2]} max residual/h {worst:.2e} "
+                f"seconds {seconds:.1f}",
+                flush=True,
+            )
 
 
 def _run_here(args: argparse.Namespace, out: Path) -> None:
@@ -102,7 +163,7 @@ def _print(results: dict[int, dict]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--study", choices=["geometry", "project"], default="project")
+    parser.add_argument("--study", choices=["geometry", "project", "pullback"], default="project")
     parser.add_argument("--case", default="kite")
     parser.add_argument("--k", type=int, default=2)
     parser.add_argument("--levels", type=int, nargs="+", default=[3])
@@ -114,6 +175,9 @@ def main() -> None:
     parser.add_argument("--penalty-degree", type=int, default=None)
     parser.add_argument("--child-output", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.study == "pullback":
+        _pullback(args)
+        return
     if args.child_output:
         _run_here(args, Path(args.child_output))
         return
