@@ -288,7 +288,8 @@ class SpaceTimeConvectionDiffusion:
         degree: Spatial order :math:`k_s`.
         time_degree: Temporal order :math:`k_t`.
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
-        quadrature_degree: Spatial degree of the rules (default :math:`2k_s + 2`).
+        quadrature_degree: Spatial degree of the rules (default :math:`2k_s`, the order of
+            ngsxfem's space-time DG demo; the cut-cell rule has twice this degree).
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU;
@@ -322,7 +323,7 @@ class SpaceTimeConvectionDiffusion:
             mapping,
             degree,
             time_degree,
-            quadrature_degree=quadrature_degree,
+            quadrature_degree=quadrature_degree or 2 * degree,
             time_points=time_points,
             cut_time_points=cut_time_points,
         )

@@ -125,19 +125,13 @@ def _weighted_moments(
     powers = np.ones((*points.shape, degree + 1))
     for p in range(1, degree + 1):
         powers[..., p] = powers[..., p - 1] * points
+    px = powers[..., 0, :] * weights[..., None]  # (K, p, deg + 1)
     if tdim == 2:
-        table = np.einsum(
-            "kp,kpi,kpj->kij", weights, powers[..., 0, :], powers[..., 1, :], optimize=True
-        )
+        table = np.matmul(px.transpose(0, 2, 1), powers[..., 1, :])  # (K, i, j)
         return table[:, alphas[:, 0], alphas[:, 1]]
-    table = np.einsum(
-        "kp,kpi,kpj,kpl->kijl",
-        weights,
-        powers[..., 0, :],
-        powers[..., 1, :],
-        powers[..., 2, :],
-        optimize=True,
-    )
+    n1 = degree + 1
+    yz = (powers[..., 1, :, None] * powers[..., 2, None, :]).reshape(*points.shape[:2], n1 * n1)
+    table = np.matmul(px.transpose(0, 2, 1), yz).reshape(-1, n1, n1, n1)
     return table[:, alphas[:, 0], alphas[:, 1], alphas[:, 2]]
 
 
@@ -275,7 +269,7 @@ class SpaceTimeFunctionSpace:
             :math:`\Theta_h = \mathrm{id}` for the whole slab (default :math:`k_t + 2`:
             exact for degree :math:`2k_t + 3` in :math:`\tau`).
         cut_time_points: Points in time of the fitted rule on cut cells; it is exact for
-            degree ``cut_time_points - 1`` in :math:`\tau` (default :math:`2k_t + q_t + 1`).
+            degree ``cut_time_points - 1`` in :math:`\tau` (default :math:`2k_t + 1`).
         moment_time_points: Gauss points per time piece for the moments of the cut parts
             (default ``cut_time_points + q_t``).
     """
@@ -307,7 +301,7 @@ class SpaceTimeFunctionSpace:
         self.quadrature_degree = int(quadrature_degree or 2 * self.degree + 2)
         self.time_points = int(time_points or self.time_degree + qt + 2)
         self.fixed_time_points = int(fixed_time_points or self.time_degree + 2)
-        self.cut_time_points = int(cut_time_points or 2 * self.time_degree + qt + 1)
+        self.cut_time_points = int(cut_time_points or 2 * self.time_degree + 1)
         self.moment_time_points = int(moment_time_points or self.cut_time_points + qt)
         for name in (
             "quadrature_degree",
