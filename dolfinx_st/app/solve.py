@@ -1,0 +1,273 @@
+r"""Convergence study of the unfitted space-time DG method (SPEC-DG §2) over refinement levels.
+
+:func:`convection_diffusion_study` runs
+:class:`~dolfinx_st.discretisation.convection_diffusion.SpaceTimeConvectionDiffusion` on all
+slabs :math:`I_n = (t_{n-1}, t_n]` of :math:`[0, T]` at each level :math:`i`
+(:math:`h = h_0 2^{-i}`, :math:`\Delta t = \Delta t_0 2^{-i}`) and records per level
+
+- :math:`e_T = \|u(T) - u_h(T^-)\|_{L^2(\Omega_h(T))}` (``e_T``),
+- :math:`e_{\max} = \max_n \|u(t_n) - u_h(t_n^-)\|_{L^2(\Omega_h(t_n))}` (``e_max``),
+- :math:`e_{H^1} = (\int_{Q_h} |\nabla(u - u_h)|^2)^{1/2}` (``e_H1``), with their EOCs,
+- the total mass :math:`M(T) = \int_{\Omega_h(T)} u_h(T^-)` and its drift
+  :math:`|M(T) - M(0)|`, :math:`M(0) = \int_{\Omega_h(0)} u_0` (the conserved quantity for
+  :math:`f = 0`),
+- the active space-time dofs of :math:`V_h^n` (max over slabs), the slab-end mismatch
+  :math:`\max_n \|\Theta_h^{n-1}(\cdot, t_{n-1}) - \Theta_h^n(\cdot, t_{n-1})\|_\infty`
+  (rounding level for smooth blending, :math:`O(h^{q_s+1})` for FE blending), the
+  transfer's Newton failures, seconds per stage (summed over slabs, max over ranks) and
+  the wall time.
+
+The space :math:`V_h^n = P^{k_s}_c(\mathcal{T}^n)\otimes P^{k_t}(I_n)` has
+:math:`k_s = k_t = k`; the geometry :math:`\Theta_h` has :math:`q_t = k` and
+:math:`q_s = k` by default. ``q_s=1`` is :math:`\Theta_h = \mathrm{id}` (the P1
+geometry :math:`Q^{lin}`: with :math:`\phi_h = \phi^{lin}` all distances
+:math:`d_{h,i}` vanish), whose geometry error :math:`O(h^2)` limits :math:`e_T`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpi4py import MPI
+
+import dolfinx
+import numpy as np
+import ufl
+
+from dolfinx_st.app.meshes import create_box_mesh, mesh_size
+from dolfinx_st.app.report import ProgressBar
+from dolfinx_st.app.studies import LevelCallback, _add_level, collective
+from dolfinx_st.discretisation.convection_diffusion import (
+    UFL,
+    ConvectionDiffusionCase,
+    SpaceTimeConvectionDiffusion,
+    load_dg_case,
+)
+from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
+from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.geometry.slab import time_slabs
+from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
+
+__all__ = ["MeshFactory", "case_mesh", "convection_diffusion_study", "write_json"]
+
+MeshFactory = Callable[[MPI.Comm, int], dolfinx.mesh.Mesh]
+"""``mesh_factory(comm, level)``: the background mesh :math:`\\mathcal{T}_h` of a level."""
+
+ERROR_KEYS = (("e_T", "eoc_T"), ("e_max", "eoc_max"), ("e_H1", "eoc_H1"))
+
+
+def case_mesh(case: ConvectionDiffusionCase, comm: MPI.Comm, level: int) -> dolfinx.mesh.Mesh:
+    r"""The background mesh :math:`\mathcal{T}_h` of ``level`` for ``case``.
+
+    ``case.refine``: the level-0 gmsh mesh (:math:`h_0`) refined ``level`` times uniformly
+    (as ngsxfem's demo refines its netgen mesh); otherwise a new gmsh mesh of size
+    :math:`h_0 2^{-i}`.
+    """
+    if not case.refine:
+        return create_box_mesh(comm, *case.box, case.mesh_size(level))
+    mesh = create_box_mesh(comm, *case.box, case.h0)
+    for _ in range(int(level)):
+        mesh.topology.create_entities(1)
+        mesh = dolfinx.mesh.refine(mesh)[0]
+    return mesh
+
+
+def write_json(path: str | os.PathLike, info: dict[str, Any], comm: MPI.Comm) -> None:
+    """Write ``info`` to ``path`` on rank 0, atomically (a temporary file, then rename)."""
+    if comm.rank == 0:
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(info, f, indent=1)
+        os.replace(tmp, path)
+    comm.barrier()
+
+
+def convection_diffusion_study(
+    case: ConvectionDiffusionCase | str,
+    k: int,
+    levels: Sequence[int],
+    *,
+    comm: MPI.Comm,
+    blending: Blending | None = None,
+    gamma: float = 0.05,
+    q_s: int | None = None,
+    distance_limiter: float | None = None,
+    petsc_options: dict[str, Any] | None = None,
+    json_path: str | os.PathLike | None = None,
+    progress: bool = False,
+    mesh_factory: MeshFactory | None = None,
+    on_level: LevelCallback | None = None,
+) -> dict[str, Any]:
+    r"""Errors, mass, dofs and timings of the space-time DG method at each level.
+
+    Per slab :math:`I_n` the solver finds :math:`u_h\in V_h^n` with
+    :math:`k_s = k_t = k` (SPEC-DG §2: the space-time form on :math:`Q_h^n`, the upwind
+    term on :math:`\Omega_h^n(t_{n-1})` with :math:`u_h^{0,-} = u_0`, the ghost penalty
+    :math:`J_n` with :math:`\gamma_J`). The geometry :math:`\Theta_h^n` has
+    :math:`q_t = k` and :math:`q_s` (default :math:`k`).
+
+    Args:
+        case: A :class:`ConvectionDiffusionCase` or a name / case file for
+            :func:`load_dg_case`.
+        k: :math:`k = k_s = k_t` (and :math:`q_t`).
+        levels: Refinement levels :math:`i`.
+        comm: Communicator of the meshes (collective).
+        blending: :class:`FEBlending` (default; :math:`u_h^{n-1,-}` is transferred by the
+            inverse of :math:`\Theta_h^{n-1}(\cdot, t_{n-1})`) or :class:`SmoothBlending`.
+        gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
+        q_s: Spatial geometry order :math:`q_s` (default :math:`k`; 1 gives
+            :math:`\Theta_h = \mathrm{id}`).
+        distance_limiter: :math:`\alpha_0` of the mapping's distance limiter (ngsxfem's
+            threshold 0.5 on coarse meshes); None: no limiter.
+        petsc_options: KSP options of the slab systems (default MUMPS LU).
+        json_path: Write the study (all finished levels) to this JSON file after each level.
+        progress: A progress bar over the slabs (rank 0, terminals only).
+        mesh_factory: ``mesh_factory(comm, level)`` instead of :func:`case_mesh`.
+        on_level: Called as ``on_level(info, row)`` after each level.
+
+    Returns:
+        ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
+        ...]}``, each row with ``e_T``, ``e_max``, ``e_H1``, ``eoc_T``, ``eoc_max``,
+        ``eoc_H1``, ``mass_0``, ``mass_T``, ``mass_drift``, ``ndofs``,
+        ``slab_end_mismatch``, ``transfer_failures``, ``seconds`` and ``wall``.
+
+    Raises:
+        ValueError: Bad arguments (e.g. ``k < 1``, an unknown case), or from the solver
+            (a case of the wrong dimension).
+    """
+    if isinstance(case, str):
+        case = load_dg_case(case)
+    if int(k) != k or k < 1:
+        raise ValueError(f"k must be an integer >= 1, got {k}")
+    q_s = int(k) if q_s is None else int(q_s)
+    if q_s < 1:
+        raise ValueError(f"q_s must be >= 1, got {q_s}")
+    blending = FEBlending() if blending is None else blending
+    info: dict[str, Any] = {
+        "case": case.name,
+        "k": int(k),
+        "k_s": int(k),
+        "k_t": int(k),
+        "q_s": q_s,
+        "q_t": int(k),
+        "blending": blending.name,
+        "gamma": gamma,
+        "distance_limiter": distance_limiter,
+        "petsc_options": petsc_options,
+        "ranks": comm.size,
+        "has_solution": case.solution is not None,
+    }
+    if isinstance(blending, SmoothBlending):
+        info["wb"] = blending.width
+        info["s"] = blending.smoothness
+    info["levels"] = []
+
+    def callback(info: dict[str, Any], row: dict[str, Any]) -> None:
+        if json_path is not None:
+            write_json(json_path, info, comm)
+        if on_level is not None:
+            on_level(info, row)
+
+    for level in levels:
+        row = collective(
+            comm,
+            lambda level=level: _dg_level(
+                case,
+                int(k),
+                int(level),
+                comm,
+                blending,
+                gamma,
+                q_s,
+                distance_limiter,
+                petsc_options,
+                progress,
+                mesh_factory,
+            ),
+            f"convection-diffusion study, level {level}",
+        )
+        _add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
+    return info
+
+
+def _dg_level(
+    case: ConvectionDiffusionCase,
+    k: int,
+    level: int,
+    comm: MPI.Comm,
+    blending: Blending,
+    gamma: float,
+    q_s: int,
+    distance_limiter: float | None,
+    petsc_options: dict[str, Any] | None,
+    progress: bool,
+    mesh_factory: MeshFactory | None,
+) -> dict[str, Any]:
+    """One level of :func:`convection_diffusion_study`: its row."""
+    wall = time.perf_counter()
+    seconds: dict[str, float] = {}
+    mesh = (mesh_factory or (lambda c, i: case_mesh(case, c, i)))(comm, level)
+    seconds["mesh"] = time.perf_counter() - wall
+    tic = time.perf_counter()
+    mapping = SpaceTimeMapping(mesh, q_s, k, blending=blending, distance_limiter=distance_limiter)
+    solver = SpaceTimeConvectionDiffusion(
+        mapping, case, k, k, gamma=gamma, petsc_options=petsc_options
+    )
+    st = solver.space
+    u0 = case.initial(st.x, UFL) if case.initial is not None else case.solution(st.x, 0.0, UFL)
+    initial_mass = CompiledSpaceTimeForm(st, u0 * st.dOmega_start)
+    seconds["setup"] = time.perf_counter() - tic
+    n_slabs = case.num_slabs(level)
+    e_max = 0.0
+    grad_sq = 0.0
+    ndofs = 0
+    mismatch = 0.0
+    failures = 0
+    mass_0 = float("nan")
+    result = None
+    bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
+    for slab in time_slabs(case.t_end, n_slabs, k):
+        result = solver.step(slab)
+        if slab.index == 1:
+            tic = time.perf_counter()
+            mass_0 = assemble_scalar(st, initial_mass)
+            seconds["errors"] = seconds.get("errors", 0.0) + time.perf_counter() - tic
+        for key, value in result.seconds.items():
+            seconds[key] = seconds.get(key, 0.0) + value
+        e_max = max(e_max, float(np.sqrt(max(result.error_end_squared, 0.0))))
+        grad_sq += result.gradient_error_squared
+        ndofs = max(ndofs, result.num_dofs)
+        mismatch = max(mismatch, result.slab_end_mismatch)
+        failures += result.transfer_newton_failures
+        bar.update()
+    bar.close()
+    assert result is not None
+    seconds = {key: comm.allreduce(value, op=MPI.MAX) for key, value in seconds.items()}
+    wall = comm.allreduce(time.perf_counter() - wall, op=MPI.MAX)
+    has_solution = case.solution is not None
+    return {
+        "level": level,
+        "h": case.mesh_size(level),
+        "h_max": mesh_size(mesh),
+        "dt": case.t_end / n_slabs,
+        "n_slabs": n_slabs,
+        "n_cells": int(mesh.topology.index_map(mesh.topology.dim).size_global),
+        "e_T": float(np.sqrt(max(result.error_end_squared, 0.0))) if has_solution else None,
+        "e_max": e_max if has_solution else None,
+        "e_H1": float(np.sqrt(max(grad_sq, 0.0))) if has_solution else None,
+        "mass_0": mass_0,
+        "mass_T": result.mass_end,
+        "mass_drift": abs(result.mass_end - mass_0),
+        "ndofs": int(ndofs),
+        "slab_end_mismatch": mismatch,
+        "transfer_failures": int(failures),
+        "ranks": comm.size,
+        "seconds": seconds,
+        "wall": wall,
+    }
