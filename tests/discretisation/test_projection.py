@@ -373,3 +373,32 @@ def test_fill_reducing_ordering_does_not_change_the_solution() -> None:
         assert np.max(np.abs(other - solutions[0])) <= 1e-12 * scale
     with pytest.raises(ValueError, match="mumps_ordering"):
         SpaceTimeL2Projection(mapping, 2, 2, mumps_ordering="rcm")
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS")
+
+
+@pytest.mark.mpi_only
+def test_memory_stays_flat_over_slabs() -> None:
+    """In parallel, petsc4py defers destroying collective objects: one KSP reused per
+    problem, every slab object destroyed and ``garbage_cleanup`` at slab ends keep the
+    resident memory flat (before: ~1 MB per slab and factorisation, issue 12)."""
+    comm = MPI.COMM_WORLD
+    mesh = create_box_mesh(comm, *KITE.box, KITE.mesh_size(2), kind="structured")
+    mapping = SpaceTimeMapping(mesh, 2, 2)
+    projection = SpaceTimeL2Projection(mapping, 2, 2)
+    dt = KITE.time_step(2)
+    slabs = list(time_slabs(KITE.t_end, KITE.num_slabs(2), 2))
+    rss = []
+    for i in range(64):
+        mapping.update(KITE.levelset, slabs[i % len(slabs)])
+        projection.solve(KITE.solution)
+        rss.append(comm.allreduce(_rss_mb(), op=MPI.MAX))
+    assert dt > 0
+    growth = rss[-1] - rss[15]
+    assert growth < 4.0, f"RSS grew {growth:.1f} MB from slab 16 to 64: {rss[::8]}"
