@@ -37,7 +37,6 @@ from mpi4py import MPI
 
 import dolfinx
 import numpy as np
-import ufl
 
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
