@@ -5,19 +5,25 @@ PYTEST := -m pytest -q
 
 export OMP_NUM_THREADS=1
 
-.PHONY: setup test test-slow demo lint clean
+.PHONY: setup test test-fast test-slow ci demo lint clean
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml scripts/install.sh
 	scripts/install.sh $(VENV)
 
-test: setup
+# the fast tier (serially and on 2 ranks), then the slow tier (rates, the paper's table)
+test: test-fast test-slow
+
+test-fast: setup
 	$(PY) $(PYTEST) -m "not slow"
 	timeout 1500 $(VENV)/bin/mpiexec -n 2 $(PY) -m mpi4py $(PYTEST) -m "not slow" tests
 
 test-slow: setup
-	$(PY) $(PYTEST) -m slow
+	timeout 1500 $(PY) $(PYTEST) -m slow
+
+# what .ci/run runs
+ci: test lint
 
 demo: setup
 	DOLFINX_ST_DEMO_ORDERS=2 DOLFINX_ST_DEMO_LEVELS=5 $(PY) demos/demo_geometry_convergence.py
