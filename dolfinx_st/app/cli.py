@@ -1,4 +1,4 @@
-"""Command line: ``dolfinx-st geometry`` and ``dolfinx-st project`` (convergence studies).
+"""Command line: ``dolfinx-st geometry``, ``project`` and ``solve`` (convergence studies).
 
 Each level's table row is printed and the JSON (``--json``) rewritten as the level
 finishes, so a study stopped at level 4 keeps levels 0-3; ``--resume`` skips the levels
@@ -43,7 +43,12 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     geo = sub.add_parser("geometry", help="geometry error study over refinement levels")
     proj = sub.add_parser("project", help="stabilised space-time L2 projection study")
-    for p, order in ((geo, "k = q_s = q_t"), (proj, "k = k_s = k_t = q_s = q_t")):
+    dg = sub.add_parser("solve", help="unfitted space-time DG for convection-diffusion")
+    for p, order in (
+        (geo, "k = q_s = q_t"),
+        (proj, "k = k_s = k_t = q_s = q_t"),
+        (dg, "k = k_s = k_t = q_t (= q_s unless --qs)"),
+    ):
         p.add_argument("--case", required=True, help="kite, sphere3d, or a path to a case file")
         p.add_argument("--k", type=int, required=True, help=f"order {order}")
         p.add_argument("--levels", type=int, nargs="+", required=True)
@@ -73,7 +78,85 @@ def _parser() -> argparse.ArgumentParser:
     )
     proj.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
+    dg.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
+    dg.add_argument("--qs", type=int, default=None, help="geometry order q_s (1: Theta_h = id)")
+    dg.add_argument(
+        "--limiter", type=float, default=None, help="distance limiter alpha_0 (|d G| <= a0 h)"
+    )
+    dg.add_argument(
+        "--iterative",
+        action="store_true",
+        help="GMRES with additive Schwarz / ILU instead of the direct MUMPS LU",
+    )
+    dg.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     return parser
+
+
+def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
+    """``dolfinx-st solve``: the convection-diffusion study, a row per level as it ends."""
+    from dolfinx_st.app.report import solve_header, solve_row
+    from dolfinx_st.app.solve import convection_diffusion_study
+    from dolfinx_st.discretisation.convection_diffusion import load_dg_case
+
+    case = load_dg_case(args.case)
+    blending = make_blending(args.blending, args.wb, args.s)
+    options = (
+        {
+            "ksp_type": "gmres",
+            "ksp_rtol": 1e-12,
+            "ksp_max_it": 2000,
+            "pc_type": "asm",
+            "pc_asm_overlap": 2,
+            "sub_pc_type": "ilu",
+            "sub_pc_factor_levels": 2,
+        }
+        if args.iterative
+        else None
+    )
+    printed = False
+
+    def on_level(info: dict[str, Any], row: dict[str, Any]) -> None:
+        nonlocal printed
+        if comm.rank != 0:
+            return
+        if not printed:
+            print(solve_header(info), flush=True)
+            printed = True
+        print(solve_row(row), flush=True)
+        if args.json:
+            _write_json(args.json, info)
+
+    info = convection_diffusion_study(
+        case,
+        args.k,
+        args.levels,
+        comm=comm,
+        blending=blending,
+        gamma=args.gamma,
+        q_s=args.qs,
+        distance_limiter=args.limiter,
+        petsc_options=options,
+        progress=not args.quiet,
+        on_level=on_level,
+    )
+    if comm.rank == 0:
+        last = info["levels"][-1]["seconds"] if info["levels"] else {}
+        print(
+            "seconds per stage (last level): " + ", ".join(f"{k} {v:.2f}" for k, v in last.items())
+        )
+        if args.plot and info["levels"]:
+            import matplotlib.pyplot as plt
+
+            levels = info["levels"]
+            h = [r["h"] for r in levels]
+            fig, ax = plt.subplots()
+            for key in ("e_T", "e_max", "e_H1"):
+                if levels[0].get(key) is not None:
+                    ax.loglog(h, [r[key] for r in levels], "o-", label=key)
+            ax.set_xlabel("h")
+            ax.legend()
+            fig.savefig(args.plot, dpi=120)
+    return 0
 
 
 def _previous(comm: MPI.Comm, args: argparse.Namespace) -> dict[str, Any] | None:
@@ -107,6 +190,8 @@ def _write_json(path: str, info: dict[str, Any]) -> None:
 def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
     if args.k < 1:
         raise SystemExit("dolfinx-st: --k must be >= 1")
+    if args.command == "solve":
+        return _solve(args, comm)
     case = load_case(args.case)
     blending = make_blending(args.blending, args.wb, args.s)
     previous = _previous(comm, args)

@@ -217,3 +217,32 @@ def _is_tty(stream: TextIO) -> bool:
         return bool(stream.isatty())
     except (AttributeError, ValueError):
         return False
+
+
+def solve_header(info: dict[str, Any]) -> str:
+    """Header of the convection–diffusion (space-time DG) table."""
+    return (
+        f"case={info['case']} k={info['k']} q_s={info['q_s']} blending={_blending(info)} "
+        f"gamma={info['gamma']}\n"
+        "level  h        slabs  dofs     e_T        eoc   e_max      eoc   e_H1       eoc   "
+        "mass(T)      |drift|    seconds"
+    )
+
+
+def solve_row(r: dict[str, Any]) -> str:
+    """One level of the convection–diffusion table (errors and EOCs, mass, dofs, seconds)."""
+
+    def num(key: str) -> str:
+        value = r.get(key)
+        return f"{value:.3e}" if value is not None else "    -    "
+
+    def rate(key: str) -> str:
+        value = r.get(key)
+        return f"{value:5.2f}" if value is not None else "  -  "
+
+    return (
+        f"{r['level']:<6d} {r['h']:.2e} {r['n_slabs']:<6d} {r['ndofs']:<8d} "
+        f"{num('e_T')}  {rate('eoc_T')} {num('e_max')}  {rate('eoc_max')} "
+        f"{num('e_H1')}  {rate('eoc_H1')} {r['mass_T']: .5e} {r['mass_drift']:.2e}  "
+        f"{r['wall']:.2f}"
+    )
