@@ -1,0 +1,204 @@
+r"""Side by side with ngsxfem: unfitted space-time DG on ``circle_updown``, the same meshes.
+
+For each ``k`` and level ``i`` this runs, in one go,
+
+- ngsxfem's demo (``benchmarks/ngsxfem_dg.py`` in the ngsxfem interpreter, default
+  ``/work/ngs-venv/bin/python``, one thread, JSON output), and
+- ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``,
+  serially and, with ``--ranks 1 2``, under ``mpiexec -n 2``),
+
+on the SAME background meshes: netgen's ``maxh = 0.5`` mesh refined ``i`` times, read from
+``{mesh_dir}/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3); write
+them with ``ngsxfem_dg.py --export-mesh DIR``). Settings as ngsxfem's demo:
+:math:`k_s = k_t = q_s = q_t = k`, FE blending, :math:`\gamma_J = 0.05`, :math:`2^i` slabs of
+:math:`[0, 0.5]`, distance limiter :math:`0.5h` (ngsxfem's threshold). Our transfer of
+:math:`u_h^{n-1,-}` is inverse-map evaluation at the quadrature points, ngsxfem's is
+``ProjectOnUpdate`` (interpolation).
+
+It prints per level: :math:`e_T` ours / ngsxfem and their ratio, seconds ours / ngsxfem
+(the whole level: mesh, setup, all slabs, errors) and the ratio; for more ranks the errors
+against serial and the speed-up. Our side first runs level 0 once untimed (JIT caches).
+
+Example::
+
+    python benchmarks/dg_circle_updown.py --plan 2:0-4 3:0-3 --ranks 1 2 --json dg_bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+NGS_PYTHON = "/work/ngs-venv/bin/python"
+MESH_DIR = "/work/ngs-meshes"
+
+
+def _levels(text: str) -> list[int]:
+    """``"0-4"`` or ``"0,1,2"`` -> levels."""
+    if "-" in text:
+        a, b = text.split("-")
+        return list(range(int(a), int(b) + 1))
+    return [int(v) for v in text.split(",")]
+
+
+def load_mesh(comm, path: str | Path):
+    """The triangle mesh of an ``.npz`` (``vertices``, ``triangles``), built on rank 0."""
+    import basix.ufl
+    import dolfinx
+    import numpy as np
+
+    if comm.rank == 0:
+        data = np.load(path)
+        x = np.ascontiguousarray(data["vertices"][:, :2], dtype=np.float64)
+        cells = np.ascontiguousarray(data["triangles"], dtype=np.int64)
+    else:
+        x = np.zeros((0, 2), dtype=np.float64)
+        cells = np.zeros((0, 3), dtype=np.int64)
+    element = basix.ufl.element("Lagrange", "triangle", 1, shape=(2,))
+    partitioner = dolfinx.mesh.create_cell_partitioner(dolfinx.mesh.GhostMode.shared_facet, 2)
+    return dolfinx.mesh.create_mesh(comm, cells, element, x, partitioner=partitioner)
+
+
+def worker(args: argparse.Namespace) -> None:
+    """Our side: the study on the npz meshes (run serially or under mpiexec)."""
+    import warnings
+
+    from mpi4py import MPI
+
+    from dolfinx_st.app.solve import convection_diffusion_study
+
+    comm = MPI.COMM_WORLD
+    warnings.simplefilter("ignore", UserWarning)
+
+    def mesh_factory(c, level):
+        return load_mesh(c, Path(args.mesh_dir) / f"circle_updown_level{level}.npz")
+
+    common = dict(comm=comm, gamma=0.05, distance_limiter=0.5, mesh_factory=mesh_factory)
+    convection_diffusion_study("circle_updown", args.k, [0], **common)  # warm-up (JIT)
+    info = convection_diffusion_study(
+        "circle_updown", args.k, args.levels, json_path=args.json, **common
+    )
+    if comm.rank == 0 and args.json is None:
+        print(json.dumps(info))
+
+
+def _run(cmd: list[str], env: dict[str, str]) -> None:
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--k", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
+    parser.add_argument(
+        "--plan", nargs="+", metavar="K:LEVELS", help="per k levels, e.g. 2:0-4 3:0,1,2,3"
+    )
+    parser.add_argument("--ranks", type=int, nargs="+", default=[1])
+    parser.add_argument("--ngs-python", default=NGS_PYTHON)
+    parser.add_argument("--mesh-dir", default=MESH_DIR)
+    parser.add_argument("--json", help="write all results here")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        worker(
+            argparse.Namespace(
+                k=args.k[0], levels=args.levels, mesh_dir=args.mesh_dir, json=args.json
+            )
+        )
+        return
+    plan = {k: list(args.levels) for k in args.k}
+    if args.plan:
+        plan = {int(p.split(":")[0]): _levels(p.split(":")[1]) for p in args.plan}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    mpiexec = Path(sys.executable).parent / "mpiexec"
+    mpiexec_cmd = str(mpiexec) if mpiexec.exists() else shutil.which("mpiexec") or "mpiexec"
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, levels in plan.items():
+            lv = [str(i) for i in levels]
+            ngs_json = os.path.join(tmp, f"ngs_k{k}.json")
+            _run(
+                [
+                    args.ngs_python,
+                    str(HERE / "ngsxfem_dg.py"),
+                    "--k",
+                    str(k),
+                    "--levels",
+                    *lv,
+                    "--json",
+                    ngs_json,
+                ],
+                env,
+            )
+            ngs = json.load(open(ngs_json))
+            ours = {}
+            for ranks in args.ranks:
+                out = os.path.join(tmp, f"ours_k{k}_r{ranks}.json")
+                cmd = [
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    "--worker",
+                    "--k",
+                    str(k),
+                    "--levels",
+                    *lv,
+                    "--mesh-dir",
+                    args.mesh_dir,
+                    "--json",
+                    out,
+                ]
+                if ranks > 1:
+                    cmd = [mpiexec_cmd, "-n", str(ranks), *cmd]
+                _run(cmd, env)
+                ours[ranks] = json.load(open(out))
+            results[k] = {"ngsxfem": ngs, "ours": ours}
+            _print_table(k, ngs, ours)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({str(k): v for k, v in results.items()}, f, indent=1)
+
+
+def _print_table(k: int, ngs: dict, ours: dict) -> None:
+    serial = ours[min(ours)]["levels"]
+    ngs_levels = {r["level"]: r for r in ngs["levels"]}
+    print(f"\ncircle_updown, k = k_s = k_t = q_s = q_t = {k}, FE blending, gamma = 0.05")
+    print(
+        f"{'lvl':>3} {'cells':>6} {'e_T ours':>10} {'e_T ngs':>10} {'ratio':>6}"
+        f" {'e_H1 ours':>10} {'e_H1 ngs':>10} {'s ours':>7} {'s ngs':>7} {'ratio':>6}"
+    )
+    for r in serial:
+        g = ngs_levels[r["level"]]
+        eh1 = g.get("e_H1") or float("nan")
+        print(
+            f"{r['level']:>3} {r['n_cells']:>6} {r['e_T']:10.3e} {g['e_T']:10.3e}"
+            f" {r['e_T'] / g['e_T']:6.3f} {r['e_H1']:10.3e} {eh1:10.3e}"
+            f" {r['wall']:7.2f} {g['seconds']['total']:7.2f}"
+            f" {r['wall'] / g['seconds']['total']:6.3f}"
+        )
+    for ranks, info in ours.items():
+        if ranks == min(ours):
+            continue
+        print(f"  {ranks} ranks against serial:")
+        print(f"  {'lvl':>3} {'e_T':>10} {'rel diff':>9} {'s':>7} {'speed-up':>8}")
+        for r, s in zip(info["levels"], serial, strict=True):
+            rel = abs(r["e_T"] - s["e_T"]) / s["e_T"]
+            print(
+                f"  {r['level']:>3} {r['e_T']:10.3e} {rel:9.1e} {r['wall']:7.2f}"
+                f" {s['wall'] / r['wall']:8.2f}"
+            )
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
