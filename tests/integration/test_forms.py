@@ -134,7 +134,7 @@ def test_polynomials_exact_on_straight_cut(mapping_type) -> None:
     # linear phi: Theta_h = id (|D| ~ 1e-16 for SpaceTimeMapping). quadrature_degree 3,
     # cut_time_points 3: the fitted weights are exact for spatial degree <= 3, time
     # degree <= 2 (t^3 also comes out exact here); inside cells: Gauss, exact anyway.
-    # observed: relative errors <= 2e-15. MPI = serial (test 7): observed 7.5e-15.
+    # observed: relative errors <= 2e-15.
     mapping = unit_square_mapping(mapping_type, straight)
     st = SpaceTimeFunctionSpace(mapping, 1, 1, quadrature_degree=3, cut_time_points=3).update()
     x, t = st.x, st.t
@@ -478,6 +478,7 @@ def _functionals_and_projection(comm) -> tuple[np.ndarray, dict[str, float]]:
 
 
 def test_mpi_equals_serial() -> None:
+    # observed: largest relative difference 7.5e-15 (2 ranks).
     # (the fitted weights' statistics are not compared: weight_statistics() deadlocks on
     # more than one rank, see test_weight_statistics_reduction_on_two_ranks)
     parallel = _functionals_and_projection(MPI.COMM_WORLD)
