@@ -166,11 +166,13 @@ class SpaceTimeForm:
     """
 
     def __init__(self, integrands: dict[str, Any]):
-        """Wrap ``{measure: integrand}``."""
+        """Wrap ``{measure: integrand}``; integrands that UFL simplified to zero are dropped."""
         unknown = set(integrands) - set(MEASURES)
         if unknown:
             raise ValueError(f"unknown space-time measure(s) {sorted(unknown)}; use {MEASURES}")
-        self.integrands = dict(integrands)
+        self.integrands = {
+            kind: e for kind, e in integrands.items() if not isinstance(e, ufl.constantvalue.Zero)
+        }
 
     def __add__(self, other: Any) -> SpaceTimeForm:
         """Sum of two forms (or ``form + 0``)."""
@@ -203,6 +205,8 @@ class SpaceTimeForm:
     def rank(self) -> int:
         """0 (functional), 1 (linear) or 2 (bilinear)."""
         ranks = {len(ufl.algorithms.extract_arguments(e)) for e in self.integrands.values()}
+        if not ranks:
+            raise ValueError("the form is zero (every integrand simplified to 0)")
         if len(ranks) != 1:
             raise ValueError(f"integrands of one form have different arities {sorted(ranks)}")
         return ranks.pop()

@@ -21,7 +21,14 @@ import dolfinx
 import numpy as np
 import pytest
 
-from dolfinx_st import FEBlending, SmoothBlending, SpaceTimeMapping, create_box_mesh, time_slabs
+from dolfinx_st import (
+    FEBlending,
+    SmoothBlending,
+    SpaceTimeMapping,
+    TimeSlab,
+    create_box_mesh,
+    time_slabs,
+)
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
     ConvectionDiffusionCase,
@@ -85,8 +92,7 @@ def test_exact_solution_in_space(k, blending):
 
 
 def _mass_case(source=lambda x, t, m: x[0] - x[0]):
-    # f = x0 - x0: zero, but not UFL's Zero (a literal 0 * x[0] breaks the solver, see
-    # test_literal_zero_source)
+    # f = x0 - x0: zero, but not UFL's Zero (test_literal_zero_source checks the literal)
     base = load_dg_case("circle_updown")
     return dataclasses.replace(
         base,
@@ -97,16 +103,18 @@ def _mass_case(source=lambda x, t, m: x[0] - x[0]):
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=ValueError,
-    reason="solver: f = 0 * x[0] is UFL's Zero, f * v * dQ has arity 0 and the linear form "
-    "is rejected ('integrands of one form have different arities [0, 1]')",
-)
 def test_literal_zero_source():
-    case = _mass_case(source=lambda x, t, m: 0.0 * x[0])
-    mapping = SpaceTimeMapping(create_box_mesh(MPI.COMM_WORLD, *case.box, 0.5), 1, 1)
-    SpaceTimeConvectionDiffusion(mapping, case, 1, 1)
+    # f = 0 * x[0] is UFL's Zero: the form layer drops that integral, and the slab gives
+    # the same solution as f = x0 - x0 (a zero that UFL does not simplify)
+    masses = []
+    for source in (lambda x, t, m: 0.0 * x[0], lambda x, t, m: x[0] - x[0]):
+        case = _mass_case(source=source)
+        mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, 0.25)
+        mapping = SpaceTimeMapping(mesh, 1, 1)
+        solver = SpaceTimeConvectionDiffusion(mapping, case, 1, 1)
+        masses.append(solver.step(TimeSlab(0.0, 0.125, 1)).mass_end)
+    assert masses[0] == pytest.approx(masses[1], rel=1e-12)
+    assert masses[0] > 0.5
 
 
 def test_mass_drift_decreases():
