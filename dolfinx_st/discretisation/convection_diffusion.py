@@ -323,7 +323,7 @@ class SpaceTimeConvectionDiffusion:
             mapping,
             degree,
             time_degree,
-            quadrature_degree=quadrature_degree or 2 * degree,
+            quadrature_degree=2 * degree if quadrature_degree is None else quadrature_degree,
             time_points=time_points,
             cut_time_points=cut_time_points,
         )

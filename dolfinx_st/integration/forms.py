@@ -204,7 +204,19 @@ class SpaceTimeForm:
     @property
     def rank(self) -> int:
         """0 (functional), 1 (linear) or 2 (bilinear)."""
-        ranks = {len(ufl.algorithms.extract_arguments(e)) for e in self.integrands.values()}
+        from ufl.algorithms.check_arities import ArityMismatch, check_integrand_arity
+
+        ranks = set()
+        for kind, e in self.integrands.items():
+            arguments = ufl.algorithms.extract_arguments(e)
+            try:
+                check_integrand_arity(e, arguments, False)
+            except ArityMismatch as exc:
+                raise ValueError(
+                    f"the {kind!r} integrand mixes arities (terms of different arity, e.g. a bilinear "
+                    f"and a linear term): {exc}"
+                ) from None
+            ranks.add(len(arguments))
         if not ranks:
             raise ValueError("the form is zero (every integrand simplified to 0)")
         if len(ranks) != 1:
@@ -302,11 +314,15 @@ class SpaceTimeFunctionSpace:
         self.time_degree = int(time_degree)
         self.num_time_dofs = self.time_degree + 1
         qt = mapping.time_degree
-        self.quadrature_degree = int(quadrature_degree or 2 * self.degree + 2)
-        self.time_points = int(time_points or self.time_degree + qt + 2)
-        self.fixed_time_points = int(fixed_time_points or self.time_degree + 2)
-        self.cut_time_points = int(cut_time_points or 2 * self.time_degree + 1)
-        self.moment_time_points = int(moment_time_points or self.cut_time_points + qt)
+
+        def given(value: int | None, default: int) -> int:
+            return int(default if value is None else value)
+
+        self.quadrature_degree = given(quadrature_degree, 2 * self.degree + 2)
+        self.time_points = given(time_points, self.time_degree + qt + 2)
+        self.fixed_time_points = given(fixed_time_points, self.time_degree + 2)
+        self.cut_time_points = given(cut_time_points, 2 * self.time_degree + 1)
+        self.moment_time_points = given(moment_time_points, self.cut_time_points + qt)
         for name in (
             "quadrature_degree",
             "time_points",
@@ -593,8 +609,10 @@ class SpaceTimeFunctionSpace:
                 np.max(allw, initial=0.0),
             ]
         )
-        total = np.array(comm.allreduce(local[:2], op=MPI.SUM))
-        extremes = np.array(comm.allreduce(local[2:], op=MPI.MAX))
+        total = np.zeros(2)
+        extremes = np.zeros(2)
+        comm.Allreduce(np.ascontiguousarray(local[:2]), total, op=MPI.SUM)
+        comm.Allreduce(np.ascontiguousarray(local[2:]), extremes, op=MPI.MAX)
         return {
             "num_weights": float(total[0]),
             "num_negative": float(total[1]),

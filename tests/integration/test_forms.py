@@ -414,37 +414,21 @@ def test_weight_statistics() -> None:
     assert -1.0 < stats["most_negative"] < 0.0 < stats["largest"] < 5.0
 
 
-class _TwoRankSum:
-    """Stands in for a 2-rank communicator: mpi4py's pickle allreduce applies ``op(a, b)``."""
-
-    size = 2
-
-    def allreduce(self, value, op=MPI.SUM):
-        return op(value, value)
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="SpaceTimeFunctionSpace._statistics reduces the numpy array local[2:] with the "
-    "pickle-based comm.allreduce(..., op=MPI.MAX): on > 1 rank MPI.MAX(a, b) on arrays raises "
-    "'truth value of an array ... is ambiguous' on one rank while the other waits (deadlock)",
-)
 def test_weight_statistics_reduction_on_two_ranks() -> None:
-    # serial reproducer of the parallel failure (the real 2-rank call hangs): the same
-    # reduction with op(a, b) applied as mpi4py does when two ranks contribute
-    mesh = create_box_mesh(MPI.COMM_SELF, [0.0, 0.0], [1.0, 1.0], 0.2, kind="structured")
-    mapping = IdentityMapping(mesh, 2, 1, outside_box="ignore")
-    mapping.update(straight, TimeSlab(0.0, 1.0, 1))
-    st = SpaceTimeFunctionSpace(mapping, 1, 1, quadrature_degree=3, cut_time_points=3).update()
-    serial = st.weight_statistics()
-
-    class _Mesh:
-        comm = _TwoRankSum()
-
-    st.mesh = _Mesh()  # type: ignore[assignment]
-    doubled = st._statistics(st._state)
-    assert doubled["num_weights"] == 2 * serial["num_weights"]
-    assert doubled["most_negative"] == serial["most_negative"]
+    # the statistics are reduced over the ranks (buffer Allreduce): on COMM_WORLD they equal
+    # the serial ones; this once deadlocked on 2 ranks (an array through pickle-based MAX)
+    stats = []
+    for comm in (MPI.COMM_WORLD, MPI.COMM_SELF):
+        mesh = create_box_mesh(comm, [0.0, 0.0], [1.0, 1.0], 0.2, kind="structured")
+        mapping = IdentityMapping(mesh, 2, 1, outside_box="ignore")
+        mapping.update(straight, TimeSlab(0.0, 1.0, 1))
+        st = SpaceTimeFunctionSpace(mapping, 1, 1, quadrature_degree=3, cut_time_points=3)
+        stats.append(st.update().weight_statistics())
+    world, serial = stats
+    assert world["num_weights"] == serial["num_weights"] > 0
+    assert world["num_negative"] == serial["num_negative"]
+    assert world["most_negative"] == pytest.approx(serial["most_negative"], rel=1e-12)
+    assert world["largest"] == pytest.approx(serial["largest"], rel=1e-12)
 
 
 # --- 7. MPI = serial ------------------------------------------------------------------------
@@ -537,11 +521,6 @@ def test_bad_arguments() -> None:
         assemble_scalar(st, CompiledSpaceTimeForm(st, v * st.dQ))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SpaceTimeForm.rank checks arities only across measures: u*v*dQ + v*dQ (one "
-    "measure) reports rank 2, and compiling it raises ufl's ArityMismatch (a BaseException)",
-)
 def test_mixed_arities_on_one_measure_raise() -> None:
     mesh = create_box_mesh(MPI.COMM_WORLD, [-1.0, -1.0], [1.0, 1.0], 0.5, kind="structured")
     st = SpaceTimeFunctionSpace(IdentityMapping(mesh, 1, 1), 1, 1)
@@ -550,11 +529,6 @@ def test_mixed_arities_on_one_measure_raise() -> None:
         (u * v * st.dQ + v * st.dQ).rank
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="quadrature_degree/time_points/cut_time_points = 0 are taken as 'use the default' "
-    "(`int(x or default)`), so the '>= 1' ValueError never fires for 0",
-)
 @pytest.mark.parametrize("name", ["quadrature_degree", "time_points", "cut_time_points"])
 def test_zero_rule_sizes_raise(name) -> None:
     mesh = create_box_mesh(MPI.COMM_WORLD, [-1.0, -1.0], [1.0, 1.0], 0.5, kind="structured")
