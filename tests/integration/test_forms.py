@@ -392,7 +392,7 @@ def test_circle_measures_p1_geometry() -> None:
 # --- 6. fitted weights ----------------------------------------------------------------------
 
 
-@pytest.mark.skip_in_parallel  # weight_statistics() deadlocks on > 1 rank (see below)
+@pytest.mark.skip_in_parallel  # serial counts; the parallel reduction is tested below
 def test_weight_statistics() -> None:
     # straight cut, k_s = 1, quadrature_degree 3, cut_time_points 3 (exactness: test 1).
     # observed: 2592 factors, 829 negative (32 %), most negative -1.084, largest 3.29
