@@ -213,8 +213,8 @@ class SpaceTimeForm:
                 check_integrand_arity(e, arguments, False)
             except ArityMismatch as exc:
                 raise ValueError(
-                    f"the {kind!r} integrand mixes arities (terms of different arity, e.g. a bilinear "
-                    f"and a linear term): {exc}"
+                    f"the {kind!r} integrand mixes arities (e.g. a bilinear and a linear "
+                    f"term): {exc}"
                 ) from None
             ranks.add(len(arguments))
         if not ranks:
