@@ -379,9 +379,13 @@ class SpaceTimeLinearProblem:
             raise RuntimeError("a matrix entry couples to a dof without a row; report this bug")
         row_active = np.full(n_owned, -1, dtype=np.int64)
         row_active[active] = np.arange(n_active)
-        order = np.lexsort((cols, rows))
-        data = A.data[: indptr[-1] * nt * nt].reshape(-1, nt * nt)[order]
-        csr = _blocks_to_csr(row_active[rows[order]], cols[order], data, n_active, nt)
+        data = A.data[: indptr[-1] * nt * nt].reshape(-1, nt * nt)
+        # rows are sorted; columns within a row are sorted by local index, which is the
+        # order of the active numbers except for ghost columns (parallel): sort only then
+        if cols.size > 1 and not np.all((np.diff(cols) > 0) | (np.diff(rows) > 0)):
+            order = np.lexsort((cols, rows))
+            rows, cols, data = rows[order], cols[order], data[order]
+        csr = _blocks_to_csr(row_active[rows], cols, data, n_active, nt)
         size = (n_active * nt, total * nt)
         self.A = PETSc.Mat().createAIJ(
             size=(size, size),
