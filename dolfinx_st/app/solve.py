@@ -1,4 +1,4 @@
-r"""Convergence study of the unfitted space-time DG method (SPEC-DG §2) over refinement levels.
+r"""Convergence study of the unfitted space-time DG method (Heimann, Lehrenfeld & Preuß 2023).
 
 :func:`convection_diffusion_study` runs
 :class:`~dolfinx_st.discretisation.convection_diffusion.SpaceTimeConvectionDiffusion` on all
@@ -106,7 +106,7 @@ def convection_diffusion_study(
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
     Per slab :math:`I_n` the solver finds :math:`u_h\in V_h^n` with
-    :math:`k_s = k_t = k` (SPEC-DG §2: the space-time form on :math:`Q_h^n`, the upwind
+    :math:`k_s = k_t = k` (the space-time form on :math:`Q_h^n`, the upwind
     term on :math:`\Omega_h^n(t_{n-1})` with :math:`u_h^{0,-} = u_0`, the ghost penalty
     :math:`J_n` with :math:`\gamma_J`). The geometry :math:`\Theta_h^n` has
     :math:`q_t = k` and :math:`q_s` (default :math:`k`).

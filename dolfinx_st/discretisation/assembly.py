@@ -34,13 +34,13 @@ import ufl
 from dolfinx import fem
 
 from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
     SpaceTimeForm,
     SpaceTimeFunction,
     SpaceTimeFunctionSpace,
     _time_basis,
-    gauss_legendre_unit,
 )
 
 __all__ = ["PatchGhostPenalty", "SpaceTimeLinearProblem"]
@@ -115,7 +115,7 @@ class PatchGhostPenalty:
         comm = mapping.mesh.comm
         if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
             return None
-        g, gw = gauss_legendre_unit(self.time_points)
+        g, gw = gauss_legendre(self.time_points)
         gw = gw * slab.dt
         psi, _ = _time_basis(st.time_degree, g)
         element = st.space.element

@@ -66,7 +66,7 @@ from dolfinx import fem
 
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.geometry.slab import TimeSlab
+from dolfinx_st.geometry.slab import TimeSlab, gauss_legendre
 from dolfinx_st.geometry.space import BackgroundSpace, derivative_multi_indices
 from dolfinx_st.integration.measures import evaluate_at_points
 from dolfinx_st.integration.rules import (
@@ -86,12 +86,6 @@ __all__ = [
 
 MEASURES = ("Q", "start", "end", "interface")
 _INSIDE, _CUT, _FIXED = 1, 2, 3  # deformed inside cells, cut cells, undeformed inside cells
-
-
-def gauss_legendre_unit(n: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Gauss–Legendre points and weights on [0, 1] (``n`` points)."""
-    g, w = np.polynomial.legendre.leggauss(int(n))
-    return 0.5 * (g + 1.0), 0.5 * w
 
 
 @functools.cache
@@ -498,15 +492,15 @@ class SpaceTimeFunctionSpace:
             "fits": {},
             "points": {},
         }
-        tau_in, w_in = gauss_legendre_unit(self.time_points)
-        tau_cut, _ = gauss_legendre_unit(self.cut_time_points)
+        tau_in, w_in = gauss_legendre(self.time_points)
+        tau_cut, _ = gauss_legendre(self.cut_time_points)
         degree, moment_points = self.quadrature_degree, self.moment_time_points
         local = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
         deformed = np.any(local[:, mapping.space.cell_dofs] != 0.0, axis=(0, 2, 3))
         state["cells"][("Q", _INSIDE)] = inside[deformed[inside]]
         state["cells"][("Q", _FIXED)] = inside[~deformed[inside]]
         state["times"][("Q", _INSIDE)] = (tau_in, w_in * slab.dt)
-        tau_fixed, w_fixed = gauss_legendre_unit(self.fixed_time_points)
+        tau_fixed, w_fixed = gauss_legendre(self.fixed_time_points)
         state["times"][("Q", _FIXED)] = (tau_fixed, w_fixed * slab.dt)
         for kind, rule_of in (("Q", cut_cell_rule), ("interface", interface_rule)):
             state["cells"][(kind, _CUT)] = cut

@@ -402,3 +402,16 @@ def test_memory_stays_flat_over_slabs() -> None:
     assert dt > 0
     growth = rss[-1] - rss[15]
     assert growth < 4.0, f"RSS grew {growth:.1f} MB from slab 16 to 64: {rss[::8]}"
+
+
+def test_empty_domain_gives_a_zero_result() -> None:
+    # phi > 0 everywhere on the slab: no active cell on any rank, u_h = 0, errors 0
+    mesh = create_box_mesh(MPI.COMM_WORLD, (-1.0, -1.0), (1.0, 1.0), 0.5, kind="structured")
+    mapping = SpaceTimeMapping(mesh, 2, 2)
+    mapping.update(lambda x, t: x[0] ** 2 + x[1] ** 2 + 1.0, TimeSlab(0.0, 0.25, 2))
+    projection = SpaceTimeL2Projection(mapping, 2, 2)
+    result = projection.solve(lambda x, t: 1.0 + x[0])
+    assert result.num_dofs == 0
+    assert result.error_squared == 0.0
+    assert result.final_error_squared == 0.0
+    assert not np.any(projection.solution)
