@@ -25,7 +25,14 @@ check_environment()
 
 from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
-from dolfinx_st.app.studies import geometry_study
+from dolfinx_st.app.studies import geometry_study, projection_study
+from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.convection_diffusion import (
+    ConvectionDiffusionCase,
+    SpaceTimeConvectionDiffusion,
+    load_dg_case,
+)
+from dolfinx_st.discretisation.projection import ProjectionResult, SpaceTimeL2Projection
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blending_function
 from dolfinx_st.geometry.distance import DistanceNewtonError
@@ -35,21 +42,37 @@ from dolfinx_st.geometry.mapping import IdentityMapping, SlabGeometry, SpaceTime
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.forms import (
+    SpaceTimeForm,
+    SpaceTimeFunction,
+    SpaceTimeFunctionSpace,
+    assemble_scalar,
+)
 from dolfinx_st.io import MovingDomainWriter
 
 __all__ = [
     "BackgroundSpace",
     "Case",
+    "ConvectionDiffusionCase",
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
     "MovingDomainWriter",
+    "PatchGhostPenalty",
+    "ProjectionResult",
     "SlabGeometry",
     "SmoothBlending",
+    "SpaceTimeConvectionDiffusion",
+    "SpaceTimeForm",
+    "SpaceTimeFunction",
+    "SpaceTimeFunctionSpace",
+    "SpaceTimeL2Projection",
     "SpaceTimeLevelSet",
+    "SpaceTimeLinearProblem",
     "SpaceTimeMapping",
     "TimeSlab",
     "__version__",
+    "assemble_scalar",
     "available_cases",
     "check_environment",
     "classify_cells",
@@ -60,9 +83,11 @@ __all__ = [
     "ideal_distance",
     "interface_pieces",
     "load_case",
+    "load_dg_case",
     "mapping_errors",
     "mesh_size",
     "oswald_average",
+    "projection_study",
     "smooth_blending_function",
     "time_slabs",
 ]
