@@ -269,7 +269,7 @@ class SpaceTimeLinearProblem:
         self.space = space
         self._a = CompiledSpaceTimeForm(space, a, jit_options=jit_options)
         self._L = CompiledSpaceTimeForm(space, L, jit_options=jit_options)
-        if self._a.rank != 2 or self._L.rank != 1:
+        if self._a.rank != 2 or (self._L.rank != 1 and self._L.parts):
             raise ValueError(
                 f"need a bilinear a and a linear L, got ranks {self._a.rank}, {self._L.rank}"
             )

@@ -197,22 +197,26 @@ class SpaceTimeForm:
 
     @property
     def rank(self) -> int:
-        """0 (functional), 1 (linear) or 2 (bilinear)."""
+        """0 (functional), 1 (linear) or 2 (bilinear); 0 for the zero form (no integrand)."""
+        from ufl.algorithms.apply_algebra_lowering import apply_algebra_lowering
+        from ufl.algorithms.apply_derivatives import apply_derivatives
         from ufl.algorithms.check_arities import ArityMismatch, check_integrand_arity
+        from ufl.algorithms.remove_complex_nodes import remove_complex_nodes
 
         ranks = set()
         for kind, e in self.integrands.items():
             arguments = ufl.algorithms.extract_arguments(e)
             try:
-                check_integrand_arity(e, arguments, False)
+                lowered = remove_complex_nodes(apply_derivatives(apply_algebra_lowering(e)))
+                check_integrand_arity(lowered, arguments, False)
             except ArityMismatch as exc:
                 raise ValueError(
                     f"the {kind!r} integrand mixes arities (e.g. a bilinear and a linear "
                     f"term): {exc}"
                 ) from None
             ranks.add(len(arguments))
-        if not ranks:
-            raise ValueError("the form is zero (every integrand simplified to 0)")
+        if not ranks:  # the zero form (every integrand simplified to 0): a zero functional
+            return 0
         if len(ranks) != 1:
             raise ValueError(f"integrands of one form have different arities {sorted(ranks)}")
         return ranks.pop()
