@@ -285,6 +285,10 @@ class SpaceTimeLinearProblem:
             ufl.avg(u_), ufl.avg(v_)
         ) * ufl.dS(2)
         self._pattern = fem.compile_form(mesh.comm, pattern, jit_options=jit_options)
+        S = space.scalar_space
+        w_, z_ = ufl.TrialFunction(S), ufl.TestFunction(S)
+        scalar_pattern = zero * w_ * z_ * ufl.dx(1) + zero * ufl.avg(w_) * ufl.avg(z_) * ufl.dS(2)
+        self._scalar_pattern = fem.compile_form(mesh.comm, scalar_pattern, jit_options=jit_options)
         self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
         options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
         options.update(petsc_options or {})
@@ -308,8 +312,9 @@ class SpaceTimeLinearProblem:
                 obj.destroy()
         self.A = self.b = self.x = None
 
-    def _pattern_form(self) -> fem.Form:
+    def _pattern_form(self, compiled: Any = None) -> fem.Form:
         st = self.space
+        compiled = self._pattern if compiled is None else compiled
         mesh = st.mesh
         cells = st.active_cells()
         subdomains: dict[Any, list] = {fem.IntegralType.cell: [(1, cells)]}
@@ -319,11 +324,64 @@ class SpaceTimeLinearProblem:
             fem.IntegralType.interior_facet, mesh.topology, facets
         )
         subdomains[fem.IntegralType.interior_facet] = [(2, domains)]
-        ufl_form = self._pattern.ufl_form
+        ufl_form = compiled.ufl_form
         spaces = [arg.ufl_function_space() for arg in ufl_form.arguments()]
         return fem.create_form(
-            self._pattern, spaces, mesh, subdomains, {}, {c: c for c in ufl_form.constants()}
+            compiled, spaces, mesh, subdomains, {}, {c: c for c in ufl_form.constants()}
         )
+
+    def _assemble_forms(self, A: dolfinx.la.MatrixCSR, b: Any) -> None:
+        r"""Assemble a and L into the block matrix ``A`` and the block vector ``b``.
+
+        Time-factorised parts (:meth:`SpaceTimeFunctionSpace.factorise`) are assembled as
+        scalar spatial matrices, one per time point and pair of time factors, into a scalar
+        CSR matrix of the same pattern; the time blocks are then one matrix product
+        :math:`\sum_{j,pq} (g^q_j \otimes f^p_j)\, S_{j,pq}`. Other parts are assembled
+        blocked as they are.
+        """
+        st = self.space
+        nt = st.num_time_dofs
+        scalar = None
+        blocks = A.data.reshape(-1, nt * nt)
+        for p, form in self._a.forms():
+            values, weights = [], []
+            for tau, scale, fitted in st.time_points_of(p.kind, p.part):
+                st.prepare(p.kind, p.part, tau, scale, fitted, p.callables)
+                if p.pairs is None:
+                    fem.assemble_matrix(A, form)
+                    continue
+                if scalar is None:
+                    scalar = fem.create_matrix(self._pattern_form(self._scalar_pattern))
+                    if not (
+                        np.array_equal(scalar.indptr, A.indptr)
+                        and np.array_equal(scalar.indices, A.indices)
+                    ):
+                        raise RuntimeError("scalar and block sparsity patterns differ")
+                coefficients = fem.pack_coefficients(form)
+                f_trial, f_test = st.time_factors()
+                for pair in p.pairs:
+                    st.set_factors(pair, 2)
+                    scalar.data[:] = 0.0
+                    fem.assemble_matrix(scalar, form, coeffs=coefficients)
+                    values.append(scalar.data.copy())
+                    weights.append(np.outer(f_test[pair[1]], f_trial[pair[0]]).ravel())
+            if values:
+                blocks += (np.asarray(weights).T @ np.asarray(values)).T
+        local = b.array.reshape(-1, nt)
+        vector = np.zeros(local.shape[0])
+        for p, form in self._L.forms():
+            for tau, scale, fitted in st.time_points_of(p.kind, p.part):
+                st.prepare(p.kind, p.part, tau, scale, fitted, p.callables)
+                if p.pairs is None:
+                    fem.assemble_vector(b.array, form)
+                    continue
+                coefficients = fem.pack_coefficients(form)
+                _, f_test = st.time_factors()
+                for pair in p.pairs:
+                    st.set_factors(pair, 1)
+                    vector[:] = 0.0
+                    fem.assemble_vector(vector, form, coeffs=coefficients)
+                    local += np.outer(vector, f_test[pair[1]])
 
     def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
         """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).
@@ -345,10 +403,7 @@ class SpaceTimeLinearProblem:
         b.array[:] = 0.0
         seconds["sparsity"] = time.perf_counter() - tic
         tic = time.perf_counter()
-        for form, _ in self._a.evaluations():
-            fem.assemble_matrix(A, form)
-        for form, _ in self._L.evaluations():
-            fem.assemble_vector(b.array, form)
+        self._assemble_forms(A, b)
         seconds["assembly"] = time.perf_counter() - tic
         tic = time.perf_counter()
         if self.penalty is not None:

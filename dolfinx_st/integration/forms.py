@@ -370,6 +370,14 @@ class SpaceTimeFunctionSpace:
         ng = qt + 1
         self.time_basis_values = fem.Constant(mesh, np.zeros(self.num_time_dofs))
         self.time_basis_derivatives = fem.Constant(mesh, np.zeros(self.num_time_dofs))
+        # the trial and test functions carry their own copies, so that a bilinear form can be
+        # split into scalar spatial forms per pair (value / derivative) of time factors
+        nt = self.num_time_dofs
+        self._trial_basis = fem.Constant(mesh, np.zeros(nt))
+        self._trial_basis_derivative = fem.Constant(mesh, np.zeros(nt))
+        self._test_basis = fem.Constant(mesh, np.zeros(nt))
+        self._test_basis_derivative = fem.Constant(mesh, np.zeros(nt))
+        self._factors = [fem.Constant(mesh, 0.0) for _ in range(4)]  # trial v, d, test v, d
         self._geometry_basis = fem.Constant(mesh, np.zeros(ng))
         self._geometry_basis_derivative = fem.Constant(mesh, np.zeros(ng))
         self._scale = fem.Constant(mesh, 0.0)
@@ -414,11 +422,11 @@ class SpaceTimeFunctionSpace:
     # -- arguments and operators --------------------------------------------------------
     def trial_function(self) -> ufl.core.expr.Expr:
         r"""Trial function :math:`u = \sum_m \psi_m(\tau)\hat u_m` at the current time point."""
-        return ufl.dot(self.time_basis_values, ufl.TrialFunction(self.V))
+        return ufl.dot(self._trial_basis, ufl.TrialFunction(self.V))
 
     def test_function(self) -> ufl.core.expr.Expr:
         r"""Test function :math:`v = \sum_m \psi_m(\tau)\hat v_m` at the current time point."""
-        return ufl.dot(self.time_basis_values, ufl.TestFunction(self.V))
+        return ufl.dot(self._test_basis, ufl.TestFunction(self.V))
 
     def function(self, name: str = "u") -> SpaceTimeFunction:
         """A (zero) function of the space; its ``.value`` goes into forms."""
@@ -446,7 +454,14 @@ class SpaceTimeFunctionSpace:
         (anything linear in the time basis).
         """
         e = ufl.as_ufl(e)
-        d_hat = ufl.replace(e, {self.time_basis_values: self.time_basis_derivatives})
+        d_hat = ufl.replace(
+            e,
+            {
+                self.time_basis_values: self.time_basis_derivatives,
+                self._trial_basis: self._trial_basis_derivative,
+                self._test_basis: self._test_basis_derivative,
+            },
+        )
         return d_hat - ufl.dot(self.deformation_velocity, self.grad(e))
 
     def coefficient(self, f: SpaceTimeCallable) -> fem.Function:
@@ -645,8 +660,13 @@ class SpaceTimeFunctionSpace:
         r"""Set the Constants to reference time :math:`\tau` of the current slab."""
         slab = self.mapping.current_slab()
         psi, dpsi = _time_basis(self.time_degree, np.array([tau]))
-        self.time_basis_values.value[:] = psi[:, 0]
-        self.time_basis_derivatives.value[:] = dpsi[:, 0] / slab.dt
+        for values, derivatives in (
+            (self.time_basis_values, self.time_basis_derivatives),
+            (self._trial_basis, self._trial_basis_derivative),
+            (self._test_basis, self._test_basis_derivative),
+        ):
+            values.value[:] = psi[:, 0]
+            derivatives.value[:] = dpsi[:, 0] / slab.dt
         self._geometry_basis.value[:] = slab.basis(np.array([tau]))[:, 0]
         self._geometry_basis_derivative.value[:] = slab.basis_derivative(np.array([tau]))[:, 0]
         self.t.value = float(slab.to_physical(tau))
@@ -751,6 +771,73 @@ class SpaceTimeFunctionSpace:
             e = ufl.replace(e, {d: zero for d in self._deformations})
         return e * self._dx[part](part)
 
+    def factorise(self, ufl_form: ufl.Form, rank: int) -> tuple[ufl.Form, list | None]:
+        r"""Split a blocked form into one scalar spatial form with four factor Constants.
+
+        The trial function is :math:`\sum_m \psi_m(\tau)\hat u_m` (its time derivative
+        :math:`\sum_m \psi'_m \hat u_m`), so a bilinear form at a time point is
+        :math:`\sum_{pq} f^{p}_m g^{q}_l\, a_{pq}(\hat w, \hat z)` with :math:`f^0 = \psi`,
+        :math:`f^1 = \psi'` (trial) and :math:`g^0, g^1` (test): the scalar forms
+        :math:`a_{pq}` on P^{k_s} are assembled with the factors set to 0/1 and the time
+        blocks formed afterwards (ffcx kernels of size :math:`n_d^2` instead of
+        :math:`(n_d (k_t + 1))^2`).
+
+        Returns:
+            The scalar form and the pairs ``(p, q)`` that occur, or ``(ufl_form, None)``
+            where the form does not split (an argument used outside the time basis).
+        """
+        nt = self.num_time_dofs
+        zeros = [0] * (nt - 1)
+        arguments = {a.number(): a for a in ufl_form.arguments()}
+        w = ufl.TrialFunction(self.scalar_space)
+        z = ufl.TestFunction(self.scalar_space)
+        a_v, a_d, b_v, b_d = self._factors
+        mapping: dict[Any, Any] = {
+            arguments[0]: ufl.as_vector([z, *zeros]),
+            self._test_basis: ufl.as_vector([b_v, *zeros]),
+            self._test_basis_derivative: ufl.as_vector([b_d, *zeros]),
+        }
+        if rank == 2:
+            mapping.update(
+                {
+                    arguments[1]: ufl.as_vector([w, *zeros]),
+                    self._trial_basis: ufl.as_vector([a_v, *zeros]),
+                    self._trial_basis_derivative: ufl.as_vector([a_d, *zeros]),
+                }
+            )
+        scalar = ufl.replace(ufl_form, mapping)
+        if any(a.ufl_function_space() != self.scalar_space for a in scalar.arguments()):
+            return ufl_form, None
+        used = set(scalar.constants())
+        trial = [p for p, c in enumerate((a_v, a_d)) if c in used] if rank == 2 else [0]
+        test = [q for q, c in enumerate((b_v, b_d)) if c in used]
+        return scalar, [(p, q) for p in trial for q in test]
+
+    def set_factors(self, pair: tuple[int, int], rank: int) -> None:
+        """Set the factor Constants to select the scalar form of ``(trial p, test q)``."""
+        p, q = pair
+        for c, value in zip(
+            self._factors,
+            (
+                float(rank == 2 and p == 0),
+                float(rank == 2 and p == 1),
+                float(q == 0),
+                float(q == 1),
+            ),
+            strict=True,
+        ):
+            c.value = value
+
+    def time_factors(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        r""":math:`(\psi(\tau), \psi'(\tau))` at the current time point, shape ``(2, k_t + 1)``.
+
+        The derivative is in physical time (divided by :math:`\Delta t`); trial and test
+        use the same values.
+        """
+        return np.stack(
+            [self._trial_basis.value.copy(), self._trial_basis_derivative.value.copy()]
+        ), np.stack([self._test_basis.value.copy(), self._test_basis_derivative.value.copy()])
+
     def parts(self, kind: str) -> tuple[int, ...]:
         """The parts (inside, cut) a measure is split into."""
         return (_CUT,) if kind == "interface" else (_FIXED, _INSIDE, _CUT)
@@ -769,6 +856,9 @@ class _CompiledPart:
     part: int
     compiled: Any
     callables: list[Any]
+    # time-factorised: the pairs (trial factor, test factor) of the scalar form, 0 = value,
+    # 1 = derivative; None: the blocked form
+    pairs: list[tuple[int, int]] | None = None
 
 
 class CompiledSpaceTimeForm:
@@ -790,6 +880,9 @@ class CompiledSpaceTimeForm:
         for kind, integrand in form.integrands.items():
             for part in st.parts(kind):
                 ufl_form = st.integral(kind, part, integrand)
+                pairs = None
+                if self.rank > 0:
+                    ufl_form, pairs = st.factorise(ufl_form, self.rank)
                 compiled = fem.compile_form(
                     comm,
                     ufl_form,
@@ -800,7 +893,7 @@ class CompiledSpaceTimeForm:
                 callables = [
                     c for c in st._callables if any(f in used for f in c.functions.values())
                 ]
-                self.parts.append(_CompiledPart(kind, part, compiled, callables))
+                self.parts.append(_CompiledPart(kind, part, compiled, callables, pairs))
 
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""
