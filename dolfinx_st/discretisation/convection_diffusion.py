@@ -386,6 +386,8 @@ class SpaceTimeConvectionDiffusion:
                 st, ufl.inner(grad_error, grad_error) * st.dQ
             )
         self._previous: dict[str, Any] | None = None
+        self._previous_ready = False
+        self._last_end: float | None = None
         self.transfer_failures = 0
 
     @property
@@ -454,6 +456,18 @@ class SpaceTimeConvectionDiffusion:
         comm = mapping.mesh.comm
         seconds: dict[str, float] = {}
         mismatch = 0.0
+        if self._last_end is None and abs(slab.t_start) > 1e-14 * max(1.0, abs(slab.t_end)):
+            raise ValueError(
+                f"the first slab must start at t = 0 (u_0 is the initial value), got "
+                f"[{slab.t_start}, {slab.t_end}]"
+            )
+        if self._last_end is not None and abs(slab.t_start - self._last_end) > 1e-12 * max(
+            1.0, abs(slab.t_end)
+        ):
+            raise ValueError(
+                f"slab [{slab.t_start}, {slab.t_end}] does not start where the last one ended "
+                f"(t = {self._last_end}): step through consecutive slabs"
+            )
         if self._previous_ready:
             gdim = mapping.space.gdim
             self._previous = {
@@ -480,6 +494,7 @@ class SpaceTimeConvectionDiffusion:
         self.problem.solve()
         seconds.update(self.problem.seconds)
         self._previous_ready = True
+        self._last_end = float(slab.t_end)
         tic = time.perf_counter()
         values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
         seconds["errors"] = time.perf_counter() - tic
@@ -494,4 +509,3 @@ class SpaceTimeConvectionDiffusion:
             seconds=seconds,
         )
 
-    _previous_ready = False

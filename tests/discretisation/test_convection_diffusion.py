@@ -184,3 +184,15 @@ def test_study_bad_arguments_raise():
         convection_diffusion_study("circle_updown", 2, [0], comm=MPI.COMM_WORLD, q_s=0)
     with pytest.raises(ValueError, match="unknown case"):
         convection_diffusion_study("no_such_case", 2, [0], comm=MPI.COMM_WORLD)
+
+
+def test_slabs_must_be_consecutive():
+    # u_h^{n-1,-} is the last slab's top trace: a gap or a restart is an error
+    case = MOVING_FRONT
+    mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, 0.25, kind="structured")
+    solver = SpaceTimeConvectionDiffusion(SpaceTimeMapping(mesh, 1, 1), case, 1, 1)
+    with pytest.raises(ValueError, match="start at t = 0"):
+        solver.step(TimeSlab(0.1, 0.2, 1))
+    solver.step(TimeSlab(0.0, 0.125, 1))
+    with pytest.raises(ValueError, match="consecutive"):
+        solver.step(TimeSlab(0.25, 0.375, 1))
