@@ -709,13 +709,28 @@ class SpaceTimeFunctionSpace:
         y = self._physical_points(kind, part, tau)
         t = float(slab.to_physical(tau))
         ref = self._reference_points[part]
+        error = ""
         for c in callables:
             f = c.functions[_CUT if part == _CUT else _INSIDE]
             dofs = f.function_space.dofmap.list
             f.x.array[:] = 0.0
-            if cells.size:
-                values = np.asarray(c.evaluate(cells, ref, y, t), dtype=np.float64)
-                f.x.array[dofs[cells].ravel()] = values.reshape(cells.size, -1).ravel()
+            if cells.size and not error:
+                try:
+                    values = np.asarray(c.evaluate(cells, ref, y, t), dtype=np.float64)
+                    if not np.all(np.isfinite(values)):
+                        raise ValueError("NaN or inf")
+                    f.x.array[dofs[cells].ravel()] = values.reshape(cells.size, -1).ravel()
+                except Exception as exc:  # reported on every rank below
+                    error = f"{type(exc).__name__}: {exc}"
+        # every rank samples the same parts and time points: decide together, so that a
+        # bad value on one rank raises on all of them instead of leaving the others waiting
+        errors = self.mesh.comm.allgather(error)
+        if any(errors):
+            rank = next(r for r, e in enumerate(errors) if e)
+            raise ValueError(
+                f"a coefficient callable f(x, t) failed at t = {t:g} on rank {rank}: "
+                f"{errors[rank]}; check the callable for NaN/inf and its (3, n) input"
+            )
 
     def time_points_of(
         self, kind: str, part: int

@@ -535,3 +535,21 @@ def test_zero_rule_sizes_raise(name) -> None:
     mapping = IdentityMapping(mesh, 1, 1)
     with pytest.raises(ValueError, match=name):
         SpaceTimeFunctionSpace(mapping, 1, 1, **{name: 0})
+
+
+def test_nan_from_a_callable_raises_on_every_rank() -> None:
+    # a NaN on one rank only: every rank raises (no rank is left in a collective call)
+    comm = MPI.COMM_WORLD
+    mesh = create_box_mesh(comm, [0.0, 0.0], [1.0, 1.0], 0.25, kind="structured")
+    mapping = IdentityMapping(mesh, 1, 1, outside_box="ignore")
+    mapping.update(straight, TimeSlab(0.0, 1.0, 1))
+    st = SpaceTimeFunctionSpace(mapping, 1, 1).update()
+
+    def bad(x, t):
+        values = np.ones(x.shape[1])
+        if comm.rank == comm.size - 1:
+            values[0] = np.nan
+        return values
+
+    with pytest.raises(ValueError, match="NaN"):
+        assemble_scalar(st, st.coefficient(bad) * st.dQ)
