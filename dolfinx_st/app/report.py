@@ -222,7 +222,7 @@ def _is_tty(stream: TextIO) -> bool:
 def solve_header(info: dict[str, Any]) -> str:
     """Header of the convection–diffusion (space-time DG) table."""
     return (
-        f"case={info['case']} k={info['k']} q_s={info['q_s']} blending={_blending(info)} "
+        f"case={info['case']} k={info['k']} q_s={info['q_s']} {_blending(info)} "
         f"gamma={info['gamma']}\n"
         "level  h        slabs  dofs     e_T        eoc   e_max      eoc   e_H1       eoc   "
         "mass(T)      |drift|    seconds"
