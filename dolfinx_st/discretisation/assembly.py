@@ -469,8 +469,17 @@ class SpaceTimeLinearProblem:
         self.solver.solve(b, x)
         reason = self.solver.getConvergedReason()
         if reason < 0:
+            detail = ""
+            try:  # MUMPS says why a factorisation failed (e.g. -9: workspace too small)
+                factor = self.solver.getPC().getFactorMatrix()
+                detail = (
+                    f"; MUMPS INFOG(1) = {factor.getMumpsInfog(1)}, "
+                    f"INFOG(2) = {factor.getMumpsInfog(2)} (-9: raise mat_mumps_icntl_14)"
+                )
+            except Exception:
+                pass
             raise RuntimeError(
-                f"space-time solve failed (KSP converged reason {reason}); check "
+                f"space-time solve failed (KSP converged reason {reason}{detail}); check "
                 f"petsc_options (prefix {self.petsc_options_prefix!r})"
             )
         nt = self.space.num_time_dofs

@@ -371,6 +371,9 @@ class SpaceTimeConvectionDiffusion:
                 "pc_type": "lu",
                 "pc_factor_mat_solver_type": "mumps",
                 "mat_mumps_icntl_7": 6 if mapping.mesh.geometry.dim == 2 else 5,
+                # 100 % more workspace than MUMPS estimates: its estimate was too small
+                # (INFOG(1) = -9) for sphere3d k = 3 on 2 ranks
+                "mat_mumps_icntl_14": 100,
             },
             petsc_options_prefix=petsc_options_prefix,
         )

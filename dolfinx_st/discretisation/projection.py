@@ -96,6 +96,7 @@ def solver_options(
             "pc_type": "cholesky",
             "pc_factor_mat_solver_type": "mumps",
             "mat_mumps_icntl_7": icntl,
+            "mat_mumps_icntl_14": 100,  # workspace margin (parallel 3D estimates were short)
         }
     if solver == "asm":
         return {
