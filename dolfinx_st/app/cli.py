@@ -30,6 +30,7 @@ from dolfinx_st.app.report import (
     projection_header,
     projection_row,
     stage_seconds,
+    write_json,
 )
 from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
 
@@ -179,12 +180,7 @@ def _previous(comm: MPI.Comm, args: argparse.Namespace) -> dict[str, Any] | None
     return data
 
 
-def _write_json(path: str, info: dict[str, Any]) -> None:
-    """Write atomically: a study killed while writing keeps the previous file."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(info, f, indent=1)
-    os.replace(tmp, path)
+_write_json = write_json  # atomic: a study killed while writing keeps the previous file
 
 
 def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:

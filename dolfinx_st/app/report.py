@@ -12,8 +12,11 @@ block of seconds per stage (:func:`stage_seconds`).
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 import time
+from pathlib import Path
 from typing import Any, TextIO
 
 from mpi4py import MPI
@@ -246,3 +249,15 @@ def solve_row(r: dict[str, Any]) -> str:
         f"{num('e_H1')}  {rate('eoc_H1')} {r['mass_T']: .5e} {r['mass_drift']:.2e}  "
         f"{r['wall']:.2f}"
     )
+
+
+def write_json(path: str | os.PathLike, info: dict[str, Any]) -> None:
+    """Write ``info`` atomically (a temporary file, then rename); call on one rank.
+
+    A study killed while writing keeps the previous file.
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(info, f, indent=1)
+    os.replace(tmp, path)

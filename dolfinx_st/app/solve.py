@@ -26,11 +26,9 @@ geometry :math:`Q^{lin}`: with :math:`\phi_h = \phi^{lin}` all distances
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from mpi4py import MPI
@@ -38,6 +36,7 @@ from mpi4py import MPI
 import dolfinx
 import numpy as np
 
+from dolfinx_st.app import report
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.app.studies import LevelCallback, _add_level, collective
@@ -77,13 +76,9 @@ def case_mesh(case: ConvectionDiffusionCase, comm: MPI.Comm, level: int) -> dolf
 
 
 def write_json(path: str | os.PathLike, info: dict[str, Any], comm: MPI.Comm) -> None:
-    """Write ``info`` to ``path`` on rank 0, atomically (a temporary file, then rename)."""
+    """Write ``info`` to ``path`` on rank 0, atomically (:func:`report.write_json`)."""
     if comm.rank == 0:
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(info, f, indent=1)
-        os.replace(tmp, path)
+        report.write_json(path, info)
     comm.barrier()
 
 

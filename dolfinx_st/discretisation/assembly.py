@@ -86,20 +86,24 @@ class PatchGhostPenalty:
         self.penalty_degree = penalty_degree
         self.affine_points = 0
         self.max_residual = 0.0
+        self._band: tuple[Any, npt.NDArray[np.int32], npt.NDArray[np.int32]] | None = None
+
+    def _band_facets(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+        """Owned penalty facets and their cell pairs, found once per slab."""
+        mapping = self.space.mapping
+        geometry = mapping.geometry
+        if self._band is None or self._band[0] is not geometry:
+            band = mapping.cut_cells | mapping.inside_cells
+            self._band = (geometry, *band_facets(mapping.mesh, mapping.cut_cells, band))
+        return self._band[1], self._band[2]
 
     def facet_pairs(self) -> npt.NDArray[np.int32]:
         """Cell pairs ``(n, 2)`` of the penalty facets owned by this rank."""
-        mapping = self.space.mapping
-        band = mapping.cut_cells | mapping.inside_cells
-        _, pairs = band_facets(mapping.mesh, mapping.cut_cells, band)
-        return pairs
+        return self._band_facets()[1]
 
     def facets(self) -> npt.NDArray[np.int32]:
         """Owned facets of the penalty (local indices)."""
-        mapping = self.space.mapping
-        band = mapping.cut_cells | mapping.inside_cells
-        facets, _ = band_facets(mapping.mesh, mapping.cut_cells, band)
-        return facets
+        return self._band_facets()[0]
 
     def blocks(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64]] | None:
         r"""Patch dofs and space-time patch matrices (collective).
@@ -492,20 +496,21 @@ class SpaceTimeLinearProblem:
         PETSc.garbage_cleanup(self.space.mesh.comm)
         return self.u
 
-    def destroy(self) -> None:
-        """Destroy the PETSc objects (the KSP included) and remove the options."""
-        self._destroy_slab_objects()
-        self.solver.destroy()
+    def _remove_options(self) -> None:
         opts = PETSc.Options()
         for key in self.petsc_options:
             opts.delValue(f"{self.petsc_options_prefix}{key}")
 
+    def destroy(self) -> None:
+        """Destroy the PETSc objects (the KSP included) and remove the options."""
+        self._destroy_slab_objects()
+        self.solver.destroy()
+        self._remove_options()
+
     def __del__(self) -> None:  # pragma: no cover - best effort
-        """Destroy the slab's PETSc objects."""
+        """Destroy the slab's PETSc objects and remove the options."""
         try:
-            opts = PETSc.Options()
-            for key in self.petsc_options:
-                opts.delValue(f"{self.petsc_options_prefix}{key}")
+            self._remove_options()
             self._destroy_slab_objects()
         except Exception:
             pass
