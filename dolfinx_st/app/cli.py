@@ -263,14 +263,18 @@ def main(argv: list[str] | None = None) -> int:
         from dolfinx_st.app.studies import StudyError
 
         if not isinstance(exc, StudyError):  # this rank is where it happened
-            sys.stderr.write(f"dolfinx-st: rank {comm.rank} of {comm.size}: error\n")
+            # the message first: the other ranks abort the job a few seconds later
+            sys.stderr.write(
+                f"dolfinx-st: rank {comm.rank} of {comm.size}: {type(exc).__name__}: {exc}\n"
+            )
+            sys.stderr.flush()
             traceback.print_exc()
             sys.stderr.flush()
         else:  # the failing rank aborts too; leave it the time to print its traceback
             if comm.rank == 0:
                 sys.stderr.write(f"dolfinx-st: {exc}\n")
                 sys.stderr.flush()
-            time.sleep(2.0)
+            time.sleep(5.0)
         comm.Abort(1)
         return 1  # not reached
 
