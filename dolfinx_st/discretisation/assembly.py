@@ -234,8 +234,9 @@ def _add_patch_blocks(
     rows = np.repeat(dofs, L, axis=1).ravel()
     cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
     position = _block_positions(A, rows, cols)
-    data = A.data.reshape(-1, nt, nt)
-    np.add.at(data, position, matrices.reshape(n * L * L, nt, nt))
+    # summed by bincount over the flat entries (repeated positions: np.add.at is slower)
+    entries = (position[:, None] * (nt * nt) + np.arange(nt * nt)).ravel()
+    A.data[:] += np.bincount(entries, weights=matrices.ravel(), minlength=A.data.size)
 
 
 class SpaceTimeLinearProblem:
@@ -349,9 +350,15 @@ class SpaceTimeLinearProblem:
         blocks = A.data.reshape(-1, nt * nt)
         for p, form in self._a.forms():
             values, weights = [], []
-            for tau, scale, fitted in st.time_points_of(p.kind, p.part):
-                st.prepare(p.kind, p.part, tau, scale, fitted, p.callables)
-                if p.pairs is None:
+            samples = None if p.steady else st.sample(p.kind, p.part, p.callables)
+            table = st.time_table(p.kind, p.part)
+            factors = np.stack([table["psi"], table["dpsi"]])  # (2, n_t, k_t + 1)
+            for j in [-1] if p.steady else st.time_points_of(p.kind, p.part):
+                if p.steady:
+                    st.prepare(p.kind, p.part, 0, p.callables, scale=1.0)
+                else:
+                    st.prepare(p.kind, p.part, j, p.callables, samples)
+                if p.pairs is None:  # not time-factorised (never steady)
                     fem.assemble_matrix(A, form)
                     continue
                 if scalar is None:
@@ -362,30 +369,35 @@ class SpaceTimeLinearProblem:
                     ):
                         raise RuntimeError("scalar and block sparsity patterns differ")
                 coefficients = fem.pack_coefficients(form)
-                f_trial, f_test = st.time_factors()
                 for pair in p.pairs:
                     st.set_factors(pair, 2)
                     scalar.data[:] = 0.0
                     fem.assemble_matrix(scalar, form, coeffs=coefficients)
                     values.append(scalar.data.copy())
-                    weights.append(np.outer(f_test[pair[1]], f_trial[pair[0]]).ravel())
+                    g, f = factors[pair[1]], factors[pair[0]]  # test, trial: (n_t, k_t + 1)
+                    if p.steady:  # sum_j w_j g_j (x) f_j
+                        weights.append(np.einsum("j,jl,jm->lm", table["scale"], g, f).ravel())
+                    else:
+                        weights.append(np.outer(g[j], f[j]).ravel())
             if values:
                 blocks += (np.asarray(weights).T @ np.asarray(values)).T
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0])
         for p, form in self._L.forms():
-            for tau, scale, fitted in st.time_points_of(p.kind, p.part):
-                st.prepare(p.kind, p.part, tau, scale, fitted, p.callables)
+            samples = st.sample(p.kind, p.part, p.callables)
+            table = st.time_table(p.kind, p.part)
+            factors = np.stack([table["psi"], table["dpsi"]])
+            for j in st.time_points_of(p.kind, p.part):
+                st.prepare(p.kind, p.part, j, p.callables, samples)
                 if p.pairs is None:
                     fem.assemble_vector(b.array, form)
                     continue
                 coefficients = fem.pack_coefficients(form)
-                _, f_test = st.time_factors()
                 for pair in p.pairs:
                     st.set_factors(pair, 1)
                     vector[:] = 0.0
                     fem.assemble_vector(vector, form, coeffs=coefficients)
-                    local += np.outer(vector, f_test[pair[1]])
+                    local += np.outer(vector, factors[pair[1]][j])
 
     def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
         """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).

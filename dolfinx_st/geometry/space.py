@@ -135,8 +135,8 @@ class BackgroundSpace:
         """
         ref = np.asarray(reference_points, dtype=np.float64)
         if ref.ndim == 2:
-            return self.cell_vertices[cells, None, 0, :] + np.einsum(
-                "cgt,mt->cmg", self.jacobians[cells], ref
+            return self.cell_vertices[cells, None, 0, :] + np.matmul(
+                ref, self.jacobians[cells].transpose(0, 2, 1)
             )
         return self.cell_vertices[cells, None, 0, :] + np.einsum(
             "cgt,cmt->cmg", self.jacobians[cells], ref

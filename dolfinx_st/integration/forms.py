@@ -223,11 +223,38 @@ class SpaceTimeForm:
 
 
 class _QuadratureCoefficient:
-    """Values at the quadrature points of each part, from ``evaluate(cells, X, y, t)``."""
+    """Values at the quadrature points of each part, from ``evaluate(cells, X, y, t)``.
 
-    def __init__(self, evaluate: Any, spaces: dict[int, fem.FunctionSpace]):
+    ``sample_all(cells, X, y, t)`` (optional) takes the points of all time points of a
+    part at once, ``y`` of shape ``(n_t, n, q, gdim)`` and ``t`` of shape ``(n_t,)``.
+    ``cached``: the values are a function of the points and times alone, so they are
+    kept per slab and part and shared by every form that uses them.
+    """
+
+    def __init__(
+        self,
+        evaluate: Any,
+        spaces: dict[int, fem.FunctionSpace],
+        sample_all: Any = None,
+        cache_key: Any = None,
+    ):
         self.evaluate = evaluate
+        self.sample_all = sample_all
+        self.cache_key = cache_key
         self.functions = {part: fem.Function(V) for part, V in spaces.items()}
+
+    def sample(self, cells, reference_points, physical_points, times) -> npt.NDArray:
+        """Values at all time points of a part, shape ``(n_t, n, q)``."""
+        if self.sample_all is not None:
+            return np.asarray(
+                self.sample_all(cells, reference_points, physical_points, times), dtype=np.float64
+            )
+        return np.stack(
+            [
+                np.asarray(self.evaluate(cells, reference_points, y, float(t)), dtype=np.float64)
+                for y, t in zip(physical_points, times, strict=True)
+            ]
+        )
 
     @property
     def placeholder(self) -> fem.Function:
@@ -467,14 +494,25 @@ class SpaceTimeFunctionSpace:
     def coefficient(self, f: SpaceTimeCallable) -> fem.Function:
         """A callable ``f(x, t)`` (``x`` of shape ``(3, n)``) at the physical quadrature points.
 
-        The returned Function stands for ``f(Θ_h(x̂, t), t)`` in forms of this space; it is
-        re-evaluated at every time point of every assembly.
+        The returned Function stands for ``f(Θ_h(x̂, t), t)`` in forms of this space. ``f``
+        is sampled once per slab and measure part, at all its time points in one call (``t``
+        an array of shape ``(n,)``, or a float per time if ``f`` does not take arrays), and
+        the values are shared by every form of the slab: ``f`` must be a function of
+        ``(x, t)`` alone, and :meth:`update` starts a new slab.
         """
 
         def evaluate(cells, reference_points, physical_points, t):
             return evaluate_at_points(f, physical_points, np.full(physical_points.shape[:2], t))
 
-        return self.quadrature_coefficient(evaluate)
+        def sample_all(cells, reference_points, physical_points, times):
+            t = np.broadcast_to(times[:, None, None], physical_points.shape[:3])
+            return evaluate_at_points(f, physical_points, t)
+
+        coefficient = _QuadratureCoefficient(
+            evaluate, self._quadrature_spaces, sample_all=sample_all, cache_key=f
+        )
+        self._callables.append(coefficient)
+        return coefficient.placeholder
 
     def quadrature_coefficient(self, evaluate: Any) -> fem.Function:
         r"""A coefficient given by its values at the quadrature points of each time point.
@@ -510,6 +548,9 @@ class SpaceTimeFunctionSpace:
             "times": {},
             "fits": {},
             "points": {},
+            "tables": {},
+            "samples": {},
+            "dofs": {},
         }
         tau_in, w_in = gauss_legendre(self.time_points)
         tau_cut, _ = gauss_legendre(self.cut_time_points)
@@ -656,24 +697,37 @@ class SpaceTimeFunctionSpace:
         return self._state
 
     # -- evaluation at time points ------------------------------------------------------
-    def set_time(self, tau: float, scale: float = 1.0) -> None:
-        r"""Set the Constants to reference time :math:`\tau` of the current slab."""
-        slab = self.mapping.current_slab()
-        psi, dpsi = _time_basis(self.time_degree, np.array([tau]))
-        for values, derivatives in (
-            (self.time_basis_values, self.time_basis_derivatives),
-            (self._trial_basis, self._trial_basis_derivative),
-            (self._test_basis, self._test_basis_derivative),
-        ):
-            values.value[:] = psi[:, 0]
-            derivatives.value[:] = dpsi[:, 0] / slab.dt
-        self._geometry_basis.value[:] = slab.basis(np.array([tau]))[:, 0]
-        self._geometry_basis_derivative.value[:] = slab.basis_derivative(np.array([tau]))[:, 0]
-        self.t.value = float(slab.to_physical(tau))
-        self._scale.value = float(scale)
+    def time_table(self, kind: str, part: int) -> dict[str, npt.NDArray[np.float64]]:
+        r"""The time points of a measure part of the current slab and the values there.
 
-    def _physical_points(self, kind: str, part: int, tau: float) -> npt.NDArray[np.float64]:
-        r"""Physical points :math:`\hat x_q + D(\hat x_q, t)` of a part's rule, ``(n, q, gdim)``.
+        Returns (kept per slab and part) ``tau`` and ``t`` (reference and physical times,
+        ``(n_t,)``), ``scale`` (time weights :math:`\omega_j\Delta t`, ``(n_t,)``), ``psi``
+        and ``dpsi`` (:math:`\psi_m(\tau_j)`, :math:`\partial_t\psi_m(\tau_j)`,
+        ``(n_t, k_t + 1)``) and ``geometry``, ``geometry_derivative`` (:math:`\ell_i(\tau_j)`,
+        :math:`\partial_t\ell_i(\tau_j)`, ``(n_t, q_t + 1)``).
+        """
+        state = self._require_state()
+        key = (kind, part)
+        table = state["tables"].get(key)
+        if table is None:
+            slab = self.mapping.current_slab()
+            tau, scale = state["times"][key]
+            psi, dpsi = _time_basis(self.time_degree, tau)
+            table = {
+                "tau": tau,
+                "t": np.asarray(slab.to_physical(tau), dtype=np.float64),
+                "scale": np.asarray(scale, dtype=np.float64),
+                "psi": np.ascontiguousarray(psi.T),
+                "dpsi": np.ascontiguousarray(dpsi.T / slab.dt),
+                "geometry": np.ascontiguousarray(slab.basis(tau).T),
+                "geometry_derivative": np.ascontiguousarray(slab.basis_derivative(tau).T),
+            }
+            state["tables"][key] = table
+        return table
+
+    def _physical_points(self, kind: str, part: int) -> npt.NDArray[np.float64]:
+        r"""Physical points :math:`\hat x_q + D(\hat x_q, t_j)` of a part's rule at all its
+        time points, shape ``(n_t, n, q, gdim)``.
 
         The affine images and the :math:`D_i` at the points are kept per slab and part.
         """
@@ -686,85 +740,134 @@ class SpaceTimeFunctionSpace:
             x = mspace.push_forward(cells, ref)
             tab = mspace.element.tabulate(0, ref)[0, :, :, 0]  # (q, ndofs)
             dofs = mspace.cell_dofs[cells]
-            d = [f.x.array.reshape(-1, self.gdim)[dofs] for f in self._deformations]
-            moved = [np.einsum("qk,ckg->cqg", tab, di) for di in d if np.any(di)]
-            state["points"][key] = (
-                x,
-                np.stack([np.einsum("qk,ckg->cqg", tab, di) for di in d]) if moved else None,
-            )
+            d = np.stack([f.x.array.reshape(-1, self.gdim)[dofs] for f in self._deformations])
+            state["points"][key] = (x, np.matmul(tab, d) if np.any(d) else None)  # (T, n, q, g)
         x, d_points = state["points"][key]
+        geometry = self.time_table(kind, part)["geometry"]  # (n_t, q_t + 1)
         if d_points is None:
-            return x
-        basis = self.mapping.current_slab().basis(np.array([tau]))[:, 0]
-        return x + np.einsum("t,tcqg->cqg", basis, d_points)
+            return np.broadcast_to(x, (geometry.shape[0], *x.shape))
+        n_g = d_points.shape[0]
+        moved = (geometry @ d_points.reshape(n_g, -1)).reshape(geometry.shape[0], *x.shape)
+        return x[None] + moved
 
-    def _evaluate_callables(
-        self, kind: str, part: int, tau: float, callables: list[Any] | None = None
-    ) -> None:
+    def sample(
+        self, kind: str, part: int, callables: list[Any] | None = None
+    ) -> list[npt.NDArray[np.float64]]:
+        r"""Values of the quadrature coefficients at all time points of a part (collective).
+
+        Coefficients of :meth:`coefficient` are sampled once per slab and part and shared;
+        those of :meth:`quadrature_coefficient` are evaluated at every call.
+
+        Returns:
+            Per coefficient an array ``(n_t, n, q)`` (owned cells of the part).
+        """
         callables = self._callables if callables is None else callables
         if not callables:
-            return
+            return []
+        state = self._require_state()
         cells = self.cells_of(kind, part)
-        slab = self.mapping.current_slab()
-        y = self._physical_points(kind, part, tau)
-        t = float(slab.to_physical(tau))
+        table = self.time_table(kind, part)
         ref = self._reference_points[part]
-        error = ""
+        samples = state["samples"]
+        out: list[npt.NDArray[np.float64] | None] = []
+        todo = []
         for c in callables:
-            f = c.functions[_CUT if part == _CUT else _INSIDE]
-            dofs = f.function_space.dofmap.list
-            f.x.array[:] = 0.0
+            key = None if c.cache_key is None else (c.cache_key, kind, part)
+            out.append(samples.get(key) if key is not None else None)
+            if out[-1] is None:
+                todo.append((len(out) - 1, c, key))
+        if not todo:
+            return out  # type: ignore[return-value]
+        error = ""
+        y = self._physical_points(kind, part) if cells.size else None
+        for index, c, key in todo:
+            values = np.zeros((table["t"].size, 0, ref.shape[0]))
             if cells.size and not error:
                 try:
-                    values = np.asarray(c.evaluate(cells, ref, y, t), dtype=np.float64)
+                    values = c.sample(cells, ref, y, table["t"]).reshape(
+                        table["t"].size, cells.size, ref.shape[0]
+                    )
                     if not np.all(np.isfinite(values)):
                         raise ValueError("NaN or inf")
-                    f.x.array[dofs[cells].ravel()] = values.reshape(cells.size, -1).ravel()
                 except Exception as exc:  # reported on every rank below
                     error = f"{type(exc).__name__}: {exc}"
-        # every rank samples the same parts and time points: decide together, so that a
-        # bad value on one rank raises on all of them instead of leaving the others waiting
+            out[index] = values
+            if key is not None:
+                samples[key] = values
+        # every rank samples the same parts: decide together, so that a bad value on one
+        # rank raises on all of them instead of leaving the others waiting
         errors = self.mesh.comm.allgather(error)
         if any(errors):
+            for _, _, key in todo:
+                samples.pop(key, None)
             rank = next(r for r, e in enumerate(errors) if e)
             raise ValueError(
-                f"a coefficient callable f(x, t) failed at t = {t:g} on rank {rank}: "
-                f"{errors[rank]}; check the callable for NaN/inf and its (3, n) input"
+                f"a coefficient callable f(x, t) failed in slab [{self.t_start:g}, "
+                f"{self.t_end:g}] on rank {rank}: {errors[rank]}; check the callable for "
+                "NaN/inf and its (3, n) input"
             )
+        return out  # type: ignore[return-value]
 
-    def time_points_of(
-        self, kind: str, part: int
-    ) -> Iterator[tuple[float, float, npt.NDArray | None]]:
-        """Iterate ``(tau, scale, weights)`` of a measure part of the current slab."""
+    @property
+    def t_start(self) -> float:
+        """Start of the current slab."""
+        return float(self.mapping.current_slab().t_start)
+
+    @property
+    def t_end(self) -> float:
+        """End of the current slab."""
+        return float(self.mapping.current_slab().t_end)
+
+    def time_points_of(self, kind: str, part: int) -> range:
+        """Indices ``j`` of the time points of a measure part of the current slab."""
+        return range(self.time_table(kind, part)["t"].size)
+
+    def _quadrature_dofs(self, kind: str, part: int) -> npt.NDArray[np.int32]:
         state = self._require_state()
-        tau, scale = state["times"][(kind, part)]
-        weights = self._weights(kind, part)
-        for j in range(tau.size):
-            yield float(tau[j]), float(scale[j]), (None if weights is None else weights[j])
+        key = (kind, part)
+        if key not in state["dofs"]:
+            space = self._quadrature_spaces[_CUT if part == _CUT else _INSIDE]
+            state["dofs"][key] = space.dofmap.list[state["cells"][key]].ravel()
+        return state["dofs"][key]
 
     def prepare(
         self,
         kind: str,
         part: int,
-        tau: float,
-        scale: float,
-        weights: npt.NDArray | None,
+        j: int,
         callables: list[Any] | None = None,
+        samples: list[npt.NDArray[np.float64]] | None = None,
+        scale: float | None = None,
     ) -> None:
-        """Set Constants, weights and sampled callables for one time point of a part.
+        """Set Constants, fitted weights and coefficient values for time point ``j`` of a part.
 
-        ``callables``: the quadrature coefficients the form uses (default: all).
+        ``callables`` (default: all) with their ``samples`` from :meth:`sample` (sampled
+        here if not given); ``scale`` overrides the time weight.
         """
-        state = self._require_state()
-        self.set_time(tau, scale)
-        cells = state["cells"][(kind, part)]
+        table = self.time_table(kind, part)
+        for values, derivatives in (
+            (self.time_basis_values, self.time_basis_derivatives),
+            (self._trial_basis, self._trial_basis_derivative),
+            (self._test_basis, self._test_basis_derivative),
+        ):
+            values.value[:] = table["psi"][j]
+            derivatives.value[:] = table["dpsi"][j]
+        self._geometry_basis.value[:] = table["geometry"][j]
+        self._geometry_basis_derivative.value[:] = table["geometry_derivative"][j]
+        self.t.value = float(table["t"][j])
+        self._scale.value = float(table["scale"][j] if scale is None else scale)
+        cells = self.cells_of(kind, part)
+        if not cells.size:
+            return
+        dofs = self._quadrature_dofs(kind, part)
+        weights = self._weights(kind, part)
         if weights is not None:
-            dofs = self._weight.function_space.dofmap.list
-            self._weight.x.array[:] = 0.0
-            if cells.size:
-                self._weight.x.array[dofs[cells].ravel()] = weights.ravel()
-        self._evaluate_callables(kind, part, tau, callables)
-
+            self._weight.x.array[dofs] = weights[j].ravel()
+        callables = self._callables if callables is None else callables
+        if samples is None:
+            samples = self.sample(kind, part, callables)
+        for c, values in zip(callables, samples, strict=True):
+            c.functions[_CUT if part == _CUT else _INSIDE].x.array[dofs] = values[j].ravel()
     def cells_of(self, kind: str, part: int) -> npt.NDArray[np.int32]:
         """Owned cells of a measure part of the current slab."""
         return self._require_state()["cells"][(kind, part)]
@@ -843,15 +946,15 @@ class SpaceTimeFunctionSpace:
         ):
             c.value = value
 
-    def time_factors(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        r""":math:`(\psi(\tau), \psi'(\tau))` at the current time point, shape ``(2, k_t + 1)``.
-
-        The derivative is in physical time (divided by :math:`\Delta t`); trial and test
-        use the same values.
-        """
-        return np.stack(
-            [self._trial_basis.value.copy(), self._trial_basis_derivative.value.copy()]
-        ), np.stack([self._test_basis.value.copy(), self._test_basis_derivative.value.copy()])
+    def _time_dependent_constants(self) -> set[Any]:
+        """Constants that change from one time point of a slab to the next."""
+        return {
+            self.t,
+            self.time_basis_values,
+            self.time_basis_derivatives,
+            self._geometry_basis,
+            self._geometry_basis_derivative,
+        }
 
     def parts(self, kind: str) -> tuple[int, ...]:
         """The parts (inside, cut) a measure is split into."""
@@ -874,6 +977,9 @@ class _CompiledPart:
     # time-factorised: the pairs (trial factor, test factor) of the scalar form, 0 = value,
     # 1 = derivative; None: the blocked form
     pairs: list[tuple[int, int]] | None = None
+    # the same at every time point but for the time weight and factors (undeformed cells,
+    # no coefficient or Constant that changes with t): assembled once per slab
+    steady: bool = False
 
 
 class CompiledSpaceTimeForm:
@@ -908,7 +1014,13 @@ class CompiledSpaceTimeForm:
                 callables = [
                     c for c in st._callables if any(f in used for f in c.functions.values())
                 ]
-                self.parts.append(_CompiledPart(kind, part, compiled, callables, pairs))
+                steady = (
+                    part == _FIXED
+                    and (self.rank == 0 or pairs is not None)
+                    and not callables
+                    and not (set(ufl_form.constants()) & st._time_dependent_constants())
+                )
+                self.parts.append(_CompiledPart(kind, part, compiled, callables, pairs, steady))
 
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""
@@ -931,13 +1043,20 @@ class CompiledSpaceTimeForm:
             out.append((p, form))
         return out
 
-    def evaluations(self) -> Iterator[tuple[fem.Form, int]]:
-        """Every (Form, count) to assemble: the Constants are set before each is yielded."""
+    def evaluations(self) -> Iterator[tuple[_CompiledPart, fem.Form, int]]:
+        """Every ``(part, Form, j)`` to assemble, with the Constants and values of time point
+        ``j`` set before it is yielded; a steady part is yielded once (``j = -1``) with time
+        weight 1 (multiply by the sum of the time weights)."""
         st = self.space
         for p, form in self.forms():
-            for tau, scale, weights in st.time_points_of(p.kind, p.part):
-                st.prepare(p.kind, p.part, tau, scale, weights, p.callables)
-                yield form, p.part
+            if p.steady:
+                st.prepare(p.kind, p.part, 0, p.callables, scale=1.0)
+                yield p, form, -1
+                continue
+            samples = st.sample(p.kind, p.part, p.callables)
+            for j in st.time_points_of(p.kind, p.part):
+                st.prepare(p.kind, p.part, j, p.callables, samples)
+                yield p, form, j
 
 
 def assemble_scalar(
@@ -948,6 +1067,7 @@ def assemble_scalar(
     if compiled.rank != 0:
         raise ValueError(f"assemble_scalar needs a functional, got a form of rank {compiled.rank}")
     total = 0.0
-    for f, _ in compiled.evaluations():
-        total += fem.assemble_scalar(f)
+    for p, f, j in compiled.evaluations():
+        value = fem.assemble_scalar(f)
+        total += value * st.time_table(p.kind, p.part)["scale"].sum() if j < 0 else value
     return float(st.mesh.comm.allreduce(total, op=MPI.SUM))
