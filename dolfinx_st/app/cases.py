@@ -44,7 +44,6 @@ from dolfinx_st._typing import SpaceTimeCallable
 __all__ = ["Case", "available_cases", "load_case"]
 
 
-
 def _is_real(value: object) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
         value, (bool, np.bool_)

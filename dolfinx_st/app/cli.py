@@ -78,6 +78,14 @@ def _parser() -> argparse.ArgumentParser:
         help="spatial quadrature degree of the ghost penalty (the paper: 2k)",
     )
     proj.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
+    for p in (proj, dg):
+        p.add_argument(
+            "--partition",
+            choices=["balanced", "graph"],
+            default="balanced",
+            help="on several ranks: strips that share the moving domain at every time "
+            "(balanced) or dolfinx's graph partition of the box (graph)",
+        )
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     dg.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
     dg.add_argument("--qs", type=int, default=None, help="geometry order q_s (1: Theta_h = id)")
@@ -139,6 +147,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         petsc_options=options,
         progress=not args.quiet,
         on_level=on_level,
+        rebalance=args.partition == "balanced",
     )
     if comm.rank == 0:
         last = info["levels"][-1]["seconds"] if info["levels"] else {}
@@ -231,6 +240,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             error_degree=args.error_degree,
             penalty_degree=args.penalty_degree,
             solver=args.solver,
+            rebalance=args.partition == "balanced",
             **common,
         )
     if comm.rank == 0:

@@ -48,6 +48,7 @@ from dolfinx_st.discretisation.convection_diffusion import (
 )
 from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
 from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
 
@@ -97,6 +98,7 @@ def convection_diffusion_study(
     progress: bool = False,
     mesh_factory: MeshFactory | None = None,
     on_level: LevelCallback | None = None,
+    rebalance: bool = True,
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
@@ -124,6 +126,10 @@ def convection_diffusion_study(
         progress: A progress bar over the slabs (rank 0, terminals only).
         mesh_factory: ``mesh_factory(comm, level)`` instead of :func:`case_mesh`.
         on_level: Called as ``on_level(info, row)`` after each level.
+        rebalance: On several ranks, redistribute each mesh so that the ranks share the
+            moving domain at every time
+            (:func:`~dolfinx_st.geometry.partition.rebalance_mesh`); the row records the
+            time-averaged imbalance before and after (``imbalance``).
 
     Returns:
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
@@ -183,6 +189,7 @@ def convection_diffusion_study(
                 petsc_options,
                 progress,
                 mesh_factory,
+                rebalance,
             ),
             f"convection-diffusion study, level {level}",
         )
@@ -202,11 +209,15 @@ def _dg_level(
     petsc_options: dict[str, Any] | None,
     progress: bool,
     mesh_factory: MeshFactory | None,
+    rebalance: bool,
 ) -> dict[str, Any]:
     """One level of :func:`convection_diffusion_study`: its row."""
     wall = time.perf_counter()
     seconds: dict[str, float] = {}
     mesh = (mesh_factory or (lambda c, i: case_mesh(case, c, i)))(comm, level)
+    balance: dict[str, float] = {}
+    if rebalance and comm.size > 1:
+        mesh, balance = rebalance_mesh(mesh, case.phi, 0.0, case.t_end)
     seconds["mesh"] = time.perf_counter() - wall
     tic = time.perf_counter()
     mapping = SpaceTimeMapping(mesh, q_s, k, blending=blending, distance_limiter=distance_limiter)
@@ -262,6 +273,7 @@ def _dg_level(
         "slab_end_mismatch": mismatch,
         "transfer_failures": int(failures),
         "ranks": comm.size,
+        "imbalance": balance,
         "seconds": seconds,
         "wall": wall,
     }

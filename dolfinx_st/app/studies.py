@@ -27,6 +27,7 @@ from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
 from dolfinx_st.geometry.errors import eoc, geometry_error, mapping_errors
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
+from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
 from dolfinx_st.integration.measures import (
     domain_measure_at,
@@ -307,6 +308,7 @@ def projection_study(
     solver: Literal["mumps", "asm", "cg"] = "mumps",
     on_level: LevelCallback | None = None,
     previous: dict[str, Any] | None = None,
+    rebalance: bool = True,
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
@@ -338,6 +340,10 @@ def projection_study(
         progress: A progress bar over the slabs (rank 0, terminals only).
         on_level: Called after each level, see :data:`LevelCallback`.
         previous: An earlier result of the same study: its levels are kept and skipped.
+        rebalance: On several ranks, redistribute each mesh so that the ranks share the
+            moving domain at every time
+            (:func:`~dolfinx_st.geometry.partition.rebalance_mesh`; the row's
+            ``imbalance`` has the time-averaged imbalance before and after).
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
@@ -369,6 +375,7 @@ def projection_study(
         "error_degree": error_degree,
         "penalty_degree": penalty_degree,
         "solver": solver,
+        "rebalance": rebalance,
     }
     for level in levels:
         if int(level) in done:
@@ -413,9 +420,18 @@ def _projection_level(
     seconds: dict[str, float] = {}
     wall = time.perf_counter()
     mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
+    balance: dict[str, float] = {}
+    if options["rebalance"] and comm.size > 1:
+        mesh, balance = rebalance_mesh(mesh, case.levelset, 0.0, case.t_end)
     seconds["mesh"] = time.perf_counter() - wall
     mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
-    projection = SpaceTimeL2Projection(mapping, degree, degree, gamma=gamma, **options)
+    projection = SpaceTimeL2Projection(
+        mapping,
+        degree,
+        degree,
+        gamma=gamma,
+        **{key: value for key, value in options.items() if key != "rebalance"},
+    )
     err_q = 0.0
     max_dofs = 0
     affine_points = 0
@@ -464,5 +480,6 @@ def _projection_level(
         "penalty_affine_points": int(affine_points),
         "penalty_max_residual": worst,
         "ranks": comm.size,
+        "imbalance": balance,
         "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
     }

@@ -374,6 +374,9 @@ class SpaceTimeConvectionDiffusion:
                 # 100 % more workspace than MUMPS estimates: its estimate was too small
                 # (INFOG(1) = -9) for sphere3d k = 3 on 2 ranks
                 "mat_mumps_icntl_14": 100,
+                # no row/column scaling: the slab systems are well scaled (mass + penalty)
+                # and MUMPS's scaling took a third of the solve (70 -> 46 ms, k = 2 level 4)
+                "mat_mumps_icntl_8": 0,
             },
             petsc_options_prefix=petsc_options_prefix,
         )
@@ -511,4 +514,3 @@ class SpaceTimeConvectionDiffusion:
             transfer_newton_failures=failures,
             seconds=seconds,
         )
-

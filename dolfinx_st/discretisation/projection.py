@@ -97,6 +97,7 @@ def solver_options(
             "pc_factor_mat_solver_type": "mumps",
             "mat_mumps_icntl_7": icntl,
             "mat_mumps_icntl_14": 100,  # workspace margin (parallel 3D estimates were short)
+            "mat_mumps_icntl_8": 0,  # no scaling: mass + penalty is well scaled (-15 % time)
         }
     if solver == "asm":
         return {

@@ -726,8 +726,9 @@ class SpaceTimeFunctionSpace:
         return table
 
     def _physical_points(self, kind: str, part: int) -> npt.NDArray[np.float64]:
-        r"""Physical points :math:`\hat x_q + D(\hat x_q, t_j)` of a part's rule at all its
-        time points, shape ``(n_t, n, q, gdim)``.
+        r"""Physical points :math:`\hat x_q + D(\hat x_q, t_j)` of a part at all its times.
+
+        Shape ``(n_t, n, q, gdim)``.
 
         The affine images and the :math:`D_i` at the points are kept per slab and part.
         """
@@ -868,6 +869,7 @@ class SpaceTimeFunctionSpace:
             samples = self.sample(kind, part, callables)
         for c, values in zip(callables, samples, strict=True):
             c.functions[_CUT if part == _CUT else _INSIDE].x.array[dofs] = values[j].ravel()
+
     def cells_of(self, kind: str, part: int) -> npt.NDArray[np.int32]:
         """Owned cells of a measure part of the current slab."""
         return self._require_state()["cells"][(kind, part)]
@@ -1044,9 +1046,11 @@ class CompiledSpaceTimeForm:
         return out
 
     def evaluations(self) -> Iterator[tuple[_CompiledPart, fem.Form, int]]:
-        """Every ``(part, Form, j)`` to assemble, with the Constants and values of time point
-        ``j`` set before it is yielded; a steady part is yielded once (``j = -1``) with time
-        weight 1 (multiply by the sum of the time weights)."""
+        """Every ``(part, Form, j)`` to assemble, the data of time point ``j`` set.
+
+        A steady part is yielded once (``j = -1``) with time weight 1 (multiply by the sum
+        of the time weights).
+        """
         st = self.space
         for p, form in self.forms():
             if p.steady:
