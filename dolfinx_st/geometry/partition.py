@@ -195,8 +195,9 @@ def _destinations(
     n = owners.size
     if not ghosting:
         return dolfinx.graph.adjacencylist(owners.astype(np.int32).reshape(-1, 1))._cpp_object
-    offset = comm.scan(n) - n
-    starts = np.array([*comm.allgather(offset), comm.allreduce(n)], dtype=np.int64)
+    sizes = np.array(comm.allgather(n), dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    offset = int(starts[comm.rank])
     links = np.asarray(graph.array, dtype=np.int64)
     link_offsets = np.asarray(graph.offsets, dtype=np.int64)
     local = (links >= offset) & (links < offset + n)
