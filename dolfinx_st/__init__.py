@@ -39,6 +39,7 @@ from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.errors import eoc, geometry_error, ideal_distance, mapping_errors
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.mapping import IdentityMapping, SlabGeometry, SpaceTimeMapping
+from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
@@ -88,6 +89,7 @@ __all__ = [
     "mesh_size",
     "oswald_average",
     "projection_study",
+    "rebalance_mesh",
     "smooth_blending_function",
     "time_slabs",
 ]

@@ -114,7 +114,8 @@ class SpaceTimeMapping:
         mesh: Affine simplicial background mesh.
         degree: Spatial geometry order :math:`q_s \ge 1`.
         time_degree: Temporal geometry order :math:`q_t \ge 1`.
-        blending: :class:`FEBlending` or :class:`SmoothBlending`.
+        blending: :class:`FEBlending` or :class:`SmoothBlending` (or ``"fe"`` /
+            ``"smooth"``, the latter with its default :math:`w_b` and :math:`s`).
         search_direction: ``"averaged"`` (:math:`P_h^\Gamma\nabla\phi_{h,i}`) or
             ``"cellwise"`` (:math:`\nabla\phi_{h,i}|_T`).
         max_distance_ratio: :math:`\alpha_0`: a node with :math:`|d\,G| > \alpha_0 h_T`
@@ -145,7 +146,7 @@ class SpaceTimeMapping:
         degree: int,
         time_degree: int,
         *,
-        blending: Blending | None = None,
+        blending: Blending | str | None = None,
         search_direction: Literal["averaged", "cellwise"] = "averaged",
         max_distance_ratio: float = 0.5,
         max_newton_iterations: int = 20,
@@ -171,6 +172,21 @@ class SpaceTimeMapping:
         self.outside_box = outside_box
         self._boundary_vertex_dofs = _boundary_vertex_dofs(self.space)
         self.time_degree = int(time_degree)
+        if isinstance(blending, str):  # "fe" / "smooth" (default width and smoothness)
+            from dolfinx_st.geometry.blending import SmoothBlending
+
+            named = {"fe": FEBlending, "smooth": SmoothBlending}
+            if blending not in named:
+                raise ValueError(
+                    f"blending must be 'fe', 'smooth', FEBlending() or SmoothBlending(w_b, s); "
+                    f"got {blending!r}"
+                )
+            blending = named[blending]()
+        if blending is not None and not callable(blending):
+            raise TypeError(
+                f"blending must be FEBlending(), SmoothBlending(w_b, s), 'fe' or 'smooth'; got "
+                f"{type(blending).__name__}"
+            )
         self.blending = FEBlending() if blending is None else blending
         self.search_direction = search_direction
         self.max_distance_ratio = float(max_distance_ratio)

@@ -378,3 +378,27 @@ def test_bad_input_raises(comm) -> None:
         SmoothBlending(0.0, 4)
     with pytest.raises(ValueError):
         SmoothBlending(0.1, 0)
+
+
+def test_blending_by_name_is_the_blending_object():
+    """``blending="fe"`` / ``"smooth"`` give the same Θ_h as the objects; others raise."""
+    from dolfinx_st.geometry.slab import TimeSlab
+
+    mesh = create_box_mesh(MPI.COMM_WORLD, (-1.0, -1.0), (1.0, 1.0), 0.5)
+
+    def phi(x, t):
+        return x[0] ** 2 + x[1] ** 2 - 0.5 + 0.1 * t
+
+    slab = TimeSlab(0.0, 0.1, 2)
+    for name, obj in (("fe", FEBlending()), ("smooth", SmoothBlending())):
+        by_name = SpaceTimeMapping(mesh, 2, 2, blending=name)
+        by_object = SpaceTimeMapping(mesh, 2, 2, blending=obj)
+        by_name.update(phi, slab)
+        by_object.update(phi, slab)
+        for a, b in zip(by_name.deformation, by_object.deformation, strict=True):
+            assert np.any(a.x.array != 0.0)
+            np.testing.assert_array_equal(a.x.array, b.x.array)
+    with pytest.raises(ValueError, match="blending must be 'fe', 'smooth'"):
+        SpaceTimeMapping(mesh, 2, 2, blending="linear")
+    with pytest.raises(TypeError, match="blending must be"):
+        SpaceTimeMapping(mesh, 2, 2, blending=0.1)
