@@ -36,8 +36,9 @@ from dolfinx_st.app.studies import geometry_study, make_blending, projection_stu
 case, k, levels, out = load_case(sys.argv[1]), int(sys.argv[2]), [int(sys.argv[3])], sys.argv[4]
 comm = MPI.COMM_WORLD
 kw = dict(comm=comm, blending=make_blending("fe"), mesh_kind=sys.argv[5])
+rebalance = sys.argv[6] == "balanced"
 info = {"geometry": geometry_study(case, k, levels, **kw),
-        "project": projection_study(case, k, levels, **kw)}
+        "project": projection_study(case, k, levels, rebalance=rebalance, **kw)}
 if comm.rank == 0:
     with open(out, "w") as f:
         json.dump(info, f)
@@ -61,8 +62,10 @@ def u(x, t):
 """
 
 
-def _run(ranks: int, case: str, k: int, level: int, mesh: str, out: Path) -> dict:
-    cmd = [sys.executable, "-c", _DRIVER, case, str(k), str(level), str(out), mesh]
+def _run(
+    ranks: int, case: str, k: int, level: int, mesh: str, out: Path, partition: str = "balanced"
+) -> dict:
+    cmd = [sys.executable, "-c", _DRIVER, case, str(k), str(level), str(out), mesh, partition]
     if ranks > 1:  # MPICH's hydra oversubscribes without an option
         cmd = [str(MPIEXEC), "-n", str(ranks), *cmd]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -101,8 +104,27 @@ def test_rank_without_active_cells_gives_the_serial_answer(tmp_path) -> None:
     case = tmp_path / "corner.py"
     case.write_text(textwrap.dedent(_CORNER))
     serial = _run(1, str(case), 2, 0, "structured", tmp_path / "r1.json")
-    parallel = _run(3, str(case), 2, 0, "structured", tmp_path / "r3.json")
+    parallel = _run(3, str(case), 2, 0, "structured", tmp_path / "r3.json", "graph")
     for study in ("geometry", "project"):
         per_rank = parallel[study]["levels"][0]["active_cell_slabs_per_rank"]
         assert len(per_rank) == 3 and 0 in per_rank, per_rank
     _compare(serial, parallel)
+
+
+def test_balanced_partition_gives_every_rank_active_cells(tmp_path) -> None:
+    """The corner domain again (level 1), with the balanced partition (``rebalance_mesh``):
+    every rank owns active cells, the time-averaged imbalance drops, and the projection's
+    numbers are still the serial ones."""
+    case = tmp_path / "corner.py"
+    case.write_text(textwrap.dedent(_CORNER))
+    serial = _run(1, str(case), 2, 1, "structured", tmp_path / "r1.json")
+    parallel = _run(3, str(case), 2, 1, "structured", tmp_path / "r3.json", "balanced")
+    row = parallel["project"]["levels"][0]
+    per_rank = row["active_cell_slabs_per_rank"]
+    balance = row["imbalance"]
+    assert balance["redistributed"] == 1.0
+    assert balance["imbalance"] < balance["imbalance_before"] / 1.5, balance
+    assert min(per_rank) > 0 and max(per_rank) <= 1.3 * sum(per_rank) / 3, per_rank
+    for key in KEYS["project"]:
+        a, b = parallel["project"]["levels"][0][key], serial["project"]["levels"][0][key]
+        assert abs(a - b) <= RTOL * abs(b), (key, a, b)

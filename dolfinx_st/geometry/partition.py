@@ -29,7 +29,7 @@ from dolfinx_st.geometry.levelset import evaluate_levelset
 __all__ = ["active_cell_samples", "rebalance_mesh"]
 
 _BINS = 4096
-_INACTIVE_WEIGHT = 0.05  # a cell outside the band still costs a little (mapping, search)
+_INACTIVE_WEIGHT = 0.05  # per cell (one sample time counts 1): outside cells cost a little
 
 
 def active_cell_samples(
@@ -149,7 +149,7 @@ def rebalance_mesh(
         return mesh, kept
     nodes = mesh.geometry.dofmaps[0][:owned]
     midpoints = mesh.geometry.x[nodes, :gdim].mean(axis=1)
-    weight = active.sum(axis=0) + _INACTIVE_WEIGHT * active.shape[0]
+    weight = active.sum(axis=0) + _INACTIVE_WEIGHT
     best = None
     for axis in range(gdim):
         owners = _strip_owners(comm, midpoints[:, axis], weight, nparts)
