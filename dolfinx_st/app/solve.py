@@ -39,14 +39,14 @@ import numpy as np
 from dolfinx_st.app import report
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
-from dolfinx_st.app.studies import LevelCallback, _add_level, collective
+from dolfinx_st.app.studies import LevelCallback, _add_level, blending_parameters, collective
 from dolfinx_st.discretisation.convection_diffusion import (
     UFL,
     ConvectionDiffusionCase,
     SpaceTimeConvectionDiffusion,
     load_dg_case,
 )
-from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
+from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
@@ -163,9 +163,7 @@ def convection_diffusion_study(
         "ranks": comm.size,
         "has_solution": case.solution is not None,
     }
-    if isinstance(blending, SmoothBlending):
-        info["wb"] = blending.width
-        info["s"] = blending.smoothness
+    info.update(blending_parameters(blending))
     info["levels"] = []
 
     def callback(info: dict[str, Any], row: dict[str, Any]) -> None:

@@ -124,6 +124,13 @@ def _add_level(
         on_level(info, row)
 
 
+def blending_parameters(blending: Blending) -> dict[str, Any]:
+    """``{"wb": w_b, "s": s}`` of a smooth blending (for a study's JSON), ``{}`` for FE."""
+    if isinstance(blending, SmoothBlending):
+        return {"wb": blending.width, "s": blending.smoothness}
+    return {}
+
+
 def make_blending(name: str, width: float = 0.1, smoothness: int = 4) -> Blending:
     """Blending object from its CLI name ``"fe"`` or ``"smooth"``."""
     if name == "fe":
@@ -183,9 +190,7 @@ def geometry_study(
         "search_direction": search_direction,
         "mesh": mesh_kind,
     }
-    if isinstance(blending, SmoothBlending):
-        info["wb"] = blending.width
-        info["s"] = blending.smoothness
+    info.update(blending_parameters(blending))
     info["levels"] = _check_previous(previous, info)
     done = {r["level"] for r in info["levels"]}
     for level in levels:
@@ -365,9 +370,7 @@ def projection_study(
         "penalty_degree": penalty_degree,
         "solver": solver,
     }
-    if isinstance(blending, SmoothBlending):
-        info["wb"] = blending.width
-        info["s"] = blending.smoothness
+    info.update(blending_parameters(blending))
     info["levels"] = _check_previous(previous, info)
     done = {r["level"] for r in info["levels"]}
     options: dict[str, Any] = {

@@ -348,17 +348,10 @@ class SpaceTimeLinearProblem:
         nt = st.num_time_dofs
         scalar = None
         blocks = A.data.reshape(-1, nt * nt)
-        for p, form in self._a.forms():
+        for _, group in itertools.groupby(self._a.evaluations(), key=lambda e: id(e[0])):
             values, weights = [], []
-            samples = None if p.steady else st.sample(p.kind, p.part, p.callables)
-            table = st.time_table(p.kind, p.part)
-            factors = np.stack([table["psi"], table["dpsi"]])  # (2, n_t, k_t + 1)
-            for j in [-1] if p.steady else st.time_points_of(p.kind, p.part):
-                if p.steady:
-                    st.prepare(p.kind, p.part, 0, p.callables, scale=1.0)
-                else:
-                    st.prepare(p.kind, p.part, j, p.callables, samples)
-                if p.pairs is None:  # not time-factorised (never steady)
+            for p, form, j in group:
+                if p.pairs is None:  # not time-factorised
                     fem.assemble_matrix(A, form)
                     continue
                 if scalar is None:
@@ -374,30 +367,21 @@ class SpaceTimeLinearProblem:
                     scalar.data[:] = 0.0
                     fem.assemble_matrix(scalar, form, coeffs=coefficients)
                     values.append(scalar.data.copy())
-                    g, f = factors[pair[1]], factors[pair[0]]  # test, trial: (n_t, k_t + 1)
-                    if p.steady:  # sum_j w_j g_j (x) f_j
-                        weights.append(np.einsum("j,jl,jm->lm", table["scale"], g, f).ravel())
-                    else:
-                        weights.append(np.outer(g[j], f[j]).ravel())
+                    weights.append(st.time_block_weights(p.kind, p.part, pair, j, 2).ravel())
             if values:
                 blocks += (np.asarray(weights).T @ np.asarray(values)).T
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0])
-        for p, form in self._L.forms():
-            samples = st.sample(p.kind, p.part, p.callables)
-            table = st.time_table(p.kind, p.part)
-            factors = np.stack([table["psi"], table["dpsi"]])
-            for j in st.time_points_of(p.kind, p.part):
-                st.prepare(p.kind, p.part, j, p.callables, samples)
-                if p.pairs is None:
-                    fem.assemble_vector(b.array, form)
-                    continue
-                coefficients = fem.pack_coefficients(form)
-                for pair in p.pairs:
-                    st.set_factors(pair, 1)
-                    vector[:] = 0.0
-                    fem.assemble_vector(vector, form, coeffs=coefficients)
-                    local += np.outer(vector, factors[pair[1]][j])
+        for p, form, j in self._L.evaluations():
+            if p.pairs is None:
+                fem.assemble_vector(b.array, form)
+                continue
+            coefficients = fem.pack_coefficients(form)
+            for pair in p.pairs:
+                st.set_factors(pair, 1)
+                vector[:] = 0.0
+                fem.assemble_vector(vector, form, coeffs=coefficients)
+                local += np.outer(vector, st.time_block_weights(p.kind, p.part, pair, j, 1))
 
     def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
         """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).

@@ -165,11 +165,10 @@ def rebalance_mesh(
     geometry_map = mesh.geometry.index_map()
     cells = geometry_map.local_to_global(nodes.ravel().astype(np.int32)).reshape(nodes.shape)
     x = np.ascontiguousarray(mesh.geometry.x[: geometry_map.size_local, :gdim])
-    owner_of_local = owners.copy()
 
     def partition(comm_, nparts_, graph, ghosting):
         # nodes of the dual graph are the local input cells, in order
-        return _destinations(comm, owner_of_local, graph, ghosting)
+        return _destinations(comm, owners, graph, ghosting)
 
     partitioner = dolfinx.mesh.create_cell_partitioner(partition, ghost_mode, 2)
     domain = mesh.ufl_domain()
@@ -214,15 +213,13 @@ def _destinations(
     for r in range(comm.size):
         neighbour_owner[remote[holder == r]] = answers[r]
     node_of_link = np.repeat(np.arange(n), np.diff(link_offsets))
-    pairs = np.unique(np.stack([node_of_link, neighbour_owner], axis=1), axis=0)
-    pairs = pairs[pairs[:, 1] != owners[pairs[:, 0]]]
-    counts = np.bincount(pairs[:, 0], minlength=n) + 1
-    dest_offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-    dest = np.empty(dest_offsets[-1], dtype=np.int32)
-    dest[dest_offsets[:-1]] = owners
-    # ghosts after the owner, in node order (pairs are sorted by node)
-    position = np.repeat(dest_offsets[:-1] + 1, counts - 1) + (
-        np.arange(pairs.shape[0]) - np.repeat(np.cumsum(counts - 1) - (counts - 1), counts - 1)
-    )
-    dest[position] = pairs[:, 1]
+    ghosts = np.unique(np.stack([node_of_link, neighbour_owner], axis=1), axis=0)
+    ghosts = ghosts[ghosts[:, 1] != owners[ghosts[:, 0]]]
+    # per node: its owner first, then its ghost ranks
+    nodes = np.concatenate([np.arange(n), ghosts[:, 0]])
+    is_ghost = np.concatenate([np.zeros(n, dtype=np.int8), np.ones(len(ghosts), dtype=np.int8)])
+    order = np.lexsort((is_ghost, nodes))
+    dest = np.concatenate([owners, ghosts[:, 1]])[order].astype(np.int32)
+    dest_offsets = np.concatenate([[0], np.cumsum(np.bincount(nodes, minlength=n))])
+    dest_offsets = dest_offsets.astype(np.int32)
     return dolfinx.graph.adjacencylist(dest, dest_offsets)._cpp_object

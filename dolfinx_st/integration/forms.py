@@ -802,22 +802,13 @@ class SpaceTimeFunctionSpace:
             for _, _, key in todo:
                 samples.pop(key, None)
             rank = next(r for r, e in enumerate(errors) if e)
+            slab = self.mapping.current_slab()
             raise ValueError(
-                f"a coefficient callable f(x, t) failed in slab [{self.t_start:g}, "
-                f"{self.t_end:g}] on rank {rank}: {errors[rank]}; check the callable for "
+                f"a coefficient callable f(x, t) failed in slab [{slab.t_start:g}, "
+                f"{slab.t_end:g}] on rank {rank}: {errors[rank]}; check the callable for "
                 "NaN/inf and its (3, n) input"
             )
         return out  # type: ignore[return-value]
-
-    @property
-    def t_start(self) -> float:
-        """Start of the current slab."""
-        return float(self.mapping.current_slab().t_start)
-
-    @property
-    def t_end(self) -> float:
-        """End of the current slab."""
-        return float(self.mapping.current_slab().t_end)
 
     def time_points_of(self, kind: str, part: int) -> range:
         """Indices ``j`` of the time points of a measure part of the current slab."""
@@ -947,6 +938,27 @@ class SpaceTimeFunctionSpace:
             strict=True,
         ):
             c.value = value
+
+    def time_block_weights(
+        self, kind: str, part: int, pair: tuple[int, int], j: int, rank: int
+    ) -> npt.NDArray[np.float64]:
+        r"""Time factors of the scalar form of ``pair`` at time point ``j`` of a part.
+
+        With :math:`f^0 = \psi`, :math:`f^1 = \partial_t\psi` (trial, ``pair[0]``) and
+        :math:`g^0, g^1` (test, ``pair[1]``): :math:`g_j \otimes f_j`, shape
+        ``(k_t + 1, k_t + 1)`` (rank 2), or :math:`g_j`, shape ``(k_t + 1,)`` (rank 1). For a
+        steady part (``j = -1``) the sum over the time points with the time weights,
+        :math:`\sum_j \omega_j\Delta t\, g_j \otimes f_j` (the form then has weight 1).
+        """
+        table = self.time_table(kind, part)
+        factors = (table["psi"], table["dpsi"])
+        g = factors[pair[1]]
+        if rank == 1:
+            return table["scale"] @ g if j < 0 else g[j]
+        f = factors[pair[0]]
+        if j < 0:
+            return np.einsum("j,jl,jm->lm", table["scale"], g, f)
+        return np.outer(g[j], f[j])
 
     def _time_dependent_constants(self) -> set[Any]:
         """Constants that change from one time point of a slab to the next."""
