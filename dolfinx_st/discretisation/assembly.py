@@ -21,7 +21,7 @@ from __future__ import annotations
 import itertools
 import time
 import warnings
-from typing import Any
+from typing import Any, Literal
 
 from mpi4py import MPI
 from petsc4py import PETSc
@@ -171,43 +171,13 @@ class PatchGhostPenalty:
         return dofs, matrices
 
 
-def _blocks_to_csr(
-    row_dofs: npt.NDArray[np.int64],
-    col_dofs: npt.NDArray[np.int64],
-    blocks: npt.NDArray[np.float64],
-    num_dofs: int,
-    nt: int,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    """CSR arrays of summed blocks sorted by (row, col), without a sort.
-
-    ``row_dofs`` are local row numbers in ``[0, num_dofs)``, ``col_dofs`` global ones,
-    ``blocks`` the time blocks, shape ``(m, nt * nt)``.
-
-    Row ``(r, j)`` holds, for each block ``(r, c)`` in column order, the entries
-    ``(c, l)``; its position follows from the block counts per row dof.
-    """
-    m = blocks.shape[0]
-    count = np.bincount(row_dofs, minlength=num_dofs)  # blocks per row dof
-    first = np.concatenate([[0], np.cumsum(count)[:-1]])  # first block of each row dof
-    within = np.arange(m) - first[row_dofs]  # block rank inside its row dof
-    width = count[row_dofs] * nt  # entries per space-time row of that row dof
-    base = first[row_dofs] * nt * nt
-    j = np.arange(nt)
-    position = (
-        base[:, None, None]
-        + j[None, :, None] * width[:, None, None]
-        + within[:, None, None] * nt
-        + j[None, None, :]
+def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> tuple:
+    """CSR arrays in PETSc's index type, the values flat and contiguous."""
+    return (
+        indptr.astype(PETSc.IntType),
+        indices.astype(PETSc.IntType),
+        np.ascontiguousarray(data, dtype=PETSc.ScalarType).ravel(),
     )
-    indices = np.empty(m * nt * nt, dtype=np.int64)
-    data = np.empty(m * nt * nt)
-    indices[position.ravel()] = np.broadcast_to(
-        col_dofs[:, None, None] * nt + j[None, None, :], (m, nt, nt)
-    ).ravel()
-    data[position.ravel()] = blocks.ravel()
-    row_width = np.repeat(count * nt, nt)
-    indptr = np.concatenate([[0], np.cumsum(row_width)])
-    return indptr, indices, data
 
 
 def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
@@ -239,6 +209,23 @@ def _add_patch_blocks(
     A.data[:] += np.bincount(entries, weights=matrices.ravel(), minlength=A.data.size)
 
 
+def _matrix_type(matrix_type: str, options: dict[str, Any]) -> str:
+    """Resolve ``"auto"``: block types where MUMPS factorises, AIJ otherwise."""
+    if matrix_type not in ("auto", "aij", "baij", "sbaij"):
+        raise ValueError(
+            f"matrix_type must be 'auto', 'aij', 'baij' or 'sbaij', got {matrix_type!r}"
+        )
+    if matrix_type != "auto":
+        return matrix_type
+    direct = options.get("ksp_type") == "preonly"
+    mumps = options.get("pc_factor_mat_solver_type") == "mumps"
+    if direct and mumps and options.get("pc_type") == "cholesky":
+        return "sbaij"
+    if direct and mumps and options.get("pc_type") == "lu":
+        return "baij"
+    return "aij"
+
+
 class SpaceTimeLinearProblem:
     r"""Assemble and solve :math:`a(u, v) + J(u, v) = L(v)` on the active dofs of a slab.
 
@@ -251,6 +238,11 @@ class SpaceTimeLinearProblem:
             None).
         petsc_options: PETSc options of the KSP (default: MUMPS LU, ``ksp_type preonly``).
         petsc_options_prefix: Options prefix (default: a unique ``dolfinx_st_problem_N_``).
+        matrix_type: PETSc type of ``A``: ``"aij"``, ``"baij"`` or ``"sbaij"`` (blocks of the
+            :math:`k_t + 1` time dofs of a spatial dof; ``"sbaij"`` keeps the blocks on and
+            above the diagonal, for a symmetric ``a``). ``"auto"``: SBAIJ for MUMPS Cholesky,
+            BAIJ for MUMPS LU, AIJ otherwise (what every preconditioner takes; converted from
+            the blocks in PETSc).
 
     Per slab: ``mapping.update(...)``, ``space.update()``, then :meth:`solve` (or
     :meth:`assemble` to inspect ``A`` and ``b``). ``A`` and ``b`` are the system on the
@@ -269,6 +261,7 @@ class SpaceTimeLinearProblem:
         petsc_options: dict[str, Any] | None = None,
         petsc_options_prefix: str | None = None,
         jit_options: dict[str, Any] | None = None,
+        matrix_type: Literal["auto", "aij", "baij", "sbaij"] = "auto",
     ):
         """Compile the forms (ffcx, once) and create the solver."""
         self.space = space
@@ -298,6 +291,7 @@ class SpaceTimeLinearProblem:
         options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
         options.update(petsc_options or {})
         self.petsc_options = options
+        self.matrix_type = _matrix_type(matrix_type, options)
         opts = PETSc.Options()
         for key, value in options.items():
             opts[f"{self.petsc_options_prefix}{key}"] = value
@@ -388,8 +382,9 @@ class SpaceTimeLinearProblem:
 
         The forms are assembled with dolfinx into its own block CSR matrix (one
         assembly per time point), the ghost penalty is added to the same blocks, ghost
-        rows are sent to their owners, and the rows and columns of the active dofs are
-        expanded into one PETSc AIJ matrix.
+        rows are sent to their owners, and the blocks of the rows and columns of the
+        active dofs become one PETSc matrix of block size :math:`k_t + 1` (type
+        :attr:`matrix_type`).
         """
         st = self.space
         comm = st.mesh.comm
@@ -440,14 +435,18 @@ class SpaceTimeLinearProblem:
         if cols.size > 1 and not np.all((np.diff(cols) > 0) | (np.diff(rows) > 0)):
             order = np.lexsort((cols, rows))
             rows, cols, data = rows[order], cols[order], data[order]
-        csr = _blocks_to_csr(row_active[rows], cols, data, n_active, nt)
         size = (n_active * nt, total * nt)
-        self.A = PETSc.Mat().createAIJ(
-            size=(size, size),
-            csr=(csr[0].astype(PETSc.IntType), csr[1].astype(PETSc.IntType), csr[2]),
-            comm=comm,
-        )
+        block_rows = row_active[rows]
+        # the time blocks as they are (sbaij: the blocks on and above the diagonal)
+        if self.matrix_type == "sbaij":
+            upper = cols >= offset + block_rows
+            block_rows, cols, data = block_rows[upper], cols[upper], data[upper]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(block_rows, minlength=n_active))])
+        create = PETSc.Mat().createSBAIJ if self.matrix_type == "sbaij" else PETSc.Mat().createBAIJ
+        self.A = create(size=(size, size), bsize=nt, csr=_petsc_csr(indptr, cols, data), comm=comm)
         self.A.assemble()
+        if self.matrix_type == "aij":
+            self.A.convert("aij")  # in place, in PETSc (what every preconditioner takes)
         self.b = self.A.createVecLeft()
         self.b.array[:] = b.array.reshape(-1, nt)[active].ravel()
         self._active_local = active

@@ -150,6 +150,8 @@ class SpaceTimeL2Projection:
         mumps_ordering: MUMPS ``ICNTL(7)`` ordering (``"auto"``: QAMD 2D, METIS 3D).
         petsc_options: PETSc options of the KSP (replace the ``solver`` preset).
         petsc_options_prefix: Options prefix of the KSP.
+        matrix_type: PETSc type of the slab matrix (``"auto"``: SBAIJ for MUMPS Cholesky,
+            AIJ otherwise; see :class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`).
     """
 
     def __init__(
@@ -173,6 +175,7 @@ class SpaceTimeL2Projection:
         mumps_ordering: str = "auto",
         petsc_options: dict[str, Any] | None = None,
         petsc_options_prefix: str | None = None,
+        matrix_type: Literal["auto", "aij", "baij", "sbaij"] = "auto",
     ):
         """Write the forms in UFL and compile them; nothing is assembled before :meth:`solve`."""
         gdim = mapping.mesh.geometry.dim
@@ -216,6 +219,7 @@ class SpaceTimeL2Projection:
             penalty=self.penalty,
             petsc_options=options,
             petsc_options_prefix=petsc_options_prefix,
+            matrix_type=matrix_type,
         )
 
         # its errors, on a rule of the error degree

@@ -214,11 +214,16 @@ def test_parallel_equals_serial(blending, deformed_penalty):
     ids=["identity", "fe", "smooth", "fe-deformed"],
 )
 def test_matrix_is_symmetric_positive_definite(captured, blending, deformed_penalty):
+    # the whole matrix (AIJ): the default SBAIJ stores one triangle, symmetric by storage
     if blending is None:
-        projection = _identity_projection(MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2)
+        projection = _identity_projection(
+            MPI.COMM_SELF, _moving_circle, 2, 0.25, 2, 2, matrix_type="aij"
+        )
     else:
         mapping = _kite_mapping(MPI.COMM_SELF, 1, blending=blending)
-        projection = SpaceTimeL2Projection(mapping, 2, 2, deformed_penalty=deformed_penalty)
+        projection = SpaceTimeL2Projection(
+            mapping, 2, 2, deformed_penalty=deformed_penalty, matrix_type="aij"
+        )
     projection.solve(KITE.solution)
     matrix = captured[-1]["A"]
     dense = _dense(matrix.duplicate(copy=True))
@@ -415,3 +420,25 @@ def test_empty_domain_gives_a_zero_result() -> None:
     assert result.error_squared == 0.0
     assert result.final_error_squared == 0.0
     assert not np.any(projection.solution)
+
+
+@pytest.mark.parametrize("matrix_type", ["aij", "baij"])
+def test_block_matrix_types_give_the_same_solution(matrix_type):
+    """The default SBAIJ (one triangle of the time blocks, MUMPS Cholesky), BAIJ (MUMPS
+    LU) and AIJ give the same u_h and errors to rounding, serially and on 2 ranks."""
+    comm = MPI.COMM_WORLD
+    results = {}
+    for kind in ("auto", matrix_type):
+        options = None
+        if kind == "baij":
+            options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
+        mapping = _kite_mapping(comm, 1, blending=FEBlending())
+        projection = SpaceTimeL2Projection(mapping, 2, 2, matrix_type=kind, petsc_options=options)
+        result = projection.solve(KITE.solution)
+        expected = {"auto": "sbaij", "aij": "aij", "baij": "baij"}[kind]
+        assert projection.problem.A.getType().endswith(expected)
+        results[kind] = (result.error_squared, projection.solution.copy())
+    (e0, u0), (e1, u1) = results["auto"], results[matrix_type]
+    assert e0 > 0.0
+    np.testing.assert_allclose(e1, e0, rtol=1e-10)
+    np.testing.assert_allclose(u1, u0, rtol=0, atol=1e-10 * np.abs(u0).max())
