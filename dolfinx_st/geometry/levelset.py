@@ -210,7 +210,7 @@ class SpaceTimeLevelSet:
 
     def linear_function(self, i: int) -> fem.Function:
         r""":math:`\phi^{lin}_i = I_h^1 \phi_{h,i}` as a P1 Function."""
-        p1 = fem.functionspace(self.space.mesh, ("Lagrange", 1))
+        p1 = self.space.linear_space
         f = fem.Function(p1, name=f"phi_lin_{i}")
         p1_dofs = np.asarray(p1.dofmap.list[: self.space.num_cells])
         f.x.array[p1_dofs.ravel()] = self.nodal_values[i][self.space.vertex_dofs].ravel()

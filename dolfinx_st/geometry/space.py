@@ -100,6 +100,11 @@ class BackgroundSpace:
         )
 
     @cached_property
+    def linear_space(self) -> fem.FunctionSpace:
+        """The P1 space of the mesh (for :math:`\phi^{lin}`), created once."""
+        return fem.functionspace(self.mesh, ("Lagrange", 1))
+
+    @cached_property
     def node_derivatives(self) -> npt.NDArray[np.float64]:
         r"""All reference derivatives of the basis at the reference nodes.
 

@@ -414,7 +414,7 @@ class SpaceTimeFunctionSpace:
         self._deformations = [
             fem.Function(mapping.space.vector_space, name=f"D_{i}") for i in range(ng)
         ]
-        p1 = fem.functionspace(mesh, ("Lagrange", 1))
+        p1 = mapping.space.linear_space
         self._phi_lin = [fem.Function(p1, name=f"phi_lin_{i}") for i in range(ng)]
 
         D = sum(c * d for c, d in zip(self._geometry_basis, self._deformations, strict=True))

@@ -124,7 +124,7 @@ def _rule_on_simplices(
         ``(n, K, nq)`` (reference-cell measure).
     """
     edges = simplices[:, :, 1:] - simplices[:, :, :1]
-    mapped = simplices[:, :, None, 0] + np.einsum("qk,nKkd->nKqd", points, edges)
+    mapped = simplices[:, :, None, 0] + np.matmul(points, edges)  # (n, K, nq, tdim)
     return mapped, (volumes / weights.sum())[:, :, None] * weights
 
 
@@ -463,7 +463,7 @@ def _interface_points(
     else:
         measure = 0.5 * np.linalg.norm(np.cross(edges[:, :, 0], edges[:, :, 1]), axis=-1)
     xi, xw = _facet_rule(tdim, degree)
-    points = padded[:, :, None, 0] + np.einsum("qj,rkjt->rkqt", xi, ref_edges)
+    points = padded[:, :, None, 0] + np.matmul(xi, ref_edges)
     weights = measure[:, :, None] * xw  # (r, K, nq)
     grad_ref = values[:, 1:] - values[:, :1]
     grad = np.einsum("rtg,rt->rg", space.inverse_jacobians[cells], grad_ref)
