@@ -101,7 +101,7 @@ class BackgroundSpace:
 
     @cached_property
     def linear_space(self) -> fem.FunctionSpace:
-        """The P1 space of the mesh (for :math:`\phi^{lin}`), created once."""
+        r"""The P1 space of the mesh (for :math:`\phi^{lin}`), created once."""
         return fem.functionspace(self.mesh, ("Lagrange", 1))
 
     @cached_property
