@@ -46,6 +46,11 @@ Constants and coefficients: the integral
 The rule is exact for the mapped integrand where it is a polynomial of the degrees asked
 for (e.g. mass matrices of undeformed cells); the fitted weights can be negative (their
 signs and sizes: :meth:`SpaceTimeFunctionSpace.weight_statistics`).
+
+Per slab and measure part the time table, the fitted weights and the samples of the
+callables (one call at all the part's time points) are computed once and shared by every
+form of the slab; a part of undeformed cells whose integrand has no time-dependent
+Constant or coefficient is assembled once, with the time weights summed into its factors.
 """
 
 from __future__ import annotations
