@@ -11,9 +11,17 @@ on the SAME background meshes: netgen's ``maxh = 0.5`` mesh refined ``i`` times,
 ``{mesh_dir}/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3); write
 them with ``ngsxfem_dg.py --export-mesh DIR``). Settings as ngsxfem's demo:
 :math:`k_s = k_t = q_s = q_t = k`, FE blending, :math:`\gamma_J = 0.05`, :math:`2^i` slabs of
-:math:`[0, 0.5]`, distance limiter :math:`0.5h` (ngsxfem's threshold). Our transfer of
-:math:`u_h^{n-1,-}` is inverse-map evaluation at the quadrature points, ngsxfem's is
-``ProjectOnUpdate`` (interpolation).
+:math:`[0, 0.5]`, distance limiter :math:`0.5h` (ngsxfem's threshold), and our
+:math:`\phi_h` by the averaged element-wise :math:`L^2` projection that NGSolve's ``Set``
+gives the demo (``--levelset projection``, default; ``interpolation`` is the paper's and
+our library default: at k = 1 its P1 domain is biased inwards and e_T is 1.8x larger).
+Our transfer of :math:`u_h^{n-1,-}` is inverse-map evaluation at the quadrature points,
+ngsxfem's is ``ProjectOnUpdate`` (interpolation).
+
+Both sides' errors are compared on rules of spatial degree 2k + 4 (ours: the solver's
+default ``error_quadrature_degree``; ngsxfem: ``e_T_accurate``, computed untimed beside the
+demo's own). The demo's default order under-integrates :math:`(u - u_h)^2`; its value is
+printed as "ngs demo" (the numbers of the issue's table).
 
 It prints per level: :math:`e_T` ours / ngsxfem and their ratio, seconds ours / ngsxfem
 (the whole level: mesh, setup, all slabs, errors) and the ratio; for more ranks the errors
@@ -80,7 +88,13 @@ def worker(args: argparse.Namespace) -> None:
     def mesh_factory(c, level):
         return load_mesh(c, Path(args.mesh_dir) / f"circle_updown_level{level}.npz")
 
-    common = dict(comm=comm, gamma=0.05, distance_limiter=0.5, mesh_factory=mesh_factory)
+    common = dict(
+        comm=comm,
+        gamma=0.05,
+        distance_limiter=0.5,
+        mesh_factory=mesh_factory,
+        levelset_approximation=args.levelset,
+    )
     convection_diffusion_study("circle_updown", args.k, [0], **common)  # warm-up (JIT)
     info = convection_diffusion_study(
         "circle_updown", args.k, args.levels, json_path=args.json, **common
@@ -108,12 +122,22 @@ def main() -> None:
     parser.add_argument("--ngs-python", default=NGS_PYTHON)
     parser.add_argument("--mesh-dir", default=MESH_DIR)
     parser.add_argument("--json", help="write all results here")
+    parser.add_argument(
+        "--levelset",
+        choices=("projection", "interpolation"),
+        default="projection",
+        help="our phi_h: projection (NGSolve's Set, as the demo; default) or interpolation",
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(
             argparse.Namespace(
-                k=args.k[0], levels=args.levels, mesh_dir=args.mesh_dir, json=args.json
+                k=args.k[0],
+                levels=args.levels,
+                mesh_dir=args.mesh_dir,
+                json=args.json,
+                levelset=args.levelset,
             )
         )
         return
@@ -157,32 +181,38 @@ def main() -> None:
                     args.mesh_dir,
                     "--json",
                     out,
+                    "--levelset",
+                    args.levelset,
                 ]
                 if ranks > 1:
                     cmd = [mpiexec_cmd, "-n", str(ranks), *cmd]
                 _run(cmd, env)
                 ours[ranks] = json.load(open(out))
             results[k] = {"ngsxfem": ngs, "ours": ours}
-            _print_table(k, ngs, ours)
+            _print_table(k, ngs, ours, args.levelset)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({str(k): v for k, v in results.items()}, f, indent=1)
 
 
-def _print_table(k: int, ngs: dict, ours: dict) -> None:
+def _print_table(k: int, ngs: dict, ours: dict, levelset: str) -> None:
     serial = ours[min(ours)]["levels"]
     ngs_levels = {r["level"]: r for r in ngs["levels"]}
-    print(f"\ncircle_updown, k = k_s = k_t = q_s = q_t = {k}, FE blending, gamma = 0.05")
     print(
-        f"{'lvl':>3} {'cells':>6} {'e_T ours':>10} {'e_T ngs':>10} {'ratio':>6}"
+        f"\ncircle_updown, k = k_s = k_t = q_s = q_t = {k}, FE blending, gamma = 0.05, our phi_h"
+        f" by {levelset}; errors on rules of degree 2k + 4 (ngs demo: ngsxfem's default order)"
+    )
+    print(
+        f"{'lvl':>3} {'cells':>6} {'e_T ours':>10} {'e_T ngs':>10} {'ratio':>6} {'ngs demo':>10}"
         f" {'e_H1 ours':>10} {'e_H1 ngs':>10} {'s ours':>7} {'s ngs':>7} {'ratio':>6}"
     )
     for r in serial:
         g = ngs_levels[r["level"]]
-        eh1 = g.get("e_H1") or float("nan")
+        e_t = g["e_T_accurate"]
+        eh1 = g.get("e_H1_accurate") or float("nan")
         print(
-            f"{r['level']:>3} {r['n_cells']:>6} {r['e_T']:10.3e} {g['e_T']:10.3e}"
-            f" {r['e_T'] / g['e_T']:6.3f} {r['e_H1']:10.3e} {eh1:10.3e}"
+            f"{r['level']:>3} {r['n_cells']:>6} {r['e_T']:10.3e} {e_t:10.3e}"
+            f" {r['e_T'] / e_t:6.3f} {g['e_T']:10.3e} {r['e_H1']:10.3e} {eh1:10.3e}"
             f" {r['wall']:7.2f} {g['seconds']['total']:7.2f}"
             f" {r['wall'] / g['seconds']['total']:6.3f}"
         )

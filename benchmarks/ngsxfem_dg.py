@@ -21,8 +21,12 @@ with the demo's own settings, for ``--k K --levels I ...``:
 
 Per level it prints e_T = ‖u(T) − u_h(T)‖_{L²(Ω_h(T))}, e_max = max over slab ends t_n of
 ‖u(t_n) − u_h(t_n^-)‖_{L²(Ω_h(t_n))}, e_H1 = ‖∇(u − u_h)‖_{L²(Q_h)} (spatial gradient,
-space-time L² over all slabs), unknowns and seconds per stage. ``--json PATH`` records
-also the mesh hierarchy; ``--export-mesh DIR`` writes each level's mesh to
+space-time L² over all slabs), unknowns and seconds per stage. The errors are integrated
+twice: with the demo's default order (timed, as the demo does) and, untimed, on rules of
+spatial order 2k + 4 (``--error-order``; ``e_T_accurate`` etc. in the JSON). The demo's
+default under-integrates (u − u_h)², a polynomial of degree 2k + 2 at leading order: at
+k = 2, level 4 it reads 3.51e-05 where orders 8, 12 and 16 all give 5.076e-05.
+``--json PATH`` records also the mesh hierarchy; ``--export-mesh DIR`` writes each level's mesh to
 ``DIR/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3), 0-based
 netgen order) so that another solver can run on the identical mesh.
 
@@ -163,6 +167,21 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
     )
     d_old = dCut(lset[BOTTOM], NEG, deformation=deform[BOTTOM], definedonelements=active, tref=0)
     d_new = dCut(lset[TOP], NEG, deformation=deform[TOP], definedonelements=active, tref=1)
+    # the same errors on rules of degree 2k + 4 (the demo's default order under-integrates
+    # (u - u_h)^2, of degree 2k + 2 at leading order: k = 2 level 4 reads 3.51e-05 there,
+    # 4.49e-05 at order 4 and 5.076e-05 at orders 8, 12 and 16)
+    error_order = args.error_order or 2 * k + 4
+    d_new_accurate = dCut(
+        lset[TOP], NEG, deformation=deform[TOP], definedonelements=active, tref=1, order=error_order
+    )
+    dQ_accurate = delta_t * dCut(
+        lset[INTERVAL],
+        NEG,
+        time_order=time_order,
+        order=error_order,
+        deformation=deform[INTERVAL],
+        definedonelements=active,
+    )
     dw = delta_t * dFacetPatch(
         definedonelements=facets, time_order=time_order, deformation=deform[INTERVAL]
     )
@@ -188,6 +207,7 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
 
     e_max = e_t = 0.0
     e_h1_sq = 0.0
+    accurate = {"e_T": 0.0, "e_max": 0.0, "e_H1_sq": 0.0}
     max_dofs = total_dofs = 0
     slab_errors = []
     for n in range(n_slabs):
@@ -221,6 +241,16 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
             diff = grad_exact - grad(gfu)
             e_h1_sq += float(Integrate(InnerProduct(diff, diff) * dQ, mesh))
         seconds["errors"] += time.perf_counter() - tic
+        # untimed: the errors on the rules of degree 2k + 4
+        untimed = time.perf_counter()
+        accurate["e_T"] = (
+            max(float(Integrate((u_exact - u_last) ** 2 * d_new_accurate, mesh)), 0.0) ** 0.5
+        )
+        accurate["e_max"] = max(accurate["e_max"], accurate["e_T"])
+        if args.h1:
+            diff = grad_exact - grad(gfu)
+            accurate["e_H1_sq"] += float(Integrate(InnerProduct(diff, diff) * dQ_accurate, mesh))
+        wall += time.perf_counter() - untimed  # not part of the demo's time
         n_free = free.NumSet()
         max_dofs = max(max_dofs, n_free)
         total_dofs += n_free
@@ -238,6 +268,10 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
         "e_T": e_t,
         "e_max": e_max,
         "e_H1": e_h1_sq**0.5 if args.h1 else None,
+        "error_order": error_order,
+        "e_T_accurate": accurate["e_T"],
+        "e_max_accurate": accurate["e_max"],
+        "e_H1_accurate": accurate["e_H1_sq"] ** 0.5 if args.h1 else None,
         "slab_end_errors": slab_errors,
         "ndofs_max_slab": int(max_dofs),
         "ndofs_all_slabs": int(total_dofs),
@@ -260,6 +294,12 @@ def main() -> None:
     parser.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
     parser.add_argument("--gamma", type=float, default=0.05)
     parser.add_argument("--time-order", type=int, default=0, help="time quadrature (0: 2k)")
+    parser.add_argument(
+        "--error-order",
+        type=int,
+        default=0,
+        help="spatial order of the accurate errors (0: 2k + 4)",
+    )
     parser.add_argument("--inverse", default="", help="ngsolve sparse inverse ('': umfpack)")
     parser.add_argument("--no-h1", dest="h1", action="store_false", help="skip e_H1")
     parser.add_argument("--threads", type=int, default=1)
@@ -271,7 +311,8 @@ def main() -> None:
     print(f"circle_updown space-time DG, k = {args.k}, ngsxfem with {args.threads} thread(s)")
     print(
         f"{'lvl':>3} {'cells':>6} {'dofs/slab':>9} {'e_T':>10} {'ref':>8} {'e_max':>10}"
-        f" {'e_H1':>10} {'mesh':>5} {'mapping':>7} {'transf':>6} {'assem':>6} {'solve':>6}"
+        f" {'e_T acc':>10} {'e_H1':>10} {'mesh':>5} {'mapping':>7} {'transf':>6}"
+        f" {'assem':>6} {'solve':>6}"
         f" {'errors':>6} {'total s':>7}"
     )
     results = []
@@ -284,7 +325,8 @@ def main() -> None:
             h1 = f"{r['e_H1']:10.3e}" if r["e_H1"] is not None else f"{'-':>10}"
             print(
                 f"{level:>3} {r['n_cells']:>6} {r['ndofs_max_slab']:>9} {r['e_T']:>10.3e} {rv}"
-                f" {r['e_max']:>10.3e} {h1} {s['mesh']:>5.2f} {s['mapping']:>7.2f}"
+                f" {r['e_max']:>10.3e} {r['e_T_accurate']:>10.3e} {h1} {s['mesh']:>5.2f}"
+                f" {s['mapping']:>7.2f}"
                 f" {s['transfer']:>6.2f} {s['assembly']:>6.2f} {s['solve']:>6.2f}"
                 f" {s['errors']:>6.2f} {s['total']:>7.2f}",
                 flush=True,

@@ -93,6 +93,13 @@ def _parser() -> argparse.ArgumentParser:
         "--limiter", type=float, default=None, help="distance limiter alpha_0 (|d G| <= a0 h)"
     )
     dg.add_argument(
+        "--levelset",
+        choices=("interpolation", "projection"),
+        default="interpolation",
+        help="phi_h by nodal interpolation (the paper's) or averaged element-wise L2 "
+        "projection (NGSolve's Set, as ngsxfem's demo)",
+    )
+    dg.add_argument(
         "--iterative",
         action="store_true",
         help="GMRES with additive Schwarz / ILU instead of the direct MUMPS LU",
@@ -148,6 +155,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         progress=not args.quiet,
         on_level=on_level,
         rebalance=args.partition == "balanced",
+        levelset_approximation=args.levelset,
     )
     if comm.rank == 0:
         last = info["levels"][-1]["seconds"] if info["levels"] else {}

@@ -243,12 +243,20 @@ def solve_row(r: dict[str, Any]) -> str:
         value = r.get(key)
         return f"{value:5.2f}" if value is not None else "  -  "
 
-    return (
+    row = (
         f"{r['level']:<6d} {r['h']:.2e} {r['n_slabs']:<6d} {r['ndofs']:<8d} "
         f"{num('e_T')}  {rate('eoc_T')} {num('e_max')}  {rate('eoc_max')} "
         f"{num('e_H1')}  {rate('eoc_H1')} {r['mass_T']: .5e} {r['mass_drift']:.2e}  "
         f"{r['wall']:.2f}"
     )
+    # fallbacks that change the result are part of the row, not only of a log
+    fallbacks = {
+        "penalty affine points": r.get("penalty_affine_points", 0),
+        "clamped nodes": r.get("clamped_nodes", 0),
+        "transfer failures": r.get("transfer_failures", 0),
+    }
+    used = [f"{name} {count}" for name, count in fallbacks.items() if count]
+    return row + (f"  [fallbacks: {', '.join(used)}]" if used else "")
 
 
 def write_json(path: str | os.PathLike, info: dict[str, Any]) -> None:

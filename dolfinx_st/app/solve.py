@@ -99,6 +99,7 @@ def convection_diffusion_study(
     mesh_factory: MeshFactory | None = None,
     on_level: LevelCallback | None = None,
     rebalance: bool = True,
+    levelset_approximation: str = "interpolation",
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
@@ -130,6 +131,9 @@ def convection_diffusion_study(
             moving domain at every time
             (:func:`~dolfinx_st.geometry.partition.rebalance_mesh`); the row records the
             time-averaged imbalance before and after (``imbalance``).
+        levelset_approximation: :math:`\phi_{h,i}` by ``"interpolation"`` (the paper's,
+            default) or ``"projection"`` (NGSolve's ``Set``, as ngsxfem's demo; see
+            :class:`~dolfinx_st.geometry.levelset.SpaceTimeLevelSet`).
 
     Returns:
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
@@ -159,6 +163,7 @@ def convection_diffusion_study(
         "blending": blending.name,
         "gamma": gamma,
         "distance_limiter": distance_limiter,
+        "levelset_approximation": levelset_approximation,
         "petsc_options": petsc_options,
         "ranks": comm.size,
         "has_solution": case.solution is not None,
@@ -188,6 +193,7 @@ def convection_diffusion_study(
                 progress,
                 mesh_factory,
                 rebalance,
+                levelset_approximation,
             ),
             f"convection-diffusion study, level {level}",
         )
@@ -208,6 +214,7 @@ def _dg_level(
     progress: bool,
     mesh_factory: MeshFactory | None,
     rebalance: bool,
+    levelset_approximation: str,
 ) -> dict[str, Any]:
     """One level of :func:`convection_diffusion_study`: its row."""
     wall = time.perf_counter()
@@ -218,7 +225,14 @@ def _dg_level(
         mesh, balance = rebalance_mesh(mesh, case.phi, 0.0, case.t_end)
     seconds["mesh"] = time.perf_counter() - wall
     tic = time.perf_counter()
-    mapping = SpaceTimeMapping(mesh, q_s, k, blending=blending, distance_limiter=distance_limiter)
+    mapping = SpaceTimeMapping(
+        mesh,
+        q_s,
+        k,
+        blending=blending,
+        distance_limiter=distance_limiter,
+        levelset_approximation=levelset_approximation,  # type: ignore[arg-type]
+    )
     solver = SpaceTimeConvectionDiffusion(
         mapping, case, k, k, gamma=gamma, petsc_options=petsc_options
     )
@@ -232,6 +246,7 @@ def _dg_level(
     ndofs = 0
     mismatch = 0.0
     failures = 0
+    affine_points = clamped = 0
     mass_0 = float("nan")
     result = None
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
@@ -248,6 +263,8 @@ def _dg_level(
         ndofs = max(ndofs, result.num_dofs)
         mismatch = max(mismatch, result.slab_end_mismatch)
         failures += result.transfer_newton_failures
+        affine_points += result.penalty_affine_points
+        clamped += result.clamped_nodes
         bar.update()
     bar.close()
     assert result is not None
@@ -270,6 +287,8 @@ def _dg_level(
         "ndofs": int(ndofs),
         "slab_end_mismatch": mismatch,
         "transfer_failures": int(failures),
+        "penalty_affine_points": int(affine_points),
+        "clamped_nodes": int(clamped),
         "ranks": comm.size,
         "imbalance": balance,
         "seconds": seconds,

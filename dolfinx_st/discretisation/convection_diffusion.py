@@ -267,6 +267,11 @@ class SlabResult:
             t_{n-1})\|_\infty` over the dofs (0 on the first slab).
         transfer_newton_failures: Quadrature points where the inverse of the previous
             mapping was not found (the cell's affine start was used there).
+        penalty_affine_points: Ghost-penalty points (all ranks, all time points) where the
+            deformed patch map :math:`\Phi_o` has no inverse and the affine pull-back was
+            used: a fallback of coarse meshes whose mapping folds, where the penalty (and
+            so :math:`u_h`) also depends on rounding, e.g. on the partition.
+        clamped_nodes: Nodes clamped by the mapping's distance limiter (all ranks).
         seconds: Wall time per stage on this rank.
     """
 
@@ -276,6 +281,8 @@ class SlabResult:
     num_dofs: int
     slab_end_mismatch: float
     transfer_newton_failures: int
+    penalty_affine_points: int
+    clamped_nodes: int
     seconds: dict[str, float]
 
 
@@ -290,6 +297,12 @@ class SpaceTimeConvectionDiffusion:
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s`, the order of
             ngsxfem's space-time DG demo; the cut-cell rule has twice this degree).
+        error_quadrature_degree: Spatial degree of the plain rule of the error functionals
+            on inside cells (default :math:`\max(q, 2k_s + 4)`; the cut cells keep the
+            fitted rule of degree :math:`2q`). :math:`(u - u_h)^2` is of degree
+            :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
+            would under-integrate it: at circle_updown k = 2 level 4 it reads
+            4.4e-05 where the converged value is 5.0e-05.
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU with
@@ -311,6 +324,7 @@ class SpaceTimeConvectionDiffusion:
         *,
         gamma: float = 0.05,
         quadrature_degree: int | None = None,
+        error_quadrature_degree: int | None = None,
         time_points: int | None = None,
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
@@ -387,9 +401,16 @@ class SpaceTimeConvectionDiffusion:
         if exact is not None:
             grad_error = st.grad(uh) - apply_derivatives(ufl.diff(exact, X))
             e = apply_derivatives(uh - exact)
-            self._functionals["error_end"] = CompiledSpaceTimeForm(st, e**2 * st.dOmega_end)
+            if error_quadrature_degree is None:
+                error_quadrature_degree = max(st.quadrature_degree, 2 * degree + 4)
+            self.error_quadrature_degree = int(error_quadrature_degree)
+            self._functionals["error_end"] = CompiledSpaceTimeForm(
+                st, e**2 * st.dOmega_end, quadrature_degree=self.error_quadrature_degree
+            )
             self._functionals["gradient_error"] = CompiledSpaceTimeForm(
-                st, ufl.inner(grad_error, grad_error) * st.dQ
+                st,
+                ufl.inner(grad_error, grad_error) * st.dQ,
+                quadrature_degree=self.error_quadrature_degree,
             )
         self._previous: dict[str, Any] | None = None
         self._previous_ready = False
@@ -512,5 +533,7 @@ class SpaceTimeConvectionDiffusion:
             num_dofs=self.problem.num_active_dofs,
             slab_end_mismatch=mismatch,
             transfer_newton_failures=failures,
+            penalty_affine_points=int(self.penalty.affine_points),
+            clamped_nodes=int(self.mapping.num_clamped_nodes),
             seconds=seconds,
         )

@@ -204,13 +204,21 @@ def _owned_interior_facets(
     facets = np.flatnonzero(counts == 2).astype(np.int32)
     first = offsets[facets]
     c1, c2 = links[first].astype(np.int32), links[first + 1].astype(np.int32)
-    # T_1 = the cell of smaller global index: the patch computation (its origin, the
-    # Newton pull-backs, and so which points fall back to the affine one) is then the
-    # same operation sequence on every partition
-    cell_map = mesh.topology.index_map(tdim)
-    global_1 = cell_map.local_to_global(c1)
-    global_2 = cell_map.local_to_global(c2)
-    swap = global_2 < global_1
+    # T_1 = the cell whose vertex opposite F comes first in lexicographic (x, y, z) order:
+    # the patch computation (its origin, the Newton pull-backs, and so which points fall
+    # back to the affine one or reach another sheet of a folded map) is then the same
+    # operation sequence on every partition. Global cell numbers are not: dolfinx numbers
+    # cells by owning rank.
+    x = mesh.geometry.x
+    nodes = mesh.geometry.dofmaps[0]
+    n1, n2 = nodes[c1], nodes[c2]
+    opposite_1 = n1[~(n1[:, :, None] == n2[:, None, :]).any(axis=2)]
+    opposite_2 = n2[~(n2[:, :, None] == n1[:, None, :]).any(axis=2)]
+    if opposite_1.shape != c1.shape or opposite_2.shape != c2.shape:
+        raise ValueError("ghost penalty: two cells share a facet but not its vertices")
+    difference = x[opposite_2] - x[opposite_1]
+    first = np.argmax(difference != 0.0, axis=1)
+    swap = difference[np.arange(difference.shape[0]), first] < 0.0
     c1[swap], c2[swap] = c2[swap], c1[swap]
     result = (facets, c1, c2)
     _INTERIOR_FACETS[mesh] = result

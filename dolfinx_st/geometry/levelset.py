@@ -7,16 +7,20 @@ from typing import cast
 
 from mpi4py import MPI
 
+import basix
 import numpy as np
 import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
 from dolfinx_st._typing import LevelSetInput, SpaceTimeCallable
+from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 
-__all__ = ["SpaceTimeCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
+__all__ = ["LEVELSET_APPROXIMATIONS", "SpaceTimeCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
+
+LEVELSET_APPROXIMATIONS = ("interpolation", "projection")
 
 
 def evaluate_levelset(
@@ -72,7 +76,15 @@ class SpaceTimeLevelSet:
 
     :math:`\phi_{h,i} \in W_h^{q_s}` is the nodal interpolant of :math:`\phi(\cdot, t_i)`
     (eq. ``eq:decomp_phi_h``); :math:`\phi^{lin}_i = I_h^1 \phi_{h,i}` holds its vertex
-    values (``def:philin``). The level set may be given as
+    values (``def:philin``). With ``approximation="projection"`` it is instead
+    :math:`P_h^\Gamma \Pi_T \phi(\cdot, t_i)`: the element-wise :math:`L^2` projection
+    onto :math:`P^{q_s}(T)` (a rule of degree :math:`2q_s + 4`), averaged at shared dofs
+    like :math:`P_h^\Gamma`. It is what NGSolve's ``Set`` gives ngsxfem's
+    ``LevelSetMeshAdaptation_Spacetime``; both are :math:`O(h^{q_s+1})`, but where
+    :math:`\phi` is convex across the interface the interpolant is biased to one side
+    (at :math:`q_s = 1` the P1 interpolant of a circle's distance function encloses
+    :math:`|\Omega| - O(h^2)`, the projection :math:`|\Omega| - O(h^4)`). The level set may
+    be given as
 
     - a callable ``phi(x, t)``, ``x`` of shape ``(3, n)``, returning ``(n,)``;
     - a dolfinx ``fem.Function`` on the background mesh (static in time), or a list/tuple of
@@ -88,6 +100,8 @@ class SpaceTimeLevelSet:
         levelset: The level set, see above.
         slab: The time slab (its ``time_degree`` is :math:`q_t`).
         time: The time Constant of a UFL level set.
+        approximation: ``"interpolation"`` (the paper's, default) or ``"projection"``
+            (callables only).
 
     Attributes:
         nodal_values: :math:`\phi_{h,i}` dof values, shape ``(q_t + 1, num_dofs)`` (ghosts
@@ -105,8 +119,22 @@ class SpaceTimeLevelSet:
         slab: TimeSlab,
         *,
         time: fem.Constant | None = None,
+        approximation: str = "interpolation",
     ):
-        """Interpolate the level set at every time node of the slab."""
+        """Interpolate (or project) the level set at every time node of the slab."""
+        if approximation not in LEVELSET_APPROXIMATIONS:
+            raise ValueError(
+                f"approximation must be 'interpolation' or 'projection', got {approximation!r}"
+            )
+        if approximation == "projection" and (
+            isinstance(levelset, list | tuple | ufl.core.expr.Expr) or not callable(levelset)
+        ):
+            raise ValueError(
+                "approximation='projection' needs the level set as a callable phi(x, t); a "
+                "Function or UFL expression is interpolated (pass a callable, or use "
+                "approximation='interpolation')"
+            )
+        self.approximation = approximation
         self.space = space
         self.levelset = levelset
         self.slab = slab
@@ -124,6 +152,8 @@ class SpaceTimeLevelSet:
             self.nodal_values = np.stack([self._from_function(f) for f in levelset])
         elif isinstance(levelset, ufl.core.expr.Expr):
             self.nodal_values = self._from_ufl(levelset, time)
+        elif approximation == "projection":
+            self.nodal_values = self._projected(cast(SpaceTimeCallable, levelset))
         else:
             self.nodal_values = np.stack(
                 [
@@ -136,6 +166,34 @@ class SpaceTimeLevelSet:
         if isinstance(levelset, list | tuple | ufl.core.expr.Expr):  # Functions are Exprs
             for i, t in enumerate(slab.time_nodes):
                 raise_if_any(comm, not np.all(np.isfinite(self.nodal_values[i])), "phi", t)
+
+    def _projected(self, levelset: SpaceTimeCallable) -> npt.NDArray[np.float64]:
+        r""":math:`P_h^\Gamma \Pi_T \phi(\cdot, t_i)` for every time node, ghosts included.
+
+        On an affine cell the :math:`L^2(T)` projection is :math:`c = M^{-1} N^T W \phi(F_T
+        \hat x_q)` with the reference mass matrix :math:`M = N^T W N` (the Jacobian cancels),
+        one matrix for all cells; the per-cell coefficients are averaged over the owned cells
+        of all ranks (sum, count and a reverse scatter).
+        """
+        space = self.space
+        rule = basix.make_quadrature(space.element.cell_type, 2 * space.degree + 4)
+        points = np.asarray(rule[0], dtype=np.float64)
+        weights = np.asarray(rule[1], dtype=np.float64)
+        basis = np.asarray(space.element.tabulate(0, points))[0, :, :, 0]  # (nq, nd)
+        projector = np.linalg.solve(basis.T @ (weights[:, None] * basis), basis.T * weights)
+        owned = space.num_owned_cells
+        physical = space.push_forward(np.arange(owned, dtype=np.int32), points)
+        flat = physical.reshape(-1, space.gdim)
+        comm = space.mesh.comm
+        per_cell = np.stack(
+            [
+                evaluate_levelset(levelset, flat, t, comm=comm).reshape(owned, -1) @ projector.T
+                for t in self.slab.time_nodes
+            ],
+            axis=2,
+        )
+        averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[:owned], per_cell)
+        return np.ascontiguousarray(averaged.T)
 
     def _from_function(self, f: fem.Function) -> npt.NDArray[np.float64]:
         """Dof values of ``f`` in :math:`W_h^{q_s}` (copied, or interpolated), ghosts included."""

@@ -24,7 +24,7 @@ from dolfinx_st.geometry.distance import (
     solve_line_polynomials,
 )
 from dolfinx_st.geometry.extension import extend_into_neighbour_layer
-from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
+from dolfinx_st.geometry.levelset import LEVELSET_APPROXIMATIONS, SpaceTimeLevelSet
 from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
@@ -133,6 +133,10 @@ class SpaceTimeMapping:
             ``"warn"`` (default, a ``UserWarning`` on every rank), ``"raise"`` (a
             ``ValueError`` on every rank) or ``"ignore"`` (domains meant to meet the box
             boundary, e.g. half-planes).
+        levelset_approximation: :math:`\phi_{h,i}` as the nodal interpolant
+            (``"interpolation"``, the paper's, default) or the averaged element-wise
+            :math:`L^2` projection (``"projection"``, NGSolve's ``Set`` as in ngsxfem; a
+            callable level set only), see :class:`SpaceTimeLevelSet`.
 
     Example:
         >>> mapping = SpaceTimeMapping(mesh, 2, 2, blending=SmoothBlending(0.1, 4))
@@ -152,8 +156,15 @@ class SpaceTimeMapping:
         max_newton_iterations: int = 20,
         distance_limiter: float | None = None,
         outside_box: Literal["warn", "raise", "ignore"] = "warn",
+        levelset_approximation: Literal["interpolation", "projection"] = "interpolation",
     ):
         """Set up the spaces; call :meth:`update` for each slab."""
+        if levelset_approximation not in LEVELSET_APPROXIMATIONS:
+            raise ValueError(
+                "levelset_approximation must be 'interpolation' or 'projection', got "
+                f"{levelset_approximation!r}"
+            )
+        self.levelset_approximation = levelset_approximation
         if int(time_degree) != time_degree or time_degree < 1:
             raise ValueError(f"time degree q_t must be an integer >= 1, got {time_degree}")
         if search_direction not in ("averaged", "cellwise"):
@@ -303,7 +314,9 @@ class SpaceTimeMapping:
         space = self.space
         timings: dict[str, float] = {}
         with _seconds("levelset") as timer:
-            phi = SpaceTimeLevelSet(space, levelset, slab, time=time)
+            phi = SpaceTimeLevelSet(
+                space, levelset, slab, time=time, approximation=self.levelset_approximation
+            )
             self._check_inside_box(phi)
         timings["levelset"] = timer.elapsed().total_seconds()
 

@@ -870,8 +870,14 @@ class SpaceTimeFunctionSpace:
         """Owned cells of a measure part of the current slab."""
         return self._require_state()["cells"][(kind, part)]
 
-    def integral(self, kind: str, part: int, integrand: Any) -> ufl.Form:
-        """The UFL form of one measure part: integrand, Jacobian, weights and measure."""
+    def integral(
+        self, kind: str, part: int, integrand: Any, *, quadrature_degree: int | None = None
+    ) -> ufl.Form:
+        """The UFL form of one measure part: integrand, Jacobian, weights and measure.
+
+        ``quadrature_degree`` replaces the degree of the plain rule on the inside parts (the
+        cut part keeps its fitted rule, of degree ``2 * self.quadrature_degree``).
+        """
         e = ufl.as_ufl(integrand)
         factor = self.jacobian * self._scale
         if kind == "interface":
@@ -885,6 +891,9 @@ class SpaceTimeFunctionSpace:
             # Theta_h = id on these cells: ffcx gets the integrand without D (cheaper kernel)
             zero = ufl.as_vector([0.0] * self.gdim)
             e = ufl.replace(e, {d: zero for d in self._deformations})
+        if part != _CUT and quadrature_degree is not None:
+            metadata = {"quadrature_degree": int(quadrature_degree), "quadrature_rule": "default"}
+            return e * ufl.Measure("dx", domain=self.mesh, metadata=metadata)(part)
         return e * self._dx[part](part)
 
     def factorise(self, ufl_form: ufl.Form, rank: int) -> tuple[ufl.Form, list | None]:
@@ -1011,15 +1020,26 @@ class CompiledSpaceTimeForm:
         *,
         jit_options=None,
         form_compiler_options=None,
+        quadrature_degree: int | None = None,
     ):
-        """JIT-compile one ufcx form per measure part."""
+        """JIT-compile one ufcx form per measure part.
+
+        ``quadrature_degree`` sets the spatial degree of the plain rule on the inside parts
+        (e.g. a higher one for an error functional); the cut part keeps the fitted rule of
+        degree ``2 * st.quadrature_degree``. Callables sampled by ``st.coefficient`` live on
+        the space's own rule, so a form with one of them cannot take another degree.
+        """
+        if quadrature_degree is not None and (
+            int(quadrature_degree) != quadrature_degree or quadrature_degree < 1
+        ):
+            raise ValueError(f"quadrature_degree must be an integer >= 1, got {quadrature_degree}")
         self.space = st
         self.rank = form.rank
         self.parts: list[_CompiledPart] = []
         comm = st.mesh.comm
         for kind, integrand in form.integrands.items():
             for part in st.parts(kind):
-                ufl_form = st.integral(kind, part, integrand)
+                ufl_form = st.integral(kind, part, integrand, quadrature_degree=quadrature_degree)
                 pairs = None
                 if self.rank > 0:
                     ufl_form, pairs = st.factorise(ufl_form, self.rank)
@@ -1033,6 +1053,17 @@ class CompiledSpaceTimeForm:
                 callables = [
                     c for c in st._callables if any(f in used for f in c.functions.values())
                 ]
+                if (
+                    callables
+                    and part != _CUT
+                    and quadrature_degree not in (None, st.quadrature_degree)
+                ):
+                    raise ValueError(
+                        "a form with a callable coefficient (st.coefficient, "
+                        "st.quadrature_coefficient) is sampled on the space's rule: build a "
+                        f"SpaceTimeFunctionSpace with quadrature_degree={quadrature_degree} "
+                        "instead of passing it to the form"
+                    )
                 steady = (
                     part == _FIXED
                     and (self.rank == 0 or pairs is not None)

@@ -95,3 +95,28 @@ def test_plot_projection(tmp_path) -> None:
     path = tmp_path / "p.png"
     report.plot_projection(_projection_info(), str(path))
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_solve_row_reports_the_fallbacks_it_used() -> None:
+    """A DG level that needed the penalty's affine pull-back or the limiter says so."""
+    row = {
+        "level": 1,
+        "h": 0.25,
+        "n_slabs": 2,
+        "ndofs": 1012,
+        "e_T": 1.4e-2,
+        "eoc_T": None,
+        "e_max": 1.4e-2,
+        "eoc_max": None,
+        "e_H1": 0.14,
+        "eoc_H1": None,
+        "mass_T": 0.1,
+        "mass_drift": 0.01,
+        "wall": 0.5,
+        "penalty_affine_points": 0,
+        "clamped_nodes": 0,
+        "transfer_failures": 0,
+    }
+    assert "fallbacks" not in report.solve_row(row)
+    text = report.solve_row({**row, "penalty_affine_points": 1192, "clamped_nodes": 2})
+    assert text.endswith("[fallbacks: penalty affine points 1192, clamped nodes 2]")

@@ -31,6 +31,7 @@ from dolfinx_st import (
 )
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
+    UFL,
     ConvectionDiffusionCase,
     SpaceTimeConvectionDiffusion,
     load_dg_case,
@@ -196,3 +197,52 @@ def test_slabs_must_be_consecutive():
     solver.step(TimeSlab(0.0, 0.125, 1))
     with pytest.raises(ValueError, match="consecutive"):
         solver.step(TimeSlab(0.25, 0.375, 1))
+
+
+def test_error_functional_is_converged_in_its_quadrature():
+    r"""e_T on the default error rule (2k_s + 4) is converged; the forms' rule (2k_s) is not.
+
+    :math:`(u - u_h)^2` is of degree :math:`2k_s + 2` at leading order, and the forms' rule
+    misses more of it the smaller the error: circle_updown, k = 2, last slab, relative
+    difference of degree 4 to degree 16: 9.6e-03 at level 2, 6.4e-02 at level 3 (at level 4
+    the forms' rule reads 4.4e-05 for 5.0e-05).
+    """
+    from dolfinx_st.app.solve import case_mesh
+    from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
+
+    comm = MPI.COMM_WORLD
+    case = load_dg_case("circle_updown")
+    mesh = case_mesh(case, comm, 3)
+    mapping = SpaceTimeMapping(mesh, 2, 2, distance_limiter=0.5)
+    solver = SpaceTimeConvectionDiffusion(mapping, case, 2, 2)
+    assert solver.error_quadrature_degree == 8
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for slab in time_slabs(case.t_end, case.num_slabs(3), 2):
+            result = solver.step(slab)
+    st = solver.space
+    e = solver.problem.u.value - case.solution(st.x, st.t, UFL)
+
+    def e_T(degree):
+        form = CompiledSpaceTimeForm(st, e**2 * st.dOmega_end, quadrature_degree=degree)
+        return np.sqrt(assemble_scalar(st, form))
+
+    reference = e_T(16)
+    assert np.sqrt(result.error_end_squared) == pytest.approx(reference, rel=1e-5)
+    assert abs(e_T(4) - reference) > 3e-2 * reference
+    assert 1e-4 < reference < 1e-3  # a real solve
+
+
+def test_error_degree_with_a_callable_raises():
+    """A callable's samples live on the space's rule: another degree would misread them."""
+    from dolfinx_st.integration.forms import CompiledSpaceTimeForm, SpaceTimeFunctionSpace
+
+    mesh = create_box_mesh(MPI.COMM_WORLD, [0.0, 0.0], [1.0, 1.0], 0.25)
+    mapping = SpaceTimeMapping(mesh, 1, 1, outside_box="ignore")
+    mapping.update(lambda x, t: x[0] - 0.4, TimeSlab(0.0, 0.1, 1))
+    st = SpaceTimeFunctionSpace(mapping, 1, 1).update()
+    f = st.coefficient(lambda x, t: x[0])
+    with pytest.raises(ValueError, match="quadrature_degree=7"):
+        CompiledSpaceTimeForm(st, f * st.dQ, quadrature_degree=7)
+    with pytest.raises(ValueError, match="integer >= 1"):
+        CompiledSpaceTimeForm(st, 1.0 * st.dQ, quadrature_degree=0)

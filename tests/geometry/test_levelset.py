@@ -307,3 +307,65 @@ def test_levelset_input_errors(comm) -> None:
     g = fem.Function(fem.functionspace(other, ("Lagrange", 2)))
     with pytest.raises(ValueError, match="background mesh"):
         SpaceTimeLevelSet(space, g, slab)
+
+
+@pytest.mark.parametrize(("dim", "qs", "qt"), [(2, 1, 1), (2, 2, 2), (2, 4, 1), (3, 2, 1)])
+def test_projection_reproduces_polynomials_of_degree_qs(comm, dim: int, qs: int, qt: int) -> None:
+    """Pi_T of a P^{q_s} polynomial is the polynomial, so the average equals the interpolant."""
+    space = BackgroundSpace(_mesh(comm, dim), qs)
+    slab = TimeSlab(0.1, 0.35, qt)
+    phi, scale = _polynomial(dim, qs, qt, seed=7 * qs + qt)
+    interpolated = SpaceTimeLevelSet(space, phi, slab)
+    projected = SpaceTimeLevelSet(space, phi, slab, approximation="projection")
+    d = np.max(np.abs(projected.nodal_values - interpolated.nodal_values), initial=0.0)
+    assert comm.allreduce(d, op=MPI.MAX) <= 1e-12 * scale
+
+
+def _p1_area(ls: SpaceTimeLevelSet, comm) -> float:
+    """|{phi_lin < 0}| at the first time node, from the exact cut of each P1 triangle."""
+    from dolfinx_st.integration.rules import negative_part_simplices
+
+    space = ls.space
+    owned = space.num_owned_cells
+    _, volumes = negative_part_simplices(ls.vertex_values[0, :owned])
+    det = np.abs(np.linalg.det(space.jacobians[:owned]))
+    return comm.allreduce(float(volumes.sum(axis=1) @ det), op=MPI.SUM)
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_projection_removes_the_interpolants_area_bias(comm, level: int) -> None:
+    """P1 domain of the circle's distance function: the interpolant of the convex r - R lies
+    above it, so {phi_lin < 0} is too small by O(h^2); the averaged projection is not biased.
+    """
+    h = 0.1 / 2**level
+    mesh = create_box_mesh(comm, [-1.0, -1.0], [1.0, 1.0], h, kind="structured")
+    space = BackgroundSpace(mesh, 1)
+    slab = TimeSlab(0.0, 0.1, 1)
+
+    def phi(x, t):
+        return np.hypot(x[0] - 0.01, x[1] + 0.02) - 0.6
+
+    areas = {
+        a: _p1_area(SpaceTimeLevelSet(space, phi, slab, approximation=a), comm)
+        for a in ("interpolation", "projection")
+    }
+    exact = np.pi * 0.6**2
+    err_interp = exact - areas["interpolation"]
+    err_proj = abs(exact - areas["projection"])
+    assert err_interp > 0.1 * h**2  # inwards, O(h^2)
+    assert err_proj < 0.1 * err_interp
+
+
+def test_projection_input_errors(comm) -> None:
+    from dolfinx import fem
+
+    space = BackgroundSpace(_mesh(comm, 2), 2)
+    slab = TimeSlab(0.0, 0.1, 2)
+    with pytest.raises(ValueError, match="'interpolation' or 'projection'"):
+        SpaceTimeLevelSet(space, lambda x, t: x[0], slab, approximation="nodal")
+    with pytest.raises(ValueError, match="needs the level set as a callable"):
+        SpaceTimeLevelSet(space, fem.Function(space.scalar_space), slab, approximation="projection")
+    with pytest.raises(ValueError, match="levelset_approximation"):
+        SpaceTimeMapping(space.mesh, 2, 2, levelset_approximation="exact")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="NaN"):
+        SpaceTimeLevelSet(space, lambda x, t: x[0] / 0.0 * 0.0, slab, approximation="projection")
