@@ -297,9 +297,9 @@ class SpaceTimeConvectionDiffusion:
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s`, the order of
             ngsxfem's space-time DG demo; the cut-cell rule has twice this degree).
-        error_quadrature_degree: Spatial degree of the plain rule of the error functionals
-            on inside cells (default :math:`\max(q, 2k_s + 4)`; the cut cells keep the
-            fitted rule of degree :math:`2q`). :math:`(u - u_h)^2` is of degree
+        error_quadrature_degree: Spatial degree of the plain rule of :math:`e_T` on inside
+            cells (default :math:`\max(q, 2k_s + 4)`; two less for :math:`e_{H^1}`; the cut
+            cells keep the fitted rule of degree :math:`2q`). :math:`(u - u_h)^2` is of degree
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.
@@ -407,10 +407,11 @@ class SpaceTimeConvectionDiffusion:
             self._functionals["error_end"] = CompiledSpaceTimeForm(
                 st, e**2 * st.dOmega_end, quadrature_degree=self.error_quadrature_degree
             )
+            # |grad(u - u_h)|^2 is of degree 2k_s at leading order: two degrees less
             self._functionals["gradient_error"] = CompiledSpaceTimeForm(
                 st,
                 ufl.inner(grad_error, grad_error) * st.dQ,
-                quadrature_degree=self.error_quadrature_degree,
+                quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
         self._previous: dict[str, Any] | None = None
         self._previous_ready = False

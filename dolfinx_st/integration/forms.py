@@ -64,6 +64,10 @@ from mpi4py import MPI
 
 import basix
 import basix.ufl
+import dolfinx
+import dolfinx.jit
+import ffcx
+import ffcx.codegeneration.jit
 import numpy as np
 import numpy.typing as npt
 import ufl
@@ -996,6 +1000,47 @@ class SpaceTimeFunctionSpace:
         )
 
 
+def _compile_forms_locally(forms, form_compiler_options, jit_options):
+    """JIT several forms by ffcx as one module (the local part of :func:`compile_forms`)."""
+    modules = ffcx.codegeneration.jit.compile_forms(
+        forms,
+        options=ffcx.get_options(form_compiler_options),
+        **dolfinx.jit.get_options(jit_options),
+    )
+    return modules
+
+
+_compile_forms_collectively = dolfinx.jit.mpi_jit_decorator(_compile_forms_locally)
+
+
+def compile_forms(
+    comm: MPI.Comm,
+    forms: list[ufl.Form],
+    *,
+    form_compiler_options: dict | None = None,
+    jit_options: dict | None = None,
+) -> list[fem.forms.CompiledForm]:
+    """Compile several UFL forms in one ffcx module (one JIT cache lookup for all).
+
+    The same as ``[fem.compile_form(comm, f) for f in forms]``, but one module: under MPI,
+    dolfinx's JIT compiles (or loads) on rank 0 before the other ranks load, so every
+    call costs a cache lookup per rank in turn (4 ms each here); the solver's 21 forms
+    took 0.1 s serially and 0.2 s on 2 ranks one by one.
+    """
+    if form_compiler_options is None:
+        form_compiler_options = {"scalar_type": dolfinx.default_scalar_type}
+    if not forms:
+        return []
+    ufcx_forms, module, code = _compile_forms_collectively(
+        comm, forms, form_compiler_options, jit_options
+    )
+    dtype = ffcx.get_options(form_compiler_options)["scalar_type"]
+    return [
+        fem.forms.CompiledForm(f, ufcx, module, code, dtype)
+        for f, ufcx in zip(forms, ufcx_forms, strict=True)
+    ]
+
+
 @dataclass
 class _CompiledPart:
     kind: str
@@ -1037,18 +1082,13 @@ class CompiledSpaceTimeForm:
         self.rank = form.rank
         self.parts: list[_CompiledPart] = []
         comm = st.mesh.comm
+        pending = []
         for kind, integrand in form.integrands.items():
             for part in st.parts(kind):
                 ufl_form = st.integral(kind, part, integrand, quadrature_degree=quadrature_degree)
                 pairs = None
                 if self.rank > 0:
                     ufl_form, pairs = st.factorise(ufl_form, self.rank)
-                compiled = fem.compile_form(
-                    comm,
-                    ufl_form,
-                    form_compiler_options=form_compiler_options,
-                    jit_options=jit_options,
-                )
                 used = set(ufl_form.coefficients())
                 callables = [
                     c for c in st._callables if any(f in used for f in c.functions.values())
@@ -1070,7 +1110,15 @@ class CompiledSpaceTimeForm:
                     and not callables
                     and not (set(ufl_form.constants()) & st._time_dependent_constants())
                 )
-                self.parts.append(_CompiledPart(kind, part, compiled, callables, pairs, steady))
+                pending.append((kind, part, ufl_form, callables, pairs, steady))
+        compiled = compile_forms(
+            comm,
+            [p[2] for p in pending],
+            form_compiler_options=form_compiler_options,
+            jit_options=jit_options,
+        )
+        for (kind, part, _, callables, pairs, steady), c in zip(pending, compiled, strict=True):
+            self.parts.append(_CompiledPart(kind, part, c, callables, pairs, steady))
 
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""
