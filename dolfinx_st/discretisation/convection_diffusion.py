@@ -272,7 +272,8 @@ class SlabResult:
             used: a fallback of coarse meshes whose mapping folds, where the penalty (and
             so :math:`u_h`) also depends on rounding, e.g. on the partition.
         clamped_nodes: Nodes clamped by the mapping's distance limiter (all ranks).
-        seconds: Wall time per stage on this rank.
+        seconds: Wall time per stage on this rank (``transfer``: the values of
+            :math:`u_h^{n-1,-}` at the start quadrature points, taken out of ``assembly``).
     """
 
     error_end_squared: float
@@ -417,6 +418,7 @@ class SpaceTimeConvectionDiffusion:
         self._previous_ready = False
         self._last_end: float | None = None
         self.transfer_failures = 0
+        self._transfer_seconds = 0.0
 
     @property
     def solution(self):
@@ -425,6 +427,14 @@ class SpaceTimeConvectionDiffusion:
 
     def _previous_values(self, cells, reference_points, physical_points, t):
         """:math:`u_h^{n-1,-}` (or :math:`u_0`) at the start quadrature points ``(n, q)``."""
+        tic = time.perf_counter()
+        try:
+            return self._upwind_values(cells, reference_points, physical_points, t)
+        finally:
+            self._transfer_seconds += time.perf_counter() - tic
+
+    def _upwind_values(self, cells, reference_points, physical_points, t):
+        """The work of :meth:`_previous_values` (timed there as the transfer)."""
         if self._previous is None:
             x = np.zeros((3, physical_points.shape[0] * physical_points.shape[1]))
             x[: physical_points.shape[2]] = physical_points.reshape(-1, physical_points.shape[2]).T
@@ -519,8 +529,12 @@ class SpaceTimeConvectionDiffusion:
                 f"the domain is empty on the slab [{slab.t_start}, {slab.t_end}]: phi > 0 at "
                 "every vertex; check the level set and the box"
             )
+        self._transfer_seconds = 0.0
         self.problem.solve()
         seconds.update(self.problem.seconds)
+        # the transfer of u_h^{n-1,-} (u_0 on the first slab) runs inside the assembly
+        seconds["transfer"] = self._transfer_seconds
+        seconds["assembly"] = seconds.get("assembly", 0.0) - self._transfer_seconds
         self._previous_ready = True
         self._last_end = float(slab.t_end)
         tic = time.perf_counter()
