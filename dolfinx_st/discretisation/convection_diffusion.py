@@ -460,9 +460,9 @@ class SpaceTimeConvectionDiffusion:
         v0 = gspace.cell_vertices[cell_of, 0]
         jac = gspace.jacobians[cell_of]
         xi0 = np.tile(reference_points, (n, 1))
-        moved = np.any(dofs_d != 0.0, axis=(1, 2)) | np.any(
-            prev["current"][gspace.cell_dofs[cell_of]] != 0.0, axis=(1, 2)
-        )
+        # where the two maps coincide on the cell (smooth blending everywhere, FE blending
+        # away from the interface) the preimage is the reference point itself
+        moved = np.any(dofs_d != prev["current"][gspace.cell_dofs[cell_of]], axis=(1, 2))
         xi = xi0.copy()
         if np.any(moved):
             idx = np.flatnonzero(moved)
