@@ -37,10 +37,12 @@ from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_m
 from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
+    FormFactory,
     SpaceTimeForm,
     SpaceTimeFunction,
     SpaceTimeFunctionSpace,
     _time_basis,
+    compile_forms,
 )
 
 __all__ = ["PatchGhostPenalty", "SpaceTimeLinearProblem"]
@@ -282,11 +284,13 @@ class SpaceTimeLinearProblem:
         pattern = zero * ufl.inner(u_, v_) * ufl.dx(1) + zero * ufl.inner(
             ufl.avg(u_), ufl.avg(v_)
         ) * ufl.dS(2)
-        self._pattern = fem.compile_form(mesh.comm, pattern, jit_options=jit_options)
         S = space.scalar_space
         w_, z_ = ufl.TrialFunction(S), ufl.TestFunction(S)
         scalar_pattern = zero * w_ * z_ * ufl.dx(1) + zero * ufl.avg(w_) * ufl.avg(z_) * ufl.dS(2)
-        self._scalar_pattern = fem.compile_form(mesh.comm, scalar_pattern, jit_options=jit_options)
+        self._pattern, self._scalar_pattern = (
+            FormFactory(c)
+            for c in compile_forms(mesh.comm, [pattern, scalar_pattern], jit_options=jit_options)
+        )
         self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
         options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
         options.update(petsc_options or {})
@@ -311,23 +315,15 @@ class SpaceTimeLinearProblem:
                 obj.destroy()
         self.A = self.b = self.x = None
 
-    def _pattern_form(self, compiled: Any = None) -> fem.Form:
+    def _pattern_form(self, factory: FormFactory | None = None) -> fem.Form:
         st = self.space
-        compiled = self._pattern if compiled is None else compiled
         mesh = st.mesh
-        cells = st.active_cells()
-        subdomains: dict[Any, list] = {fem.IntegralType.cell: [(1, cells)]}
         facets = self.penalty.facets() if self.penalty is not None else np.zeros(0, np.int32)
         mesh.topology.create_connectivity(mesh.topology.dim - 1, mesh.topology.dim)
         domains = fem.compute_integration_domains(
             fem.IntegralType.interior_facet, mesh.topology, facets
         )
-        subdomains[fem.IntegralType.interior_facet] = [(2, domains)]
-        ufl_form = compiled.ufl_form
-        spaces = [arg.ufl_function_space() for arg in ufl_form.arguments()]
-        return fem.create_form(
-            compiled, spaces, mesh, subdomains, {}, {c: c for c in ufl_form.constants()}
-        )
+        return (factory or self._pattern)(mesh, {1: st.active_cells()}, {2: domains})
 
     def _assemble_forms(self, A: dolfinx.la.MatrixCSR, b: Any) -> None:
         r"""Assemble a and L into the block matrix ``A`` and the block vector ``b``.

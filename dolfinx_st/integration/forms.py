@@ -57,7 +57,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from mpi4py import MPI
@@ -1041,6 +1041,65 @@ def compile_forms(
     ]
 
 
+class FormFactory:
+    """Dolfinx Forms of one compiled form on changing integration entities.
+
+    ``fem.create_form`` finds the coefficients and constants by traversing the whole UFL
+    expression at every call (0.15 s of 368 calls in a circle_updown k = 2, level 4 run);
+    here they are found once, because they are the form's own dolfinx Functions and
+    Constants. Only the cells (and interior facets) change from slab to slab.
+
+    Args:
+        compiled: From :func:`compile_forms` (coefficients: dolfinx Functions).
+    """
+
+    def __init__(self, compiled: fem.forms.CompiledForm):
+        """Collect the C++ objects of the coefficients, constants and spaces once."""
+        ufl_form = compiled.ufl_form
+        ufcx = compiled.ufcx_form
+        original = ufl.algorithms.extract_coefficients(ufl_form)
+        self.compiled = compiled
+        self._coefficients = {
+            f"w{c}": original[ufcx.original_coefficient_positions[c]]._cpp_object
+            for c in range(ufcx.num_coefficients)
+        }
+        self._constants = {
+            f"c{i}": c._cpp_object
+            for i, c in enumerate(ufl.algorithms.analysis.extract_constants(ufl_form))
+        }
+        self._spaces = [a.ufl_function_space()._cpp_object for a in ufl_form.arguments()]
+        module = compiled.module
+        self._address = module.ffi.cast("uintptr_t", module.ffi.addressof(ufcx))
+        self._creator = fem.forms.form_cpp_creator(compiled.dtype)
+
+    def __call__(
+        self,
+        mesh: Any,
+        cells: dict[int, npt.NDArray[np.int32]],
+        facets: dict[int, npt.NDArray[np.int32]] | None = None,
+    ) -> fem.Form:
+        """The Form on the given integration entities.
+
+        Args:
+            mesh: The mesh of the form.
+            cells: Subdomain id -> local cells.
+            facets: Subdomain id -> ``compute_integration_domains`` data of interior facets.
+        """
+        subdomains: dict[Any, list] = {fem.IntegralType.cell: sorted(cells.items())}
+        if facets:
+            subdomains[fem.IntegralType.interior_facet] = sorted(facets.items())
+        cpp = self._creator(
+            self._address,
+            self._spaces,
+            self._coefficients,
+            self._constants,
+            subdomains,
+            [],
+            mesh._cpp_object,
+        )
+        return fem.Form(cpp, self.compiled.ufcx_form, self.compiled.code)
+
+
 @dataclass
 class _CompiledPart:
     kind: str
@@ -1053,6 +1112,11 @@ class _CompiledPart:
     # the same at every time point but for the time weight and factors (undeformed cells,
     # no coefficient or Constant that changes with t): assembled once per slab
     steady: bool = False
+    factory: FormFactory = field(init=False)
+
+    def __post_init__(self) -> None:
+        """One :class:`FormFactory` per part."""
+        self.factory = FormFactory(self.compiled)
 
 
 class CompiledSpaceTimeForm:
@@ -1123,23 +1187,7 @@ class CompiledSpaceTimeForm:
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""
         st = self.space
-        out = []
-        for p in self.parts:
-            ufl_form = p.compiled.ufl_form
-            spaces = [a.ufl_function_space() for a in ufl_form.arguments()]
-            coefficients = {c: c for c in ufl_form.coefficients()}
-            constants = {c: c for c in ufl_form.constants()}
-            cells = st.cells_of(p.kind, p.part)
-            form = fem.create_form(
-                p.compiled,
-                spaces,
-                st.mesh,
-                {fem.IntegralType.cell: [(p.part, cells)]},
-                coefficients,
-                constants,
-            )
-            out.append((p, form))
-        return out
+        return [(p, p.factory(st.mesh, {p.part: st.cells_of(p.kind, p.part)})) for p in self.parts]
 
     def evaluations(self) -> Iterator[tuple[_CompiledPart, fem.Form, int]]:
         """Every ``(part, Form, j)`` to assemble, the data of time point ``j`` set.
