@@ -429,7 +429,9 @@ class SpaceTimeLinearProblem:
         # rows are sorted; columns within a row are sorted by local index, which is the
         # order of the active numbers except for ghost columns (parallel): sort only then
         if cols.size > 1 and not np.all((np.diff(cols) > 0) | (np.diff(rows) > 0)):
-            order = np.lexsort((cols, rows))
+            # rows sorted, each row's owned columns sorted, its ghost columns behind them:
+            # timsort (numpy's stable sort) runs through the sorted runs in linear time
+            order = np.argsort(rows * max(total, 1) + cols, kind="stable")
             rows, cols, data = rows[order], cols[order], data[order]
         size = (n_active * nt, total * nt)
         block_rows = row_active[rows]
