@@ -161,3 +161,20 @@ def test_projection_study_streams_and_takes_degrees(comm) -> None:
     other = projection_study(case, 1, [0], comm=comm, penalty_degree=2, error_degree=2)
     assert other["penalty_degree"] == 2
     assert other["levels"][0]["err_Q"] != info["levels"][0]["err_Q"]
+
+
+@pytest.mark.skip_in_parallel
+def test_cli_solve_levelset_projection(tmp_path) -> None:
+    """``dolfinx-st solve --levelset projection``: the study records it, and at k = 1 the
+    unbiased P1 domain gives the smaller e_T (circle_updown level 2, measured 0.130 against
+    0.196 with the interpolant, whose P1 disc is too small by O(h^2))."""
+    rows = {}
+    for approximation in ("interpolation", "projection"):
+        path = tmp_path / f"{approximation}.json"
+        args = ["solve", "--case", "circle_updown", "--k", "1", "--levels", "2"]
+        args += ["--limiter", "0.5", "--quiet", "--levelset", approximation, "--json", str(path)]
+        assert cli.main(args) == 0
+        info = json.loads(path.read_text())
+        assert info["levelset_approximation"] == approximation
+        rows[approximation] = info["levels"][0]
+    assert rows["projection"]["e_T"] < 0.8 * rows["interpolation"]["e_T"]
