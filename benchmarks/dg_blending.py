@@ -3,7 +3,8 @@ r"""Smooth against FE blending in the space-time DG solver: accuracy, time, the 
 FE blending makes :math:`\Theta_h` jump across slab boundaries, so :math:`u_h^{n-1,-}` is
 transferred from :math:`\Theta_h^{n-1}(\cdot, t_{n-1})` to :math:`\Theta_h^n(\cdot, t_{n-1})`
 (inverse-map evaluation at the quadrature points); with smooth blending the slab-end meshes
-coincide, the Newton of the transfer stops at its start, and only the evaluation is left.
+coincide, the transfer skips its Newton (the preimage is the reference point), and only
+the evaluation is left.
 For each blending and level this prints e_T, e_max, e_H1, the largest slab-end mismatch
 :math:`\|\Theta_h^{n-1}(\cdot, t_{n-1}) - \Theta_h^n(\cdot, t_{n-1})\|_\infty`, the seconds
 of the transfer and of the whole level (one run, the blendings one after the other).

@@ -18,9 +18,10 @@ our library default: at k = 1 its P1 domain is biased inwards and e_T is 1.8x la
 Our transfer of :math:`u_h^{n-1,-}` is inverse-map evaluation at the quadrature points,
 ngsxfem's is ``ProjectOnUpdate`` (interpolation).
 
-Both sides' errors are compared on rules of spatial degree 2k + 4 (ours: the solver's
-default ``error_quadrature_degree``; ngsxfem: ``e_T_accurate``, computed untimed beside the
-demo's own). The demo's default order under-integrates :math:`(u - u_h)^2`; its value is
+Both sides' errors are compared on accurate rules: ours of spatial degree 2k + 4 on inside
+cells (the solver's default ``error_quadrature_degree``) and the fitted rule of degree 4k
+on cut cells; ngsxfem's of order 2k + 4 everywhere (``e_T_accurate``, computed untimed
+beside the demo's own). The demo's default order under-integrates :math:`(u - u_h)^2`; its value is
 printed as "ngs demo" (the numbers of the issue's table).
 
 It prints per level: :math:`e_T` ours / ngsxfem and their ratio, seconds ours / ngsxfem
@@ -200,7 +201,7 @@ def _print_table(k: int, ngs: dict, ours: dict, levelset: str) -> None:
     ngs_levels = {r["level"]: r for r in ngs["levels"]}
     print(
         f"\ncircle_updown, k = k_s = k_t = q_s = q_t = {k}, FE blending, gamma = 0.05, our phi_h"
-        f" by {levelset}; errors on rules of degree 2k + 4 (ngs demo: ngsxfem's default order)"
+        f" by {levelset}; accurate error rules (ngs demo: ngsxfem's default order)"
     )
     print(
         f"{'lvl':>3} {'cells':>6} {'e_T ours':>10} {'e_T ngs':>10} {'ratio':>6} {'ngs demo':>10}"

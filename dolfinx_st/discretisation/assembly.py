@@ -119,6 +119,8 @@ class PatchGhostPenalty:
         slab = mapping.current_slab()
         pairs = self.facet_pairs()
         comm = mapping.mesh.comm
+        self.affine_points = 0
+        self.max_residual = 0.0
         if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
             return None
         g, gw = gauss_legendre(self.time_points)

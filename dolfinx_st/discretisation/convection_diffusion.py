@@ -271,7 +271,8 @@ class SlabResult:
             deformed patch map :math:`\Phi_o` has no inverse and the affine pull-back was
             used: a fallback of coarse meshes whose mapping folds, where the penalty (and
             so :math:`u_h`) also depends on rounding, e.g. on the partition.
-        clamped_nodes: Nodes clamped by the mapping's distance limiter (all ranks).
+        clamped_nodes: Nodes clamped by the mapping's distance limiter in this slab (all
+            ranks; a study sums them over the slabs).
         seconds: Wall time per stage on this rank (``transfer``: the values of
             :math:`u_h^{n-1,-}` at the start quadrature points, taken out of ``assembly``).
     """
@@ -396,6 +397,13 @@ class SpaceTimeConvectionDiffusion:
             petsc_options_prefix=petsc_options_prefix,
         )
         uh = self.problem.u.value
+        if error_quadrature_degree is not None and (
+            int(error_quadrature_degree) != error_quadrature_degree or error_quadrature_degree < 1
+        ):
+            raise ValueError(
+                f"error_quadrature_degree must be an integer >= 1, got {error_quadrature_degree}"
+            )
+        self.error_quadrature_degree: int | None = None
         self._functionals: dict[str, CompiledSpaceTimeForm] = {
             "mass_end": CompiledSpaceTimeForm(st, uh * st.dOmega_end)
         }

@@ -214,8 +214,12 @@ def _owned_interior_facets(
     n1, n2 = nodes[c1], nodes[c2]
     opposite_1 = n1[~(n1[:, :, None] == n2[:, None, :]).any(axis=2)]
     opposite_2 = n2[~(n2[:, :, None] == n1[:, None, :]).any(axis=2)]
-    if opposite_1.shape != c1.shape or opposite_2.shape != c2.shape:
-        raise ValueError("ghost penalty: two cells share a facet but not its vertices")
+    bad = opposite_1.shape != c1.shape or opposite_2.shape != c2.shape
+    if mesh.comm.allreduce(int(bad), op=MPI.MAX):
+        raise ValueError(
+            "ghost penalty: two cells share a facet but not its vertices (the penalty "
+            "needs an affine simplex mesh with P1 geometry)"
+        )
     difference = x[opposite_2] - x[opposite_1]
     first = np.argmax(difference != 0.0, axis=1)
     swap = difference[np.arange(difference.shape[0]), first] < 0.0

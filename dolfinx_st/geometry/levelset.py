@@ -79,12 +79,15 @@ class SpaceTimeLevelSet:
     values (``def:philin``). With ``approximation="projection"`` it is instead
     :math:`P_h^\Gamma \Pi_T \phi(\cdot, t_i)`: the element-wise :math:`L^2` projection
     onto :math:`P^{q_s}(T)` (a rule of degree :math:`2q_s + 4`), averaged at shared dofs
-    like :math:`P_h^\Gamma`. It is what NGSolve's ``Set`` gives ngsxfem's
-    ``LevelSetMeshAdaptation_Spacetime``; both are :math:`O(h^{q_s+1})`, but where
-    :math:`\phi` is convex across the interface the interpolant is biased to one side
-    (at :math:`q_s = 1` the P1 interpolant of a circle's distance function encloses
-    :math:`|\Omega| - O(h^2)`, the projection :math:`|\Omega| - O(h^4)`). The level set may
-    be given as
+    like :math:`P_h^\Gamma` (nodal values; NGSolve's ``Set``, which ngsxfem's
+    ``LevelSetMeshAdaptation_Spacetime`` uses, averages hierarchical coefficients: the same
+    function at :math:`q_s = 1`, a higher-order difference above). Both are
+    :math:`O(h^{q_s+1})`, but where :math:`\phi` is convex across the interface the
+    interpolant is biased to one side: at :math:`q_s = 1` the P1 interpolant of a circle's
+    distance function encloses :math:`|\Omega| - c h^2` (measured :math:`c \approx 0.52`),
+    the projection has no such bias (:math:`|c| \approx 0.005`). Its sums over the cells
+    of a dof depend on the partition at rounding level, as the averages of the mapping do.
+    The level set may be given as
 
     - a callable ``phi(x, t)``, ``x`` of shape ``(3, n)``, returning ``(n,)``;
     - a dolfinx ``fem.Function`` on the background mesh (static in time), or a list/tuple of
@@ -187,7 +190,8 @@ class SpaceTimeLevelSet:
         comm = space.mesh.comm
         per_cell = np.stack(
             [
-                evaluate_levelset(levelset, flat, t, comm=comm).reshape(owned, -1) @ projector.T
+                evaluate_levelset(levelset, flat, t, comm=comm).reshape(owned, points.shape[0])
+                @ projector.T
                 for t in self.slab.time_nodes
             ],
             axis=2,

@@ -369,3 +369,38 @@ def test_projection_input_errors(comm) -> None:
         SpaceTimeMapping(space.mesh, 2, 2, levelset_approximation="exact")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="NaN"):
         SpaceTimeLevelSet(space, lambda x, t: x[0] / 0.0 * 0.0, slab, approximation="projection")
+
+
+def test_projection_with_a_rank_that_owns_no_cells(comm) -> None:
+    """Every cell on rank 0: the other ranks take part in the collective calls with no
+    cells, and the projection of a P^2 level set is still its interpolant."""
+    import basix.ufl
+    import dolfinx
+
+    if comm.size == 1:
+        pytest.skip("needs several ranks")
+    if comm.rank == 0:
+        x = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+        cells = np.array([[0, 1, 2], [1, 3, 2]], dtype=np.int64)
+    else:
+        x = np.zeros((0, 2))
+        cells = np.zeros((0, 3), dtype=np.int64)
+
+    def to_rank_0(comm_, nparts, graph, ghosting):
+        return dolfinx.graph.adjacencylist(np.zeros((graph.num_nodes, 1), np.int32))._cpp_object
+
+    partitioner = dolfinx.mesh.create_cell_partitioner(to_rank_0, dolfinx.mesh.GhostMode.none, 2)
+    element = basix.ufl.element("Lagrange", "triangle", 1, shape=(2,))
+    mesh = dolfinx.mesh.create_mesh(comm, cells, element, x, partitioner=partitioner)
+    space = BackgroundSpace(mesh, 2)
+    assert comm.allreduce(space.num_owned_cells, op=MPI.SUM) == 2
+    assert (space.num_owned_cells == 0) == (comm.rank != 0)
+    slab = TimeSlab(0.0, 0.1, 1)
+
+    def phi(x, t):
+        return x[0] ** 2 + x[1] - 0.5 + t
+
+    projected = SpaceTimeLevelSet(space, phi, slab, approximation="projection")
+    interpolated = SpaceTimeLevelSet(space, phi, slab)
+    d = np.max(np.abs(projected.nodal_values - interpolated.nodal_values), initial=0.0)
+    assert comm.allreduce(d, op=MPI.MAX) <= 1e-12
