@@ -114,6 +114,27 @@ class PatchGhostPenalty:
             ``(dofs, matrices)``: local spatial dofs ``(n, 2 nd)`` of each patch and its
             matrix ``(n, 2 nd, 2 nd, nt, nt)``, or None where no rank has a facet.
         """
+        factored = self.factored_blocks()
+        if factored is None:
+            return None
+        dofs, spatial, time_factors = factored
+        return dofs, np.tensordot(spatial, time_factors, axes=1)
+
+    def factored_blocks(
+        self,
+    ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], npt.NDArray[np.float64]] | None:
+        r"""The patch matrices as a sum over the penalty's time points (collective).
+
+        :math:`A_F = \sum_q S_{F,q} \otimes T_q` with the spatial matrix :math:`S_{F,q}` of
+        the patch deformed to :math:`t_q` (scaled by :math:`\gamma_J (1 + \Delta t/h)
+        h^{-2p}`) and :math:`T_q = \omega_q \Delta t\, \psi(\tau_q)\psi(\tau_q)^T`; the
+        undeformed patch has one term, :math:`T = \sum_q T_q`.
+
+        Returns:
+            ``(dofs, spatial, time_factors)``: dofs ``(n, 2 nd)``, :math:`S` of shape
+            ``(n, 2 nd, 2 nd, Q)`` and :math:`T` of shape ``(Q, nt, nt)``; None where no rank
+            has a facet.
+        """
         st = self.space
         mapping = st.mapping
         slab = mapping.current_slab()
@@ -132,10 +153,11 @@ class PatchGhostPenalty:
             options["penalty_degree"] = self.penalty_degree
         affine = 0
         max_residual = 0.0
+        time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
         if self.deformed:
             deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
             geometry_basis = slab.basis(g)
-            spatial = []
+            spatial = np.empty((pairs.shape[0], 2 * element.dim, 2 * element.dim, g.size))
             for q in range(g.size):
                 d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
                 m = patch_penalty_matrices(
@@ -149,17 +171,16 @@ class PatchGhostPenalty:
                 # the counts of the result are global (collective call)
                 affine += int(getattr(m, "failed_points", 0))
                 max_residual = max(max_residual, float(getattr(m, "max_residual_over_h", 0.0)))
-                spatial.append(np.asarray(m))
-            time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
-            matrices = np.tensordot(np.stack(spatial, axis=-1), time_factors, axes=1)
+                spatial[..., q] = m
         else:
             m = np.asarray(patch_penalty_matrices(element, mapping.space, pairs, **options))
-            matrices = np.multiply.outer(m, np.einsum("q,jq,lq->jl", gw, psi, psi))
+            spatial = m[..., None]
+            time_factors = time_factors.sum(axis=0, keepdims=True)
         h = np.max(mapping.space.cell_diameters[pairs], axis=1)
         scale = self.gamma * h ** (-2.0 * self.h_power)
         if self.dt_over_h_factor:
             scale = scale * (1.0 + slab.dt / h)
-        matrices *= scale[:, None, None, None, None]
+        spatial *= scale[:, None, None, None]
         dofs = np.concatenate(
             [st.space.cell_dofs[pairs[:, 0]], st.space.cell_dofs[pairs[:, 1]]], axis=1
         )
@@ -172,7 +193,7 @@ class PatchGhostPenalty:
                 f"{self.max_residual:.2e} h); the affine pull-back was used there",
                 stacklevel=2,
             )
-        return dofs, matrices
+        return dofs, spatial, time_factors
 
 
 def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> tuple:
@@ -198,19 +219,38 @@ def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArr
 
 
 def _add_patch_blocks(
-    A: dolfinx.la.MatrixCSR, row_map: Any, dofs: npt.NDArray, matrices: npt.NDArray
+    A: dolfinx.la.MatrixCSR,
+    row_map: Any,
+    dofs: npt.NDArray,
+    spatial: npt.NDArray,
+    time_factors: npt.NDArray,
 ) -> None:
-    """Add patch matrices ``(n, L, L, nt, nt)`` on local dofs ``(n, L)`` into ``A``."""
+    r"""Add :math:`\sum_q S_{F,q} \otimes T_q` (see ``factored_blocks``) into ``A``.
+
+    The spatial entries are summed into the blocks of ``A`` per time point (one
+    ``bincount`` of the ``n (2 nd)^2`` entries each), and only then multiplied by the time
+    factors: the ``(n, 2 nd, 2 nd, nt, nt)`` matrices are never formed (126 MB per slab of
+    the kite at k = 4, level 3).
+    """
     n, L = dofs.shape
-    nt = matrices.shape[-1]
+    nq = time_factors.shape[0]
+    nt2 = time_factors.shape[1] * time_factors.shape[2]
     col_map = A.index_map(1)
     local_cols = col_map.global_to_local(row_map.local_to_global(dofs.ravel().astype(np.int32)))
     rows = np.repeat(dofs, L, axis=1).ravel()
     cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
     position = _block_positions(A, rows, cols)
-    # summed by bincount over the flat entries (repeated positions: np.add.at is slower)
-    entries = (position[:, None] * (nt * nt) + np.arange(nt * nt)).ravel()
-    A.data[:] += np.bincount(entries, weights=matrices.ravel(), minlength=A.data.size)
+    blocks = A.data.reshape(-1, nt2)
+    touched = np.flatnonzero(np.bincount(position, minlength=blocks.shape[0]))
+    flat = spatial.reshape(-1, nq)
+    summed = np.stack(
+        [
+            np.bincount(position, weights=flat[:, q], minlength=blocks.shape[0])[touched]
+            for q in range(nq)
+        ],
+        axis=1,
+    )
+    blocks[touched] += summed @ time_factors.reshape(nq, nt2)
 
 
 def _matrix_type(matrix_type: str, options: dict[str, Any]) -> str:
@@ -400,9 +440,9 @@ class SpaceTimeLinearProblem:
         seconds["assembly"] = time.perf_counter() - tic
         tic = time.perf_counter()
         if self.penalty is not None:
-            blocks = self.penalty.blocks()
-            if blocks is not None:
-                _add_patch_blocks(A, imap, *blocks)
+            factored = self.penalty.factored_blocks()
+            if factored is not None:
+                _add_patch_blocks(A, imap, *factored)
         seconds["ghost_penalty"] = time.perf_counter() - tic
         tic = time.perf_counter()
         A.scatter_reverse()
