@@ -31,8 +31,9 @@ quadrature point :math:`y = \Theta_h^n(\hat x_q, t_{n-1})` of :math:`\Omega_h^n(
 through the inverse of the previous mapping :math:`\Theta_h^{n-1}(\cdot, t_{n-1})` on the
 same cell (Newton in reference coordinates, the cell's polynomial extension where
 :math:`y` lies just outside it): exact at the quadrature points, no projection error.
-With smooth blending the two mappings coincide at :math:`t_{n-1}` and the Newton stops
-at its start; with FE blending they differ on the cut cells and their neighbours.
+Wherever the two mappings coincide on a cell the preimage is the reference point and no
+Newton runs: on every cell with smooth blending, away from the interface with FE blending
+(they differ on the cut cells and their neighbours).
 The initial value :math:`u_0` is evaluated exactly at the quadrature points.
 """
 
