@@ -333,9 +333,15 @@ class SpaceTimeMapping:
         timings["active_cells"] = timer.elapsed().total_seconds()
 
         with _seconds("distance") as timer:
-            displacement, distances, search_seconds, clamped = self._cell_displacements(
-                phi, owned_active, dof_blending
-            )
+            if space.degree == 1:
+                # q_s = 1: phi_h = phi_lin, so d_{h,i} = 0 at every node and Theta_h = id
+                displacement, distances, search_seconds, clamped = _zero_displacements(
+                    phi, owned_active, space
+                )
+            else:
+                displacement, distances, search_seconds, clamped = self._cell_displacements(
+                    phi, owned_active, dof_blending
+                )
         # the Oswald average of the gradients (G_{h,i}) is O(dofs of the mesh) per slab;
         # "distance" is the kernel: Taylor coefficients along G and the Newton solves
         timings["search_direction"] = search_seconds
@@ -369,7 +375,7 @@ class SpaceTimeMapping:
             deformation_values=values,
             distance_values=distances,
             timings=timings,
-            num_distance_solves=nt * nc * nn,
+            num_distance_solves=0 if space.degree == 1 else nt * nc * nn,
             num_clamped_nodes=clamped,
         )
         return self
@@ -526,10 +532,16 @@ class IdentityMapping(SpaceTimeMapping):
         cells: npt.NDArray[np.int32],
         dof_blending: npt.NDArray[np.float64] | None,
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
-        shape = (
-            phi.slab.num_nodes,
-            cells.size,
-            self.space.reference_nodes.shape[0],
-            self.space.gdim,
-        )
-        return np.zeros(shape), np.zeros(shape[:3]), 0.0, 0
+        return _zero_displacements(phi, cells, self.space)
+
+
+def _zero_displacements(
+    phi: SpaceTimeLevelSet, cells: npt.NDArray[np.int32], space: BackgroundSpace
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
+    r"""The displacements of :math:`\Theta_h = \mathrm{id}`.
+
+    Zeros of the shapes of :meth:`SpaceTimeMapping._cell_displacements`, no search
+    direction, nothing clamped.
+    """
+    shape = (phi.slab.num_nodes, cells.size, space.reference_nodes.shape[0], space.gdim)
+    return np.zeros(shape), np.zeros(shape[:3]), 0.0, 0
