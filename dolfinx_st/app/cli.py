@@ -140,7 +140,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
             printed = True
         print(solve_row(row), flush=True)
         if args.json:
-            _write_json(args.json, info)
+            write_json(args.json, info)
 
     info = convection_diffusion_study(
         case,
@@ -197,9 +197,6 @@ def _previous(comm: MPI.Comm, args: argparse.Namespace) -> dict[str, Any] | None
     return data
 
 
-_write_json = write_json  # atomic: a study killed while writing keeps the previous file
-
-
 def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
     if args.k < 1:
         raise SystemExit("dolfinx-st: --k must be >= 1")
@@ -224,7 +221,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             printed_header = True
         print(geometry_row(row) if geometry else projection_row(info, row), flush=True)
         if args.json:
-            _write_json(args.json, info)
+            write_json(args.json, info)
 
     common = {
         "comm": comm,
@@ -257,7 +254,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
         else:
             print(stage_seconds(info), flush=True)
         if args.json:
-            _write_json(args.json, info)
+            write_json(args.json, info)
         if not geometry and args.plot:
             plot_projection(info, args.plot)
     return 0

@@ -154,10 +154,12 @@ class PatchGhostPenalty:
         affine = 0
         max_residual = 0.0
         time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
-        deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
-        # D = 0 on every rank (q_s = 1, IdentityMapping): the deformed patch is the affine one
-        moving = bool(comm.allreduce(int(np.any(deformation != 0.0)), op=MPI.MAX))
-        if self.deformed and moving:
+        moving = False
+        if self.deformed:
+            deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
+            # D = 0 on every rank (q_s = 1, IdentityMapping): the deformed patch is the affine one
+            moving = bool(comm.allreduce(int(np.any(deformation != 0.0)), op=MPI.MAX))
+        if moving:
             geometry_basis = slab.basis(g)
             spatial = np.empty((pairs.shape[0], 2 * element.dim, 2 * element.dim, g.size))
             for q in range(g.size):

@@ -60,6 +60,7 @@ from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
     SpaceTimeFunctionSpace,
     assemble_scalar,
+    check_quadrature_degree,
 )
 
 __all__ = [
@@ -398,12 +399,7 @@ class SpaceTimeConvectionDiffusion:
             petsc_options_prefix=petsc_options_prefix,
         )
         uh = self.problem.u.value
-        if error_quadrature_degree is not None and (
-            int(error_quadrature_degree) != error_quadrature_degree or error_quadrature_degree < 1
-        ):
-            raise ValueError(
-                f"error_quadrature_degree must be an integer >= 1, got {error_quadrature_degree}"
-            )
+        check_quadrature_degree("error_quadrature_degree", error_quadrature_degree)
         self.error_quadrature_degree: int | None = None
         self._functionals: dict[str, CompiledSpaceTimeForm] = {
             "mass_end": CompiledSpaceTimeForm(st, uh * st.dOmega_end)

@@ -18,9 +18,25 @@ from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 
-__all__ = ["LEVELSET_APPROXIMATIONS", "SpaceTimeCallable", "SpaceTimeLevelSet", "evaluate_levelset"]
+__all__ = [
+    "LEVELSET_APPROXIMATIONS",
+    "SpaceTimeCallable",
+    "SpaceTimeLevelSet",
+    "check_levelset_approximation",
+    "evaluate_levelset",
+]
 
 LEVELSET_APPROXIMATIONS = ("interpolation", "projection")
+
+
+def check_levelset_approximation(approximation: str, name: str = "approximation") -> str:
+    """``approximation`` if it names one of :data:`LEVELSET_APPROXIMATIONS`, else ValueError.
+
+    ``name``: the argument's name in the message.
+    """
+    if approximation not in LEVELSET_APPROXIMATIONS:
+        raise ValueError(f"{name} must be 'interpolation' or 'projection', got {approximation!r}")
+    return approximation
 
 
 def evaluate_levelset(
@@ -125,10 +141,7 @@ class SpaceTimeLevelSet:
         approximation: str = "interpolation",
     ):
         """Interpolate (or project) the level set at every time node of the slab."""
-        if approximation not in LEVELSET_APPROXIMATIONS:
-            raise ValueError(
-                f"approximation must be 'interpolation' or 'projection', got {approximation!r}"
-            )
+        check_levelset_approximation(approximation)
         if approximation == "projection" and (
             isinstance(levelset, list | tuple | ufl.core.expr.Expr) or not callable(levelset)
         ):

@@ -24,7 +24,7 @@ from dolfinx_st.geometry.distance import (
     solve_line_polynomials,
 )
 from dolfinx_st.geometry.extension import extend_into_neighbour_layer
-from dolfinx_st.geometry.levelset import LEVELSET_APPROXIMATIONS, SpaceTimeLevelSet
+from dolfinx_st.geometry.levelset import SpaceTimeLevelSet, check_levelset_approximation
 from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
@@ -159,12 +159,9 @@ class SpaceTimeMapping:
         levelset_approximation: Literal["interpolation", "projection"] = "interpolation",
     ):
         """Set up the spaces; call :meth:`update` for each slab."""
-        if levelset_approximation not in LEVELSET_APPROXIMATIONS:
-            raise ValueError(
-                "levelset_approximation must be 'interpolation' or 'projection', got "
-                f"{levelset_approximation!r}"
-            )
-        self.levelset_approximation = levelset_approximation
+        self.levelset_approximation = check_levelset_approximation(
+            levelset_approximation, "levelset_approximation"
+        )
         if int(time_degree) != time_degree or time_degree < 1:
             raise ValueError(f"time degree q_t must be an integer >= 1, got {time_degree}")
         if search_direction not in ("averaged", "cellwise"):
@@ -333,15 +330,9 @@ class SpaceTimeMapping:
         timings["active_cells"] = timer.elapsed().total_seconds()
 
         with _seconds("distance") as timer:
-            if space.degree == 1:
-                # q_s = 1: phi_h = phi_lin, so d_{h,i} = 0 at every node and Theta_h = id
-                displacement, distances, search_seconds, clamped = _zero_displacements(
-                    phi, owned_active, space
-                )
-            else:
-                displacement, distances, search_seconds, clamped = self._cell_displacements(
-                    phi, owned_active, dof_blending
-                )
+            displacement, distances, search_seconds, clamped = self._cell_displacements(
+                phi, owned_active, dof_blending
+            )
         # the Oswald average of the gradients (G_{h,i}) is O(dofs of the mesh) per slab;
         # "distance" is the kernel: Taylor coefficients along G and the Newton solves
         timings["search_direction"] = search_seconds
@@ -375,7 +366,7 @@ class SpaceTimeMapping:
             deformation_values=values,
             distance_values=distances,
             timings=timings,
-            num_distance_solves=0 if space.degree == 1 else nt * nc * nn,
+            num_distance_solves=nt * nc * nn if self._solves_distances() else 0,
             num_clamped_nodes=clamped,
         )
         return self
@@ -403,6 +394,14 @@ class SpaceTimeMapping:
             raise ValueError(message)
         warnings.warn(message, UserWarning, stacklevel=3)
 
+    def _solves_distances(self) -> bool:
+        r"""Whether :math:`d_{h,i}` needs solves.
+
+        Not with :math:`q_s = 1`: there :math:`\phi_h = \phi^{lin}`, so :math:`d_{h,i} = 0`
+        and :math:`\Theta_h = \mathrm{id}` exactly.
+        """
+        return self.space.degree > 1
+
     def _cell_displacements(
         self,
         phi: SpaceTimeLevelSet,
@@ -416,6 +415,8 @@ class SpaceTimeMapping:
             ``(T, nc, nn, gdim)`` and ``(T, nc, nn)``, the seconds of the search direction
             :math:`G_{h,i}` and the number of nodes the limiter clamped (all ranks).
         """
+        if not self._solves_distances():
+            return _zero_displacements(phi, cells, self.space)
         space = self.space
         tdim, gdim = space.tdim, space.gdim
         nt = phi.slab.num_nodes
@@ -526,13 +527,9 @@ class IdentityMapping(SpaceTimeMapping):
     Same interface as :class:`SpaceTimeMapping`; :math:`D_i = 0` on every slab.
     """
 
-    def _cell_displacements(
-        self,
-        phi: SpaceTimeLevelSet,
-        cells: npt.NDArray[np.int32],
-        dof_blending: npt.NDArray[np.float64] | None,
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
-        return _zero_displacements(phi, cells, self.space)
+    def _solves_distances(self) -> bool:
+        """Never: :math:`D_i = 0`."""
+        return False
 
 
 def _zero_displacements(

@@ -234,8 +234,9 @@ class SpaceTimeForm:
 class _QuadratureCoefficient:
     """Values at the quadrature points of each part, from ``evaluate(cells, X, y, t)``.
 
-    ``sample_all(cells, X, y, t)`` (optional) takes the points of all time points of a
-    part at once, ``y`` of shape ``(n_t, n, q, gdim)`` and ``t`` of shape ``(n_t,)``.
+    ``sample_all(cells, X, y, t)`` (optional, replaces ``evaluate``) takes the points of
+    all time points of a part at once, ``y`` of shape ``(n_t, n, q, gdim)`` and ``t`` of
+    shape ``(n_t,)``.
     ``cached``: the values are a function of the points and times alone, so they are
     kept per slab and part and shared by every form that uses them.
     """
@@ -510,15 +511,12 @@ class SpaceTimeFunctionSpace:
         ``(x, t)`` alone, and :meth:`update` starts a new slab.
         """
 
-        def evaluate(cells, reference_points, physical_points, t):
-            return evaluate_at_points(f, physical_points, np.full(physical_points.shape[:2], t))
-
         def sample_all(cells, reference_points, physical_points, times):
             t = np.broadcast_to(times[:, None, None], physical_points.shape[:3])
             return evaluate_at_points(f, physical_points, t)
 
         coefficient = _QuadratureCoefficient(
-            evaluate, self._quadrature_spaces, sample_all=sample_all, cache_key=f
+            None, self._quadrature_spaces, sample_all=sample_all, cache_key=f
         )
         self._callables.append(coefficient)
         return coefficient.placeholder
@@ -1000,14 +998,19 @@ class SpaceTimeFunctionSpace:
         )
 
 
+def check_quadrature_degree(name: str, degree: int | None) -> None:
+    """ValueError unless ``degree`` is None or an integer >= 1 (a rule's spatial degree)."""
+    if degree is not None and (int(degree) != degree or degree < 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {degree}")
+
+
 def _compile_forms_locally(forms, form_compiler_options, jit_options):
     """JIT several forms by ffcx as one module (the local part of :func:`compile_forms`)."""
-    modules = ffcx.codegeneration.jit.compile_forms(
+    return ffcx.codegeneration.jit.compile_forms(
         forms,
         options=ffcx.get_options(form_compiler_options),
         **dolfinx.jit.get_options(jit_options),
     )
-    return modules
 
 
 _compile_forms_collectively = dolfinx.jit.mpi_jit_decorator(_compile_forms_locally)
@@ -1138,10 +1141,7 @@ class CompiledSpaceTimeForm:
         degree ``2 * st.quadrature_degree``. Callables sampled by ``st.coefficient`` live on
         the space's own rule, so a form with one of them cannot take another degree.
         """
-        if quadrature_degree is not None and (
-            int(quadrature_degree) != quadrature_degree or quadrature_degree < 1
-        ):
-            raise ValueError(f"quadrature_degree must be an integer >= 1, got {quadrature_degree}")
+        check_quadrature_degree("quadrature_degree", quadrature_degree)
         self.space = st
         self.rank = form.rank
         self.parts: list[_CompiledPart] = []
