@@ -27,7 +27,7 @@ from dolfinx_st.app.solve import convection_diffusion_study
 
 pytestmark = pytest.mark.slow
 
-LEVELS = {  # (case, k) -> levels; the rates use the last three (two for k = 4)
+LEVELS = {  # (case, k) -> levels; the rates use the last three (two for circle_updown k = 4)
     ("circle_updown", 1): (1, 2, 3, 4),
     ("circle_updown", 2): (1, 2, 3, 4),
     ("circle_updown", 3): (0, 1, 2, 3),
@@ -35,7 +35,9 @@ LEVELS = {  # (case, k) -> levels; the rates use the last three (two for k = 4)
     ("kite", 1): (0, 1, 2, 3),
     ("kite", 2): (0, 1, 2, 3),
     ("kite", 3): (0, 1, 2, 3),
+    ("kite", 4): (1, 2, 3),  # FE only; level 3 costs 31 s
 }
+BLENDINGS = {("kite", 4): ("fe",)}  # default: both
 WIDTH = {"circle_updown": 0.1, "kite": 0.25}  # w_b of the smooth blending (s = 4)
 
 
@@ -102,7 +104,7 @@ RATE_CASES = [
         marks=[PRE_ASYMPTOTIC] if (case, k, blending) == ("circle_updown", 4, "smooth") else [],
     )
     for (case, k) in LEVELS
-    for blending in ("fe", "smooth")
+    for blending in BLENDINGS.get((case, k), ("fe", "smooth"))
 ]
 
 
@@ -110,7 +112,7 @@ RATE_CASES = [
 def test_rates(case, k, blending):
     r"""e_T, e_max of order k + 1 and e_H1 of order k (fitted over the last three levels)."""
     info = _study(case, k, blending)
-    last = 2 if len(info["levels"]) == 3 else 3
+    last = 2 if (case, k) == ("circle_updown", 4) else 3
     rates = {key: _rate(info, key, last) for key in ("e_T", "e_max", "e_H1")}
     assert rates["e_T"] >= k + 1 - 0.3, rates
     assert rates["e_max"] >= k + 1 - 0.3, rates
