@@ -35,9 +35,8 @@ LEVELS = {  # (case, k) -> levels; the rates use the last three (two for circle_
     ("kite", 1): (0, 1, 2, 3),
     ("kite", 2): (0, 1, 2, 3),
     ("kite", 3): (0, 1, 2, 3),
-    ("kite", 4): (1, 2, 3),  # FE only; level 3 costs 31 s
+    ("kite", 4): (1, 2, 3),  # level 3 costs ~30 s per blending
 }
-BLENDINGS = {("kite", 4): ("fe",)}  # default: both
 WIDTH = {"circle_updown": 0.1, "kite": 0.25}  # w_b of the smooth blending (s = 4)
 
 
@@ -104,7 +103,7 @@ RATE_CASES = [
         marks=[PRE_ASYMPTOTIC] if (case, k, blending) == ("circle_updown", 4, "smooth") else [],
     )
     for (case, k) in LEVELS
-    for blending in BLENDINGS.get((case, k), ("fe", "smooth"))
+    for blending in ("fe", "smooth")
 ]
 
 
