@@ -209,12 +209,26 @@ def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> 
     )
 
 
-def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
-    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``."""
+def _block_keys(A: dolfinx.la.MatrixCSR) -> npt.NDArray[np.int64]:
+    """Sorted keys ``row * num_cols + col`` of the blocks of ``A`` (its CSR order)."""
     indptr = A.indptr
     num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
     row_of = np.repeat(np.arange(indptr.size - 1, dtype=np.int64), np.diff(indptr))
-    keys = row_of * num_cols + A.indices
+    return row_of * num_cols + A.indices
+
+
+def _block_positions(
+    A: dolfinx.la.MatrixCSR,
+    rows: npt.NDArray,
+    cols: npt.NDArray,
+    keys: npt.NDArray[np.int64] | None = None,
+) -> npt.NDArray:
+    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``.
+
+    ``keys``: :func:`_block_keys` of ``A``, where the caller has them already.
+    """
+    num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
+    keys = _block_keys(A) if keys is None else keys
     wanted = rows.astype(np.int64) * num_cols + cols
     position = np.searchsorted(keys, wanted)
     if np.any(position >= keys.size) or np.any(keys[np.minimum(position, keys.size - 1)] != wanted):
@@ -384,8 +398,10 @@ class SpaceTimeLinearProblem:
         nt = st.num_time_dofs
         scalar = None
         blocks = A.data.reshape(-1, nt * nt)
+        keys = None
         for _, group in itertools.groupby(self._a.evaluations(), key=lambda e: id(e[0])):
             values, weights = [], []
+            entries: slice | npt.NDArray = slice(None)
             for p, form, j in group:
                 if p.pairs is None:  # not time-factorised
                     fem.assemble_matrix(A, form)
@@ -397,27 +413,53 @@ class SpaceTimeLinearProblem:
                         and np.array_equal(scalar.indices, A.indices)
                     ):
                         raise RuntimeError("scalar and block sparsity patterns differ")
+                if not values and not p.steady:
+                    # a part assembled at several time points: work on its cells' entries
+                    # only (a cell integral writes nothing else), not on the whole matrix
+                    keys = _block_keys(A) if keys is None else keys
+                    entries = self._cell_entries(A, st.cells_of(p.kind, p.part), keys)
                 coefficients = fem.pack_coefficients(form)
                 for pair in p.pairs:
                     st.set_factors(pair, 2)
-                    scalar.data[:] = 0.0
+                    scalar.data[entries] = 0.0
                     fem.assemble_matrix(scalar, form, coeffs=coefficients)
-                    values.append(scalar.data.copy())
+                    values.append(scalar.data[entries].copy())
                     weights.append(st.time_block_weights(p.kind, p.part, pair, j, 2).ravel())
             if values:
-                blocks += (np.asarray(weights).T @ np.asarray(values)).T
+                blocks[entries] += (np.asarray(weights).T @ np.asarray(values)).T
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0])
+        rows: slice | npt.NDArray = slice(None)
+        current = None
         for p, form, j in self._L.evaluations():
             if p.pairs is None:
                 fem.assemble_vector(b.array, form)
                 continue
+            if p is not current:
+                current = p
+                cells = st.cells_of(p.kind, p.part)
+                rows = slice(None) if p.steady else np.unique(st.space.cell_dofs[cells])
             coefficients = fem.pack_coefficients(form)
             for pair in p.pairs:
                 st.set_factors(pair, 1)
-                vector[:] = 0.0
+                vector[rows] = 0.0
                 fem.assemble_vector(vector, form, coeffs=coefficients)
-                local += np.outer(vector, st.time_block_weights(p.kind, p.part, pair, j, 1))
+                local[rows] += np.outer(
+                    vector[rows], st.time_block_weights(p.kind, p.part, pair, j, 1)
+                )
+
+    def _cell_entries(
+        self, A: dolfinx.la.MatrixCSR, cells: npt.NDArray[np.int32], keys: npt.NDArray[np.int64]
+    ) -> npt.NDArray[np.int64]:
+        """Sorted positions in ``A`` of the blocks that the cells' integrals write."""
+        dofs = self.space.space.cell_dofs[cells]
+        n, nd = dofs.shape
+        local_cols = A.index_map(1).global_to_local(
+            A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
+        )
+        rows = np.repeat(dofs, nd, axis=1).ravel()
+        cols = np.tile(local_cols.reshape(n, nd), (1, nd)).ravel()
+        return np.unique(_block_positions(A, rows, cols, keys))
 
     def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
         """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).
