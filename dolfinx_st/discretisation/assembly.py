@@ -209,26 +209,12 @@ def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> 
     )
 
 
-def _block_keys(A: dolfinx.la.MatrixCSR) -> npt.NDArray[np.int64]:
-    """Sorted keys ``row * num_cols + col`` of the blocks of ``A`` (its CSR order)."""
+def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
+    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``."""
     indptr = A.indptr
     num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
     row_of = np.repeat(np.arange(indptr.size - 1, dtype=np.int64), np.diff(indptr))
-    return row_of * num_cols + A.indices
-
-
-def _block_positions(
-    A: dolfinx.la.MatrixCSR,
-    rows: npt.NDArray,
-    cols: npt.NDArray,
-    keys: npt.NDArray[np.int64] | None = None,
-) -> npt.NDArray:
-    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``.
-
-    ``keys``: :func:`_block_keys` of ``A``, where the caller has them already.
-    """
-    num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
-    keys = _block_keys(A) if keys is None else keys
+    keys = row_of * num_cols + A.indices
     wanted = rows.astype(np.int64) * num_cols + cols
     position = np.searchsorted(keys, wanted)
     if np.any(position >= keys.size) or np.any(keys[np.minimum(position, keys.size - 1)] != wanted):
@@ -398,7 +384,7 @@ class SpaceTimeLinearProblem:
         nt = st.num_time_dofs
         scalar = None
         blocks = A.data.reshape(-1, nt * nt)
-        keys = None
+        positions: dict[str, npt.NDArray] = {}
         for _, group in itertools.groupby(self._a.evaluations(), key=lambda e: id(e[0])):
             values, weights = [], []
             entries: slice | npt.NDArray = slice(None)
@@ -416,8 +402,7 @@ class SpaceTimeLinearProblem:
                 if not values and not p.steady:
                     # a part assembled at several time points: work on its cells' entries
                     # only (a cell integral writes nothing else), not on the whole matrix
-                    keys = _block_keys(A) if keys is None else keys
-                    entries = self._cell_entries(A, st.cells_of(p.kind, p.part), keys)
+                    entries = self._cell_entries(A, st.cells_of(p.kind, p.part), positions)
                 coefficients = fem.pack_coefficients(form)
                 for pair in p.pairs:
                     st.set_factors(pair, 2)
@@ -449,17 +434,30 @@ class SpaceTimeLinearProblem:
                 )
 
     def _cell_entries(
-        self, A: dolfinx.la.MatrixCSR, cells: npt.NDArray[np.int32], keys: npt.NDArray[np.int64]
+        self, A: dolfinx.la.MatrixCSR, cells: npt.NDArray[np.int32], cache: dict[str, Any]
     ) -> npt.NDArray[np.int64]:
-        """Sorted positions in ``A`` of the blocks that the cells' integrals write."""
-        dofs = self.space.space.cell_dofs[cells]
-        n, nd = dofs.shape
-        local_cols = A.index_map(1).global_to_local(
-            A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
-        )
-        rows = np.repeat(dofs, nd, axis=1).ravel()
-        cols = np.tile(local_cols.reshape(n, nd), (1, nd)).ravel()
-        return np.unique(_block_positions(A, rows, cols, keys))
+        """Sorted positions in ``A`` of the blocks that the integrals on ``cells`` write.
+
+        The positions of every active cell's blocks are found once per slab (``cache``).
+        """
+        if "active" not in cache:
+            active = self.space.active_cells()
+            dofs = self.space.space.cell_dofs[active]
+            n, nd = dofs.shape
+            local_cols = A.index_map(1).global_to_local(
+                A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
+            )
+            rows = np.repeat(dofs, nd, axis=1).ravel()
+            cols = np.tile(local_cols.reshape(n, nd), (1, nd)).ravel()
+            cache["active"] = active
+            cache["positions"] = _block_positions(A, rows, cols).reshape(n, nd * nd)
+        active = cache["active"]
+        index = np.minimum(np.searchsorted(active, cells), max(active.size - 1, 0))
+        if cells.size and not np.array_equal(active[index], cells):
+            raise RuntimeError("a measure part has cells outside the active cells; report this bug")
+        touched = np.zeros(A.indices.size, dtype=np.bool_)
+        touched[cache["positions"][index].ravel()] = True
+        return np.flatnonzero(touched)
 
     def assemble(self) -> tuple[PETSc.Mat, PETSc.Vec]:
         """Assemble ``A`` and ``b`` on the active dofs of the current slab (collective).
