@@ -112,23 +112,14 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
     """``dolfinx-st solve``: the convection-diffusion study, a row per level as it ends."""
     from dolfinx_st.app.report import solve_header, solve_row
     from dolfinx_st.app.solve import convection_diffusion_study
-    from dolfinx_st.discretisation.convection_diffusion import load_dg_case
+    from dolfinx_st.discretisation.convection_diffusion import (
+        ITERATIVE_PETSC_OPTIONS,
+        load_dg_case,
+    )
 
     case = load_dg_case(args.case)
     blending = make_blending(args.blending, args.wb, args.s)
-    options = (
-        {
-            "ksp_type": "gmres",
-            "ksp_rtol": 1e-12,
-            "ksp_max_it": 2000,
-            "pc_type": "asm",
-            "pc_asm_overlap": 2,
-            "sub_pc_type": "ilu",
-            "sub_pc_factor_levels": 2,
-        }
-        if args.iterative
-        else None
-    )
+    options = dict(ITERATIVE_PETSC_OPTIONS) if args.iterative else None
     printed = False
 
     def on_level(info: dict[str, Any], row: dict[str, Any]) -> None:

@@ -64,6 +64,7 @@ from dolfinx_st.integration.forms import (
 )
 
 __all__ = [
+    "ITERATIVE_PETSC_OPTIONS",
     "NUMPY",
     "UFL",
     "ConvectionDiffusionCase",
@@ -84,6 +85,19 @@ UFL = SimpleNamespace(
 """The UFL namespace for case functions ``g(x, t, m)`` (exact values at quadrature points)."""
 
 CaseFunction = Callable[[Any, Any, SimpleNamespace], Any]
+
+ITERATIVE_PETSC_OPTIONS: dict[str, Any] = {
+    "ksp_type": "gmres",
+    "ksp_rtol": 1e-12,
+    "ksp_max_it": 2000,
+    "pc_type": "asm",
+    "pc_asm_overlap": 2,
+    "sub_pc_type": "ilu",
+    "sub_pc_factor_levels": 2,
+}
+"""``petsc_options`` of the iterative slab solve (``dolfinx-st solve --iterative``): GMRES
+to a relative residual of 1e-12, preconditioned by additive Schwarz (overlap 2) with ILU(2)
+on each rank's block. It runs on any number of ranks; a slab that does not converge raises."""
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -31,6 +31,7 @@ from dolfinx_st import (
 )
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
+    ITERATIVE_PETSC_OPTIONS,
     UFL,
     ConvectionDiffusionCase,
     SpaceTimeConvectionDiffusion,
@@ -52,6 +53,22 @@ def test_mpi_equals_serial():
         assert world[key] == pytest.approx(serial[key], rel=1e-10, abs=1e-14), key
     assert world["ndofs"] == serial["ndofs"]
     assert world["e_T"] < 0.1  # a real solve, not two zeros
+
+
+def test_iterative_solve_gives_the_direct_errors():
+    """GMRES + additive Schwarz / ILU (``--iterative``) reaches the direct solve's errors,
+    also on several ranks (circle_updown, k = 2, level 2)."""
+    common = {"distance_limiter": 0.5}
+    direct = _study(MPI.COMM_WORLD, "circle_updown", 2, [2], **common)["levels"][0]
+    info = _study(
+        MPI.COMM_WORLD, "circle_updown", 2, [2], petsc_options=ITERATIVE_PETSC_OPTIONS, **common
+    )
+    assert info["petsc_options"] == ITERATIVE_PETSC_OPTIONS
+    iterative = info["levels"][0]
+    for key in ("e_T", "e_max", "e_H1", "mass_T"):
+        assert iterative[key] == pytest.approx(direct[key], rel=1e-8), key
+    assert iterative["e_T"] != direct["e_T"]  # another solver: equal only to its tolerance
+    assert direct["e_T"] < 0.02  # a real solve (measured 6.5e-3)
 
 
 MOVING_FRONT = ConvectionDiffusionCase(
