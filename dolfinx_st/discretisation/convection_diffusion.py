@@ -325,8 +325,8 @@ class SpaceTimeConvectionDiffusion:
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU with
             the QAMD ordering in 2D and METIS in 3D, measured 25 % faster than MUMPS's
-            default on circle_updown k = 2 level 4;
-            e.g. ``{"ksp_type": "gmres", "pc_type": "asm", "sub_pc_type": "ilu"}``).
+            default on circle_updown k = 2 level 4; :data:`ITERATIVE_PETSC_OPTIONS` for
+            GMRES with additive Schwarz / ILU on any number of ranks).
         petsc_options_prefix: Options prefix.
 
     Call :meth:`step` for each slab in order; :attr:`solution` is :math:`u_h` on the
