@@ -8,7 +8,7 @@ with :math:`q_s = 1` (:math:`\Theta_h = \mathrm{id}`) stalls near :math:`O(h^2)`
 :math:`q_s = 3` it does not.
 
 Each study prints its table (``pytest -s``) and, with ``DOLFINX_ST_RESULTS_DIR`` set, writes
-its JSON there. The whole tier takes about 10–15 minutes on two cores.
+its JSON there. The whole slow tier, these studies included, takes 5.5 minutes on two cores.
 """
 
 from __future__ import annotations
