@@ -31,7 +31,7 @@ LEVELS = {  # (case, k) -> levels; the rates use the last three (two for circle_
     ("circle_updown", 1): (1, 2, 3, 4),
     ("circle_updown", 2): (1, 2, 3, 4),
     ("circle_updown", 3): (0, 1, 2, 3),
-    ("circle_updown", 4): (0, 1, 2),  # level 3 costs 140 s per blending
+    ("circle_updown", 4): (1, 2, 3),  # level 3 costs ~12 s per blending
     ("kite", 1): (0, 1, 2, 3),
     ("kite", 2): (0, 1, 2, 3),
     ("kite", 3): (0, 1, 2, 3),
@@ -88,19 +88,12 @@ def _rate(info: dict, key: str, last: int = 3) -> float:
     return float(np.polyfit(h, e, 1)[0])
 
 
-PRE_ASYMPTOTIC = pytest.mark.xfail(
-    strict=True,
-    reason="k = 4, smooth blending w_b = 0.1 on circle_updown levels 0-2 is pre-asymptotic "
-    "(measured e_T 4.19e-2, 1.31e-2, 6.82e-4: EOC 1.68, 4.26; e_H1 EOC 1.96, 2.75); level 3 "
-    "(140 s) is needed",
-)
 RATE_CASES = [
     pytest.param(
         case,
         k,
         blending,
         id=f"{case}-k{k}-{blending}",
-        marks=[PRE_ASYMPTOTIC] if (case, k, blending) == ("circle_updown", 4, "smooth") else [],
     )
     for (case, k) in LEVELS
     for blending in ("fe", "smooth")
@@ -111,6 +104,8 @@ RATE_CASES = [
 def test_rates(case, k, blending):
     r"""e_T, e_max of order k + 1 and e_H1 of order k (fitted over the last three levels)."""
     info = _study(case, k, blending)
+    # circle_updown k = 4 with smooth blending (w_b = 0.1 < h up to level 2) reaches its rate
+    # only between levels 2 and 3 (e_T 1.24e-2, 6.85e-4, 2.24e-5: EOC 4.18, 4.94)
     last = 2 if (case, k) == ("circle_updown", 4) else 3
     rates = {key: _rate(info, key, last) for key in ("e_T", "e_max", "e_H1")}
     assert rates["e_T"] >= k + 1 - 0.3, rates
