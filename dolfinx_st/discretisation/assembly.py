@@ -222,9 +222,23 @@ def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArr
     return position
 
 
+def _dof_block_positions(A: dolfinx.la.MatrixCSR, dofs: npt.NDArray) -> npt.NDArray:
+    """Positions in ``A`` of the blocks coupling each row of local dofs ``(n, L)`` with itself.
+
+    Returns shape ``(n, L * L)``, row-major over the pairs ``(dofs[i, a], dofs[i, b])``; the
+    columns are translated to ``A``'s column numbering (its ghosts may differ from the rows').
+    """
+    n, L = dofs.shape
+    local_cols = A.index_map(1).global_to_local(
+        A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
+    )
+    rows = np.repeat(dofs, L, axis=1).ravel()
+    cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
+    return _block_positions(A, rows, cols).reshape(n, L * L)
+
+
 def _add_patch_blocks(
     A: dolfinx.la.MatrixCSR,
-    row_map: Any,
     dofs: npt.NDArray,
     spatial: npt.NDArray,
     time_factors: npt.NDArray,
@@ -236,14 +250,9 @@ def _add_patch_blocks(
     factors: the ``(n, 2 nd, 2 nd, nt, nt)`` matrices are never formed (126 MB per slab of
     the kite at k = 4, level 3).
     """
-    n, L = dofs.shape
     nq = time_factors.shape[0]
     nt2 = time_factors.shape[1] * time_factors.shape[2]
-    col_map = A.index_map(1)
-    local_cols = col_map.global_to_local(row_map.local_to_global(dofs.ravel().astype(np.int32)))
-    rows = np.repeat(dofs, L, axis=1).ravel()
-    cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
-    position = _block_positions(A, rows, cols)
+    position = _dof_block_positions(A, dofs).ravel()
     blocks = A.data.reshape(-1, nt2)
     touched = np.flatnonzero(np.bincount(position, minlength=blocks.shape[0]))
     flat = spatial.reshape(-1, nq)
@@ -441,16 +450,10 @@ class SpaceTimeLinearProblem:
         The positions of every active cell's blocks are found once per slab (``cache``).
         """
         if "active" not in cache:
-            active = self.space.active_cells()
-            dofs = self.space.space.cell_dofs[active]
-            n, nd = dofs.shape
-            local_cols = A.index_map(1).global_to_local(
-                A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
+            cache["active"] = self.space.active_cells()
+            cache["positions"] = _dof_block_positions(
+                A, self.space.space.cell_dofs[cache["active"]]
             )
-            rows = np.repeat(dofs, nd, axis=1).ravel()
-            cols = np.tile(local_cols.reshape(n, nd), (1, nd)).ravel()
-            cache["active"] = active
-            cache["positions"] = _block_positions(A, rows, cols).reshape(n, nd * nd)
         active = cache["active"]
         index = np.minimum(np.searchsorted(active, cells), max(active.size - 1, 0))
         if cells.size and not np.array_equal(active[index], cells):
@@ -486,7 +489,7 @@ class SpaceTimeLinearProblem:
         if self.penalty is not None:
             factored = self.penalty.factored_blocks()
             if factored is not None:
-                _add_patch_blocks(A, imap, *factored)
+                _add_patch_blocks(A, *factored)
         seconds["ghost_penalty"] = time.perf_counter() - tic
         tic = time.perf_counter()
         A.scatter_reverse()

@@ -221,8 +221,8 @@ def _owned_interior_facets(
             "needs an affine simplex mesh with P1 geometry)"
         )
     difference = x[opposite_2] - x[opposite_1]
-    first = np.argmax(difference != 0.0, axis=1)
-    swap = difference[np.arange(difference.shape[0]), first] < 0.0
+    axis = np.argmax(difference != 0.0, axis=1)  # the first coordinate in which they differ
+    swap = difference[np.arange(difference.shape[0]), axis] < 0.0
     c1[swap], c2[swap] = c2[swap], c1[swap]
     result = (facets, c1, c2)
     _INTERIOR_FACETS[mesh] = result
