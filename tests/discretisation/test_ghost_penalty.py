@@ -146,7 +146,9 @@ def test_kink_and_jump_exact_values(dim: int, k: int) -> None:
     ).sum(axis=1)
     J_kink = _quadratic_form(A, kink)
     assert np.all(J_kink > 0)
-    assert np.allclose(J_kink, 4 * int_g2, rtol=1e-12, atol=0)
+    # rounding: the quadratic form of the 70-dof patch matrix (tetrahedra, k = 4) cancels
+    # to 1.1e-12 relative on an AMD EPYC, 3e-13 elsewhere
+    assert np.allclose(J_kink, 4 * int_g2, rtol=1e-11, atol=0)
     jump = np.concatenate([np.ones((len(A), nd)), np.zeros((len(A), nd))], axis=1)
     assert np.allclose(_quadratic_form(A, jump), _volumes(vertices).sum(axis=1), rtol=1e-12)
 
