@@ -64,7 +64,13 @@ def _limited(comm, phi, h, slab):
     return mapping, [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
 
 
-@pytest.mark.parametrize("name", list(CASES))
+# "touching" is left out of the two tests of a failing Newton: there a node sits on the
+# kink of min(a, b) at a time node, and whether Newton stalls on it is a rounding event
+# (on an AMD EPYC it converges, nothing fails and nothing is clamped)
+FAILING = ["merging", "vanishing"]
+
+
+@pytest.mark.parametrize("name", FAILING)
 def test_default_raises_distance_newton_error_on_every_rank(comm, name) -> None:
     phi, h, slab = CASES[name]
     mapping = SpaceTimeMapping(_mesh(comm, h), 2, 2)
@@ -75,7 +81,7 @@ def test_default_raises_distance_newton_error_on_every_rank(comm, name) -> None:
     assert not mapping.is_updated  # a failed update leaves no half-built state
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", FAILING)
 def test_limiter_clamps_counts_and_warns(comm, name) -> None:
     phi, h, slab = CASES[name]
     mapping, messages = _limited(comm, phi, h, slab)
