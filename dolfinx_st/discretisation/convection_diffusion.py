@@ -53,7 +53,7 @@ import numpy.typing as npt
 import ufl
 from ufl.algorithms.apply_derivatives import apply_derivatives
 
-from dolfinx_st._newton import batched_newton
+from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
@@ -473,35 +473,30 @@ class SpaceTimeConvectionDiffusion:
             return np.zeros((0, q))
         gspace = self.mapping.space
         tdim = gspace.tdim
-        cell_of = np.repeat(cells, q)
-        y = physical_points.reshape(-1, gspace.gdim)
-        dofs_d = prev["deformation"][gspace.cell_dofs[cell_of]]  # (N, nd, gdim)
-        v0 = gspace.cell_vertices[cell_of, 0]
-        jac = gspace.jacobians[cell_of]
-        xi0 = np.tile(reference_points, (n, 1))
+        cell_dofs = gspace.cell_dofs[cells]
+        dofs_d = prev["deformation"][cell_dofs]  # (n, nd, gdim)
+        xi = np.tile(reference_points, (n, 1, 1))  # (n, q, tdim)
         # where the two maps coincide on the cell (smooth blending everywhere, FE blending
         # away from the interface) the preimage is the reference point itself
-        moved = np.any(dofs_d != prev["current"][gspace.cell_dofs[cell_of]], axis=(1, 2))
-        xi = xi0.copy()
-        if np.any(moved):
-            idx = np.flatnonzero(moved)
-            element = gspace.element
-
-            def evaluate(xs, active):
-                sel = idx[active]
-                tab = element.tabulate(1, xs)[..., 0]  # (1 + tdim, m, nd)
-                disp = np.einsum("mk,mkg->mg", tab[0], dofs_d[sel])
-                grad = np.einsum("dmk,mkg->mgd", tab[1:], dofs_d[sel])
-                r = v0[sel] + np.einsum("mgd,md->mg", jac[sel], xs) + disp - y[sel]
-                return r, jac[sel] + grad
-
-            h = gspace.cell_diameters[cell_of[idx]]
-            result = batched_newton(
-                evaluate, xi0[idx], scale=np.ones(idx.size), step_tolerance=1e-13
+        moved = np.flatnonzero(np.any(dofs_d != prev["current"][cell_dofs], axis=(1, 2)))
+        if moved.size:
+            target = physical_points[moved] - gspace.cell_vertices[cells[moved], 0][:, None]
+            x, _, residual_over_h, _ = invert_deformed_maps(
+                gspace.element,
+                gspace.jacobians[cells[moved]],
+                dofs_d[moved],
+                target,
+                xi[moved],
+                gspace.cell_diameters[cells[moved]],
+                tolerance=1e-13,
+                max_iterations=20,
             )
-            ok = result.converged & (result.residual_norm <= 1e-10 * h)
+            # 1e-13 h is the target; 1e-10 h where rounding stalls Newton above it
+            ok = residual_over_h <= 1e-10
             self.transfer_failures += int(np.count_nonzero(~ok))
-            xi[idx[ok]] = result.solution[ok]
+            xi[moved] = np.where(ok[..., None], x, xi[moved])
+        xi = xi.reshape(n * q, tdim)
+        cell_of = np.repeat(cells, q)
         uspace = self.space.space
         tab_u = uspace.element.tabulate(0, xi.reshape(-1, tdim))[0, :, :, 0]  # (N, nd_u)
         values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])

@@ -33,7 +33,6 @@ the caller (:mod:`dolfinx_st.discretisation.projection`).
 
 from __future__ import annotations
 
-import functools
 import warnings
 import weakref
 from typing import Literal, Protocol
@@ -45,6 +44,7 @@ import dolfinx
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st._newton import batched_newton
 from dolfinx_st.geometry.space import BackgroundSpace
 
@@ -283,9 +283,8 @@ def _pull_back(
 ]:
     r"""Newton for :math:`J X + D(X) = y` (coordinates relative to the cell origin).
 
-    Vectorised over cells; each iteration works only on the cells that still have a
-    point that has not converged (an active set), so a few points that cannot be
-    inverted do not make every cell pay ``max_iterations`` steps.
+    Compiled (:func:`~dolfinx_st._kernels.invert_deformed_maps`): each point runs its own
+    Newton to convergence or ``max_iterations`` steps.
 
     Args:
         geometry_element: Element of the deformation :math:`D` (degree :math:`q_s`).
@@ -302,58 +301,16 @@ def _pull_back(
         ``(c, nq)``, ``(c, nq)``; ``folded`` marks converged points where
         :math:`\det(J + \nabla D)` has the opposite sign of :math:`\det J`.
     """
-    c, nq, tdim = start.shape
-    gdim = deformation.shape[2]
-    x_ref = start.copy()
-    # The reference gradient of D is a P^{q_s - 1} polynomial: interpolate it once per cell
-    # and evaluate it with values only (basix derivative tables cost ~8x a value table).
-    degree = geometry_element.degree
-    if degree > 1:
-        gradient_element = _gradient_element(geometry_element.cell_type, degree - 1)
-        gradient_nodes = np.asarray(gradient_element.points)
-    else:
-        gradient_nodes = np.zeros((1, tdim))
-    node_tab = geometry_element.tabulate(1, gradient_nodes)[1:, :, :, 0]  # (tdim, na, ngdofs)
-    gradient_dofs = np.einsum("tab,cbg->cagt", node_tab, deformation).reshape(c, -1, gdim * tdim)
-    jac_t = jac.transpose(0, 2, 1)
-    residual_over_h = np.zeros((c, nq))
-    done = np.zeros((c, nq), dtype=np.bool_)
-    active = np.arange(c)  # cells with a point still iterating
-    for iteration in range(max_iterations + 1):
-        x_active = x_ref[active]
-        values = geometry_element.tabulate(0, x_active.reshape(-1, tdim))[0, :, :, 0]
-        residual = (
-            x_active @ jac_t[active]
-            + values.reshape(active.size, nq, -1) @ deformation[active]
-            - target[active]
-        )  # (a, nq, gdim)
-        ratio = np.linalg.norm(residual, axis=-1) / h[active, None]
-        residual_over_h[active] = ratio
-        converged = ratio <= tolerance
-        done[active] = converged
-        going = ~np.all(converged, axis=1)
-        if iteration == max_iterations or not going.any():
-            break
-        active, x_active = active[going], x_active[going]
-        residual, converged = residual[going], converged[going]
-        if degree > 1:
-            gtab = gradient_element.tabulate(0, x_active.reshape(-1, tdim))[0, :, :, 0]
-            grad = (gtab.reshape(active.size, nq, -1) @ gradient_dofs[active]).reshape(
-                active.size, nq, gdim, tdim
-            )
-        else:
-            grad = gradient_dofs[active].reshape(active.size, 1, gdim, tdim)
-        step = _solve_small(jac[active, None] + grad, residual)
-        step[converged] = 0.0  # converged points stay where they are
-        x_ref[active] = x_active - step
-    # orientation of the deformed map at the converged points (one gradient evaluation)
-    if degree > 1:
-        gtab = gradient_element.tabulate(0, x_ref.reshape(-1, tdim))[0, :, :, 0]
-        grad = (gtab.reshape(c, nq, -1) @ gradient_dofs).reshape(c, nq, gdim, tdim)
-    else:
-        grad = np.broadcast_to(gradient_dofs.reshape(c, 1, gdim, tdim), (c, nq, gdim, tdim))
-    orientation = np.sign(_det_small(jac))[:, None]
-    folded = done & (_det_small(jac[:, None] + grad) * orientation <= 0.0)
+    x_ref, done, residual_over_h, folded = invert_deformed_maps(
+        geometry_element,
+        jac,
+        deformation,
+        target,
+        start,
+        h,
+        tolerance=tolerance,
+        max_iterations=max_iterations,
+    )
     return x_ref, ~done, residual_over_h, folded
 
 
@@ -463,14 +420,6 @@ def _continued_pull_back(
         ended = ds[bad] < 1e-3
         state[bad[ended]] = np.where(crossed[~accept][ended], 2, 3)
     return x, state
-
-
-@functools.cache
-def _gradient_element(cell: basix.CellType, degree: int) -> basix.finite_element.FiniteElement:
-    """The P^degree Lagrange element that holds the reference gradient of D (created once)."""
-    return basix.create_element(
-        basix.ElementFamily.P, cell, degree, basix.LagrangeVariant.gll_warped
-    )
 
 
 def _positive_quadrature(

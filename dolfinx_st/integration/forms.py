@@ -80,7 +80,7 @@ from dolfinx_st.geometry.space import BackgroundSpace, derivative_multi_indices
 from dolfinx_st.integration.measures import evaluate_at_points
 from dolfinx_st.integration.rules import (
     CellRule,
-    cut_cell_rule,
+    cut_cell_moments,
     interface_rule,
     spatial_rule_at,
 )
@@ -569,15 +569,14 @@ class SpaceTimeFunctionSpace:
         state["times"][("Q", _INSIDE)] = (tau_in, w_in * slab.dt)
         tau_fixed, w_fixed = gauss_legendre(self.fixed_time_points)
         state["times"][("Q", _FIXED)] = (tau_fixed, w_fixed * slab.dt)
-        for kind, rule_of in (("Q", cut_cell_rule), ("interface", interface_rule)):
+        for kind in ("Q", "interface"):
             state["cells"][(kind, _CUT)] = cut
             state["times"][(kind, _CUT)] = (tau_cut, np.ones_like(tau_cut))
-            state["fits"][(kind, _CUT)] = functools.partial(
-                lambda rule_of: self._fitted_weights(
-                    rule_of(phi, cut, degree=degree, time_points=moment_points), cut, tau_cut
-                ),
-                rule_of,
-            )
+        # Q: moments straight from the subdivision (compiled); the interface from its rule
+        state["fits"][("Q", _CUT)] = functools.partial(self._cut_cell_weights, cut, tau_cut)
+        state["fits"][("interface", _CUT)] = lambda: self._fitted_weights(
+            interface_rule(phi, cut, degree=degree, time_points=moment_points), cut, tau_cut
+        )
         band = owned[(mapping.cut_cells | mapping.inside_cells)[owned]]
         for kind, tau in (("start", 0.0), ("end", 1.0)):
             values = phi.vertex_values_at([tau])[0][band]
@@ -624,15 +623,11 @@ class SpaceTimeFunctionSpace:
             Shape ``(n_t, n, n_q)`` (``n_t = 1`` for a spatial rule, ``tau is None``): the
             factors that multiply dolfinx's :math:`\hat w_q |\det J_T|`.
         """
-        points = self._reference_points[_CUT]
-        ref_w = self._reference_weights[_CUT]
         nt = 1 if tau is None else tau.size
         n = cells.size
         if n == 0:
-            return np.zeros((nt, 0, points.shape[0]))
-        alphas = np.array(derivative_multi_indices(self.space.tdim, self.quadrature_degree))
-        fixed_p = _monomials(points, alphas) * ref_w[:, None]
-        left = np.linalg.pinv(fixed_p.T)  # (n_q, N_a)
+            return np.zeros((nt, 0, self._reference_points[_CUT].shape[0]))
+        alphas = self._moment_exponents()
         det = np.abs(np.linalg.det(self.space.jacobians[cells]))
         # the rule comes in blocks of points sharing one time; skip the padding blocks
         ppt = rule.points_per_time or 1
@@ -646,16 +641,53 @@ class SpaceTimeFunctionSpace:
         filled = np.flatnonzero(counts)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[filled]
         if tau is None:
-            moments = np.zeros((n, alphas.shape[0]))
-            moments[filled] = np.add.reduceat(spatial, starts, axis=0)
-            return np.einsum("sa,ca->cs", left, moments / det[:, None])[None]
+            moments = np.zeros((n, alphas.shape[0], 1))
+            moments[filled, :, 0] = np.add.reduceat(spatial, starts, axis=0)
+            return self._weights_from_moments(moments / det[:, None, None], None)
         block_tau = rule.tau.reshape(n * num_blocks, ppt)[keep, 0]
         time_b = np.polynomial.legendre.legvander(2 * block_tau - 1, nt - 1)  # (K, N_b)
         moments = np.zeros((n, alphas.shape[0], nt))
         moments[filled] = np.add.reduceat(spatial[:, :, None] * time_b[:, None, :], starts, axis=0)
-        fixed_q = np.polynomial.legendre.legvander(2 * tau - 1, nt - 1)  # (n_t, N_b)
+        return self._weights_from_moments(moments / det[:, None, None], tau)
+
+    def _moment_exponents(self) -> npt.NDArray[np.int64]:
+        r"""The multi-indices :math:`|\alpha| \le q` of the fitted moments, ``(N_a, tdim)``."""
+        return np.array(derivative_multi_indices(self.space.tdim, self.quadrature_degree))
+
+    def _weights_from_moments(
+        self, moments: npt.NDArray[np.float64], tau: npt.NDArray[np.float64] | None
+    ) -> npt.NDArray[np.float64]:
+        r"""The least-norm weight factors of :meth:`_fitted_weights` from the moments.
+
+        ``moments`` ``(n, N_a, N_b)``: :math:`\int \hat x^\alpha P_b(2\tau - 1)` in the
+        reference measure (:math:`N_b = 1` and ``tau is None`` for a spatial rule). Returns
+        ``(n_t, n, n_q)``.
+        """
+        points = self._reference_points[_CUT]
+        ref_w = self._reference_weights[_CUT]
+        fixed_p = _monomials(points, self._moment_exponents()) * ref_w[:, None]
+        left = np.linalg.pinv(fixed_p.T)  # (n_q, N_a)
+        if tau is None:
+            return np.einsum("sa,ca->cs", left, moments[:, :, 0])[None]
+        fixed_q = np.polynomial.legendre.legvander(2 * tau - 1, tau.size - 1)  # (n_t, N_b)
         right = np.linalg.pinv(fixed_q)  # (N_b, n_t)
-        return np.einsum("sa,cab,bt->tcs", left, moments / det[:, None, None], right, optimize=True)
+        return np.einsum("sa,cab,bt->tcs", left, moments, right, optimize=True)
+
+    def _cut_cell_weights(
+        self, cells: npt.NDArray[np.int32], tau: npt.NDArray[np.float64]
+    ) -> npt.NDArray[np.float64]:
+        """The fitted factors of the space-time cut part from compiled moments (no points)."""
+        if cells.size == 0:
+            return np.zeros((tau.size, 0, self._reference_points[_CUT].shape[0]))
+        moments = cut_cell_moments(
+            self.mapping.levelset,
+            cells,
+            self._moment_exponents(),
+            tau.size,
+            degree=self.quadrature_degree,
+            time_points=self.moment_time_points,
+        )
+        return self._weights_from_moments(moments, tau)
 
     def _statistics(self, state: dict[str, Any]) -> dict[str, float]:
         """Signs and sizes of the fitted weight factors of this rank (then reduced)."""

@@ -29,6 +29,7 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st import _kernels as kernels
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.reference_geometry import interface_pieces
 from dolfinx_st.geometry.slab import gauss_legendre, roots_in_unit_interval
@@ -37,7 +38,9 @@ from dolfinx_st.geometry.space import BackgroundSpace
 __all__ = [
     "CellRule",
     "InterfaceRule",
+    "cut_cell_moments",
     "cut_cell_rule",
+    "cut_cell_time_samples",
     "full_cell_rule",
     "interface_rule",
     "interface_rule_at",
@@ -259,18 +262,10 @@ def cut_cell_rule(
         The padded :class:`CellRule`.
     """
     space = levelset.space
-    slab = levelset.slab
     tdim = space.tdim
-    vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
     n = cells.size
-    start, length = time_pieces(vertex_values, slab.tau)  # (n, s)
-    g, gw = gauss_legendre(time_points)
-    tau = start[:, :, None] + length[:, :, None] * g  # (n, s, nt)
-    time_weights = length[:, :, None] * gw * slab.dt
-    m = tau.shape[1] * tau.shape[2]
-    tau = tau.reshape(n, m)
-    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
-    values = np.einsum("icm,icv->cmv", basis, vertex_values)  # (n, m, nv)
+    tau, time_weights, values = cut_cell_time_samples(levelset, cells, time_points=time_points)
+    m = tau.shape[1]
     simplices, volumes = negative_part_simplices(-side * values.reshape(n * m, tdim + 1))
     xi, xw = simplex_rule(tdim, degree)
     K = simplices.shape[1]
@@ -290,6 +285,56 @@ def cut_cell_rule(
             weights=weights.reshape(n, m * K * nq),
             points_per_time=K * nq,
         )
+    )
+
+
+def cut_cell_time_samples(
+    levelset: SpaceTimeLevelSet, cells: npt.NDArray[np.int32], *, time_points: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""The time samples of :func:`cut_cell_rule`: Gauss points on each time piece.
+
+    Returns:
+        ``(tau, time_weights, values)``: reference times ``(n, m)``, weights
+        :math:`\omega\,\Delta t` (0 on unused pieces) ``(n, m)`` and :math:`\phi^{lin}` at the
+        cell vertices there ``(n, m, tdim + 1)``.
+    """
+    slab = levelset.slab
+    vertex_values = levelset.vertex_values[:, cells]  # (q+1, n, nv)
+    n = cells.size
+    start, length = time_pieces(vertex_values, slab.tau)  # (n, s)
+    g, gw = gauss_legendre(time_points)
+    m = start.shape[1] * g.size
+    tau = (start[:, :, None] + length[:, :, None] * g).reshape(n, m)
+    time_weights = (length[:, :, None] * gw * slab.dt).reshape(n, m)
+    basis = slab.basis(tau.ravel()).reshape(slab.num_nodes, n, m)
+    values = np.einsum("icm,icv->cmv", basis, vertex_values)
+    return tau, time_weights, values
+
+
+def cut_cell_moments(
+    levelset: SpaceTimeLevelSet,
+    cells: npt.NDArray[np.int32],
+    alphas: npt.NDArray[np.int64],
+    num_time: int,
+    *,
+    degree: int,
+    time_points: int,
+    side: int = -1,
+) -> npt.NDArray[np.float64]:
+    r"""Moments of :func:`cut_cell_rule`'s rule, without forming its points (compiled).
+
+    :math:`\sum w\,\hat x^\alpha P_b(2\tau - 1)` over the rule of
+    :func:`cut_cell_rule` with the same ``degree``, ``time_points`` and ``side``, divided by
+    :math:`|\det J_T|` (reference measure), for :math:`\alpha` in ``alphas (N_a, tdim)``
+    and :math:`b < N_b =` ``num_time``.
+
+    Returns:
+        Shape ``(n, N_a, N_b)``.
+    """
+    tau, time_weights, values = cut_cell_time_samples(levelset, cells, time_points=time_points)
+    points, weights = simplex_rule(levelset.space.tdim, degree)
+    return kernels.cut_cell_moments(
+        -side * values, time_weights, tau, points, weights, alphas, num_time
     )
 
 
