@@ -27,6 +27,9 @@ printed as "ngs demo" (the numbers of the issue's table).
 It prints per level: :math:`e_T` ours / ngsxfem and their ratio, seconds ours / ngsxfem
 (the whole level: mesh, setup, all slabs, errors) and the ratio; for more ranks the errors
 against serial and the speed-up. Our side first runs level 0 once untimed (JIT caches).
+With ``--repeat N`` both sides run N times, alternately (ngsxfem, ours on each rank count,
+ngsxfem, ...), and each side's fastest run per level is kept: the load of this machine
+varies by up to 3x within minutes, and alternating runs see the same load.
 
 Example::
 
@@ -120,6 +123,12 @@ def main() -> None:
         "--plan", nargs="+", metavar="K:LEVELS", help="per k levels, e.g. 2:0-4 3:0,1,2,3"
     )
     parser.add_argument("--ranks", type=int, nargs="+", default=[1])
+    parser.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run both sides this many times, alternately, and keep each side's fastest",
+    )
     parser.add_argument("--ngs-python", default=NGS_PYTHON)
     parser.add_argument("--mesh-dir", default=MESH_DIR)
     parser.add_argument("--json", help="write all results here")
@@ -152,48 +161,66 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for k, levels in plan.items():
             lv = [str(i) for i in levels]
-            ngs_json = os.path.join(tmp, f"ngs_k{k}.json")
-            _run(
-                [
-                    args.ngs_python,
-                    str(HERE / "ngsxfem_dg.py"),
-                    "--k",
-                    str(k),
-                    "--levels",
-                    *lv,
-                    "--json",
-                    ngs_json,
-                ],
-                env,
-            )
-            ngs = json.load(open(ngs_json))
-            ours = {}
-            for ranks in args.ranks:
-                out = os.path.join(tmp, f"ours_k{k}_r{ranks}.json")
-                cmd = [
-                    sys.executable,
-                    str(Path(__file__).resolve()),
-                    "--worker",
-                    "--k",
-                    str(k),
-                    "--levels",
-                    *lv,
-                    "--mesh-dir",
-                    args.mesh_dir,
-                    "--json",
-                    out,
-                    "--levelset",
-                    args.levelset,
-                ]
-                if ranks > 1:
-                    cmd = [mpiexec_cmd, "-n", str(ranks), *cmd]
-                _run(cmd, env)
-                ours[ranks] = json.load(open(out))
-            results[k] = {"ngsxfem": ngs, "ours": ours}
+            runs: list[tuple[dict, dict]] = []
+            for _ in range(args.repeat):  # alternate the two sides: the same load for both
+                ngs_json = os.path.join(tmp, f"ngs_k{k}.json")
+                _run(
+                    [
+                        args.ngs_python,
+                        str(HERE / "ngsxfem_dg.py"),
+                        "--k",
+                        str(k),
+                        "--levels",
+                        *lv,
+                        "--json",
+                        ngs_json,
+                    ],
+                    env,
+                )
+                ngs = json.load(open(ngs_json))
+                ours = {}
+                for ranks in args.ranks:
+                    out = os.path.join(tmp, f"ours_k{k}_r{ranks}.json")
+                    cmd = [
+                        sys.executable,
+                        str(Path(__file__).resolve()),
+                        "--worker",
+                        "--k",
+                        str(k),
+                        "--levels",
+                        *lv,
+                        "--mesh-dir",
+                        args.mesh_dir,
+                        "--json",
+                        out,
+                        "--levelset",
+                        args.levelset,
+                    ]
+                    if ranks > 1:
+                        cmd = [mpiexec_cmd, "-n", str(ranks), *cmd]
+                    _run(cmd, env)
+                    ours[ranks] = json.load(open(out))
+                runs.append((ngs, ours))
+            ngs, ours = _fastest(runs)
+            results[k] = {"ngsxfem": ngs, "ours": ours, "repeats": args.repeat}
             _print_table(k, ngs, ours, args.levelset)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({str(k): v for k, v in results.items()}, f, indent=1)
+
+
+def _fastest(runs: list[tuple[dict, dict]]) -> tuple[dict, dict]:
+    """Per level and side the fastest of the repeated runs (errors are the same in each)."""
+    ngs, ours = runs[0]
+    for other_ngs, other_ours in runs[1:]:
+        for row, other in zip(ngs["levels"], other_ngs["levels"], strict=True):
+            if other["seconds"]["total"] < row["seconds"]["total"]:
+                row["seconds"] = other["seconds"]
+        for ranks, info in ours.items():
+            for row, other in zip(info["levels"], other_ours[ranks]["levels"], strict=True):
+                if other["wall"] < row["wall"]:
+                    row["wall"], row["seconds"] = other["wall"], other["seconds"]
+    return ngs, ours
 
 
 def _print_table(k: int, ngs: dict, ours: dict, levelset: str) -> None:

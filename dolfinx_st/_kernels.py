@@ -65,7 +65,7 @@ def monomial_coefficients(
 
 
 @numba.njit(cache=True, inline="always")
-def _det(a: npt.NDArray[np.float64]) -> float:
+def _det(a: npt.NDArray[np.float64]) -> float:  # pragma: no cover - compiled
     if a.shape[0] == 2:
         return a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
     return (
@@ -76,100 +76,105 @@ def _det(a: npt.NDArray[np.float64]) -> float:
 
 
 @numba.njit(cache=True, inline="always")
-def _evaluate(exponents, centroid, coefficients, cell, x, power, value, gradient):
-    """D(x) into ``value (gdim,)`` and its gradient into ``gradient (gdim, tdim)``."""
-    tdim = x.size
-    for t in range(tdim):
-        z = x[t] - centroid[t]
-        power[t, 0] = 1.0
-        for p in range(1, power.shape[1]):
-            power[t, p] = power[t, p - 1] * z
-    for g in range(value.size):
-        value[g] = 0.0
-        for t in range(tdim):
-            gradient[g, t] = 0.0
-    for m in range(exponents.shape[0]):
-        term = 1.0
-        for t in range(tdim):
-            term *= power[t, exponents[m, t]]
-        for g in range(value.size):
-            value[g] += coefficients[cell, m, g] * term
-        for t in range(tdim):
-            e = exponents[m, t]
-            if e == 0:
-                continue
-            derivative = e * power[t, e - 1]
-            for s in range(tdim):
-                if s != t:
-                    derivative *= power[s, exponents[m, s]]
-            for g in range(value.size):
-                gradient[g, t] += coefficients[cell, m, g] * derivative
+def _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22):  # pragma: no cover - compiled
+    return (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
 
 
 @numba.njit(cache=True)
 def _invert(
     exponents, centroid, coefficients, jac, target, start, h, tolerance, max_iterations
 ):  # pragma: no cover - compiled; tested through invert_deformed_maps
-    c, nq, tdim = start.shape
-    gdim = jac.shape[1]
+    # 2D comes padded to 3D (a third coordinate with J = 1, D = 0, target 0): one code
+    # path whose state lives in scalars (registers), not in arrays that might alias
+    c, nq = start.shape[:2]
     degree = 0
     for m in range(exponents.shape[0]):
-        degree = max(degree, exponents[m].sum())
+        degree = max(degree, exponents[m, 0] + exponents[m, 1] + exponents[m, 2])
     x_out = start.copy()
     ratio = np.zeros((c, nq))
     done = np.zeros((c, nq), dtype=np.bool_)
     folded = np.zeros((c, nq), dtype=np.bool_)
-    power = np.empty((tdim, degree + 1))
-    value = np.empty(gdim)
-    gradient = np.empty((gdim, tdim))
-    a = np.empty((gdim, tdim))
-    column = np.empty(gdim)
-    r = np.empty(gdim)
-    x = np.empty(tdim)
-    step = np.empty(tdim)
+    p0 = np.empty(degree + 1)
+    p1 = np.empty(degree + 1)
+    p2 = np.empty(degree + 1)
     for cell in range(c):
-        orientation = 1.0 if _det(jac[cell]) > 0.0 else -1.0
+        j00, j01, j02 = jac[cell, 0, 0], jac[cell, 0, 1], jac[cell, 0, 2]
+        j10, j11, j12 = jac[cell, 1, 0], jac[cell, 1, 1], jac[cell, 1, 2]
+        j20, j21, j22 = jac[cell, 2, 0], jac[cell, 2, 1], jac[cell, 2, 2]
+        orientation = 1.0 if _det3(j00, j01, j02, j10, j11, j12, j20, j21, j22) > 0.0 else -1.0
         for q in range(nq):
-            for t in range(tdim):
-                x[t] = start[cell, q, t]
+            x0, x1, x2 = start[cell, q, 0], start[cell, q, 1], start[cell, q, 2]
+            a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
             for iteration in range(max_iterations + 1):
-                _evaluate(exponents, centroid, coefficients, cell, x, power, value, gradient)
-                norm = 0.0
-                for g in range(gdim):
-                    s = value[g] - target[cell, q, g]
-                    for t in range(tdim):
-                        s += jac[cell, g, t] * x[t]
-                    r[g] = s
-                    norm += s * s
-                norm = np.sqrt(norm) / h[cell]
+                z0, z1, z2 = x0 - centroid[0], x1 - centroid[1], x2 - centroid[2]
+                p0[0] = p1[0] = p2[0] = 1.0
+                for p in range(1, degree + 1):
+                    p0[p] = p0[p - 1] * z0
+                    p1[p] = p1[p - 1] * z1
+                    p2[p] = p2[p - 1] * z2
+                v0 = v1 = v2 = 0.0
+                g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = 0.0
+                for m in range(exponents.shape[0]):
+                    e0, e1, e2 = exponents[m, 0], exponents[m, 1], exponents[m, 2]
+                    q0, q1, q2 = p0[e0], p1[e1], p2[e2]
+                    term = q0 * q1 * q2
+                    d0 = e0 * p0[e0 - 1] * q1 * q2 if e0 > 0 else 0.0
+                    d1 = e1 * p1[e1 - 1] * q0 * q2 if e1 > 0 else 0.0
+                    d2 = e2 * p2[e2 - 1] * q0 * q1 if e2 > 0 else 0.0
+                    c0, c1, c2 = (
+                        coefficients[cell, m, 0],
+                        coefficients[cell, m, 1],
+                        coefficients[cell, m, 2],
+                    )
+                    v0 += c0 * term
+                    v1 += c1 * term
+                    v2 += c2 * term
+                    g00 += c0 * d0
+                    g01 += c0 * d1
+                    g02 += c0 * d2
+                    g10 += c1 * d0
+                    g11 += c1 * d1
+                    g12 += c1 * d2
+                    g20 += c2 * d0
+                    g21 += c2 * d1
+                    g22 += c2 * d2
+                r0 = j00 * x0 + j01 * x1 + j02 * x2 + v0 - target[cell, q, 0]
+                r1 = j10 * x0 + j11 * x1 + j12 * x2 + v1 - target[cell, q, 1]
+                r2 = j20 * x0 + j21 * x1 + j22 * x2 + v2 - target[cell, q, 2]
+                norm = np.sqrt(r0 * r0 + r1 * r1 + r2 * r2) / h[cell]
                 ratio[cell, q] = norm
+                a00, a01, a02 = j00 + g00, j01 + g01, j02 + g02
+                a10, a11, a12 = j10 + g10, j11 + g11, j12 + g12
+                a20, a21, a22 = j20 + g20, j21 + g21, j22 + g22
                 if norm <= tolerance:
                     done[cell, q] = True
                     break
                 if iteration == max_iterations:
                     break
-                for g in range(gdim):
-                    for t in range(tdim):
-                        a[g, t] = jac[cell, g, t] + gradient[g, t]
-                det = _det(a)
                 # Cramer's rule, as the NumPy path: a singular step gives NaN (not converged)
-                for t in range(tdim):
-                    for g in range(gdim):
-                        column[g] = a[g, t]
-                        a[g, t] = r[g]
-                    step[t] = _det(a) / det
-                    for g in range(gdim):
-                        a[g, t] = column[g]
-                for t in range(tdim):
-                    x[t] -= step[t]
-            for t in range(tdim):
-                x_out[cell, q, t] = x[t]
+                det = _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22)
+                x0 -= _det3(r0, a01, a02, r1, a11, a12, r2, a21, a22) / det
+                x1 -= _det3(a00, r0, a02, a10, r1, a12, a20, r2, a22) / det
+                x2 -= _det3(a00, a01, r0, a10, a11, r1, a20, a21, r2) / det
+            x_out[cell, q, 0], x_out[cell, q, 1], x_out[cell, q, 2] = x0, x1, x2
             if done[cell, q]:
-                for g in range(gdim):
-                    for t in range(tdim):
-                        a[g, t] = jac[cell, g, t] + gradient[g, t]
-                folded[cell, q] = _det(a) * orientation <= 0.0
+                det = _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22)
+                folded[cell, q] = det * orientation <= 0.0
     return x_out, done, ratio, folded
+
+
+def _padded(array: npt.NDArray[np.float64], axes: tuple[int, ...], fill: float = 0.0):
+    """``array`` grown to length 3 along ``axes`` (2D data as 3D), C-contiguous float64."""
+    shape = list(array.shape)
+    for axis in axes:
+        shape[axis] = 3
+    out = np.full(shape, fill, dtype=np.float64)
+    out[tuple(slice(0, n) for n in array.shape)] = array
+    return out
 
 
 def invert_deformed_maps(
@@ -212,17 +217,34 @@ def invert_deformed_maps(
             np.zeros((c, nq)),
             np.zeros((c, nq), dtype=np.bool_),
         )
-    return _invert(
-        exponents,
-        centroid,
-        np.ascontiguousarray(coefficients, dtype=np.float64),
-        np.ascontiguousarray(jac, dtype=np.float64),
-        np.ascontiguousarray(target, dtype=np.float64),
-        np.ascontiguousarray(start, dtype=np.float64),
+    gdim = jac.shape[1]
+    if gdim == 3:
+        x, done, ratio, folded = _invert(
+            exponents,
+            centroid,
+            np.ascontiguousarray(coefficients, dtype=np.float64),
+            np.ascontiguousarray(jac, dtype=np.float64),
+            np.ascontiguousarray(target, dtype=np.float64),
+            np.ascontiguousarray(start, dtype=np.float64),
+            np.ascontiguousarray(h, dtype=np.float64),
+            float(tolerance),
+            int(max_iterations),
+        )
+        return x, done, ratio, folded
+    jac3 = _padded(jac, (1, 2))
+    jac3[:, 2, 2] = 1.0
+    x, done, ratio, folded = _invert(
+        _padded(exponents, (1,)).astype(np.int64),
+        _padded(centroid, (0,)),
+        _padded(coefficients, (2,)),
+        jac3,
+        _padded(target, (2,)),
+        _padded(start, (2,)),
         np.ascontiguousarray(h, dtype=np.float64),
         float(tolerance),
         int(max_iterations),
     )
+    return np.ascontiguousarray(x[..., :2]), done, ratio, folded
 
 
 @numba.njit(cache=True, inline="always")
