@@ -167,7 +167,7 @@ def _invert(
     return x_out, done, ratio, folded
 
 
-def _padded(array: npt.NDArray[np.float64], axes: tuple[int, ...], fill: float = 0.0):
+def _padded(array: npt.NDArray[Any], axes: tuple[int, ...], fill: float = 0.0) -> npt.NDArray:
     """``array`` grown to length 3 along ``axes`` (2D data as 3D), C-contiguous float64."""
     shape = list(array.shape)
     for axis in axes:
