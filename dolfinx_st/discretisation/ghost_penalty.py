@@ -268,52 +268,6 @@ def _solve_small(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.
     return x / det[..., None]
 
 
-def _pull_back(
-    geometry_element: _Element,
-    jac: npt.NDArray[np.float64],
-    deformation: npt.NDArray[np.float64],
-    target: npt.NDArray[np.float64],
-    start: npt.NDArray[np.float64],
-    h: npt.NDArray[np.float64],
-    *,
-    tolerance: float,
-    max_iterations: int,
-) -> tuple[
-    npt.NDArray[np.float64], npt.NDArray[np.bool_], npt.NDArray[np.float64], npt.NDArray[np.bool_]
-]:
-    r"""Newton for :math:`J X + D(X) = y` (coordinates relative to the cell origin).
-
-    Compiled (:func:`~dolfinx_st._kernels.invert_deformed_maps`): each point runs its own
-    Newton to convergence or ``max_iterations`` steps.
-
-    Args:
-        geometry_element: Element of the deformation :math:`D` (degree :math:`q_s`).
-        jac: Cell Jacobians, shape ``(c, gdim, tdim)``.
-        deformation: Dof values of :math:`D` on each cell, ``(c, ngdofs, gdim)``.
-        target: :math:`y - v_0`, shape ``(c, nq, gdim)``.
-        start: Initial reference points, shape ``(c, nq, tdim)``.
-        h: Length scale per cell, shape ``(c,)``.
-        tolerance: Converged when :math:`|J X + D(X) - y| \le` ``tolerance * h``.
-        max_iterations: Newton step limit.
-
-    Returns:
-        ``(X, failed, residual_over_h, folded)``, shapes ``(c, nq, tdim)``, ``(c, nq)``,
-        ``(c, nq)``, ``(c, nq)``; ``folded`` marks converged points where
-        :math:`\det(J + \nabla D)` has the opposite sign of :math:`\det J`.
-    """
-    x_ref, done, residual_over_h, folded = invert_deformed_maps(
-        geometry_element,
-        jac,
-        deformation,
-        target,
-        start,
-        h,
-        tolerance=tolerance,
-        max_iterations=max_iterations,
-    )
-    return x_ref, ~done, residual_over_h, folded
-
-
 def _values_and_gradients(
     geometry_element: _Element, x: npt.NDArray[np.float64], deformation: npt.NDArray[np.float64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -507,7 +461,7 @@ def _patch_matrices_chunk(
         def_o = deformation[:, other].reshape(n * 2, *deformation.shape[2:])
         rel_o = rel.reshape(n * 2, nq, -1)
         h_o = h[:, other].reshape(n * 2)
-        x_new, failed, _, folded = _pull_back(
+        x_new, converged, _, folded = invert_deformed_maps(
             geometry_element,
             jac_o,
             def_o,
@@ -517,6 +471,7 @@ def _patch_matrices_chunk(
             tolerance=tolerance,
             max_iterations=max_iterations,
         )
+        failed = ~converged
         if reject_folded:
             failed |= folded  # a preimage on a folded sheet is no inverse: continue instead
             folded[:] = False
