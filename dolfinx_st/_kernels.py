@@ -26,7 +26,12 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["cut_cell_moments", "invert_deformed_maps", "monomial_coefficients"]
+__all__ = [
+    "cut_cell_moments",
+    "invert_deformed_maps",
+    "monomial_coefficients",
+    "negative_part_simplices",
+]
 
 
 def _exponents(tdim: int, degree: int) -> npt.NDArray[np.int64]:
@@ -167,12 +172,12 @@ def _invert(
     return x_out, done, ratio, folded
 
 
-def _padded(array: npt.NDArray[Any], axes: tuple[int, ...], fill: float = 0.0) -> npt.NDArray:
+def _padded(array: npt.NDArray[Any], axes: tuple[int, ...]) -> npt.NDArray:
     """``array`` grown to length 3 along ``axes`` (2D data as 3D), C-contiguous float64."""
     shape = list(array.shape)
     for axis in axes:
         shape[axis] = 3
-    out = np.full(shape, fill, dtype=np.float64)
+    out = np.zeros(shape, dtype=np.float64)
     out[tuple(slice(0, n) for n in array.shape)] = array
     return out
 
@@ -261,7 +266,7 @@ def _cut_point(v, f, a, b, out):  # pragma: no cover - compiled
 def _negative_part(values, ref, simplices):  # pragma: no cover - compiled
     """Sub-simplices of {f < 0} in the reference cell into ``simplices (K, tdim + 1, tdim)``.
 
-    The same subdivision as :func:`dolfinx_st.integration.rules.negative_part_simplices`;
+    The subdivision of :func:`dolfinx_st.integration.rules.negative_part_simplices`;
     returns how many were written.
     """
     nv = values.size
@@ -324,6 +329,36 @@ def _negative_part(values, ref, simplices):  # pragma: no cover - compiled
     simplices[1, 0], simplices[1, 1], simplices[1, 2], simplices[1, 3] = a[1], a[2], b[0], b[1]
     simplices[2, 0], simplices[2, 1], simplices[2, 2], simplices[2, 3] = a[2], b[0], b[1], b[2]
     return 3
+
+
+@numba.njit(cache=True)
+def _negative_parts(values):  # pragma: no cover - compiled; tested through the rules
+    n, nv = values.shape
+    tdim = nv - 1
+    ref = np.zeros((nv, tdim))
+    for t in range(tdim):
+        ref[t + 1, t] = 1.0
+    simplices = np.zeros((n, 2 if tdim == 2 else 3, nv, tdim))
+    volumes = np.zeros((n, simplices.shape[1]))
+    edges = np.empty((tdim, tdim))
+    factorial = 2.0 if tdim == 2 else 6.0
+    for c in range(n):
+        for k in range(_negative_part(values[c], ref, simplices[c])):
+            for r in range(tdim):
+                for t in range(tdim):
+                    edges[r, t] = simplices[c, k, r + 1, t] - simplices[c, k, 0, t]
+            volumes[c, k] = abs(_det(edges)) / factorial
+    return simplices, volumes
+
+
+def negative_part_simplices(
+    vertex_values: npt.NDArray[np.float64],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The kernel of :func:`dolfinx_st.integration.rules.negative_part_simplices` (same shapes)."""
+    values = np.ascontiguousarray(vertex_values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[1] not in (3, 4):
+        raise ValueError(f"vertex_values must have shape (n, 3) or (n, 4), got {values.shape}")
+    return _negative_parts(values)
 
 
 @numba.njit(cache=True)

@@ -59,7 +59,7 @@ def test_inverse_reports_a_fold() -> None:
 
 @pytest.mark.parametrize("tdim", [2, 3])
 def test_cut_moments_equal_the_subdivision_rule(tdim: int) -> None:
-    """Compiled moments = the NumPy subdivision + pushed rule + monomial sums, to rounding."""
+    """Compiled moments = the subdivision, its pushed rule and the monomial sums in NumPy."""
     rng = np.random.default_rng(tdim)
     n, m, degree, num_time = 40, 6, 4, 4
     values = rng.standard_normal((n, m, tdim + 1))

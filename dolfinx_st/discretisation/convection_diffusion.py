@@ -498,7 +498,7 @@ class SpaceTimeConvectionDiffusion:
         xi = xi.reshape(n * q, tdim)
         cell_of = np.repeat(cells, q)
         uspace = self.space.space
-        tab_u = uspace.element.tabulate(0, xi.reshape(-1, tdim))[0, :, :, 0]  # (N, nd_u)
+        tab_u = uspace.element.tabulate(0, xi)[0, :, :, 0]  # (N, nd_u)
         values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])
         return values.reshape(n, q)
 

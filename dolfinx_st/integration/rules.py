@@ -149,57 +149,7 @@ def negative_part_simplices(
         3 in 3D) in reference coordinates, and their measures ``(n, K)`` (reference cell
         measure 1/2 or 1/6).
     """
-    n, nv = vertex_values.shape
-    tdim = nv - 1
-    ref = np.vstack([np.zeros(tdim), np.eye(tdim)])
-    negative = vertex_values < 0.0
-    order = np.argsort(~negative, axis=1, kind="stable")  # negative vertices first
-    f = np.take_along_axis(vertex_values, order, axis=1)
-    v = ref[order]  # (n, nv, tdim)
-    num_neg = negative.sum(axis=1)
-
-    def cross(a: int, b: int) -> npt.NDArray[np.float64]:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = f[:, a] / (f[:, a] - f[:, b])
-        s = np.where(np.isfinite(s), s, 0.0)
-        return v[:, a] + s[:, None] * (v[:, b] - v[:, a])
-
-    K = 2 if tdim == 2 else 3
-    simplices = np.zeros((n, K, nv, tdim))
-    if tdim == 2:
-        one = num_neg == 1
-        p01, p02, p12 = cross(0, 1), cross(0, 2), cross(1, 2)
-        simplices[one, 0] = np.stack([v[one, 0], p01[one], p02[one]], axis=1)
-        two = num_neg == 2
-        simplices[two, 0] = np.stack([v[two, 0], v[two, 1], p12[two]], axis=1)
-        simplices[two, 1] = np.stack([v[two, 0], p12[two], p02[two]], axis=1)
-        full = num_neg == 3
-        simplices[full, 0] = v[full]
-    else:
-        one = num_neg == 1
-        simplices[one, 0] = np.stack(
-            [v[one, 0], cross(0, 1)[one], cross(0, 2)[one], cross(0, 3)[one]], axis=1
-        )
-        # prism with bottom A_i and top B_i joined along A_i B_i, split into 3 tetrahedra
-        two = num_neg == 2
-        three = num_neg == 3
-        bottom = np.zeros((n, 3, tdim))
-        top = np.zeros((n, 3, tdim))
-        bottom[two] = np.stack([v[two, 0], cross(0, 2)[two], cross(0, 3)[two]], axis=1)
-        top[two] = np.stack([v[two, 1], cross(1, 2)[two], cross(1, 3)[two]], axis=1)
-        bottom[three] = v[three, :3]
-        top[three] = np.stack([cross(0, 3)[three], cross(1, 3)[three], cross(2, 3)[three]], axis=1)
-        prism = two | three
-        a, b = bottom[prism], top[prism]
-        simplices[prism, 0] = np.stack([a[:, 0], a[:, 1], a[:, 2], b[:, 0]], axis=1)
-        simplices[prism, 1] = np.stack([a[:, 1], a[:, 2], b[:, 0], b[:, 1]], axis=1)
-        simplices[prism, 2] = np.stack([a[:, 2], b[:, 0], b[:, 1], b[:, 2]], axis=1)
-        full = num_neg == 4
-        simplices[full, 0] = v[full]
-    edges = simplices[:, :, 1:] - simplices[:, :, :1]
-    factorial = 2.0 if tdim == 2 else 6.0
-    volumes = np.abs(np.linalg.det(edges)) / factorial
-    return simplices, volumes
+    return kernels.negative_part_simplices(vertex_values)  # compiled, one loop per row
 
 
 def time_pieces(
