@@ -216,7 +216,12 @@ class SpaceTimeForm:
         for kind, e in self.integrands.items():
             arguments = ufl.algorithms.extract_arguments(e)
             try:
-                lowered = remove_complex_nodes(apply_derivatives(apply_algebra_lowering(e)))
+                lowered = apply_algebra_lowering(e)
+                if _has_derivatives_beyond_grad(lowered):
+                    # the arity checker takes grad as a linear operator; other derivatives
+                    # (diff, derivative) must be applied first (the costly pass)
+                    lowered = apply_derivatives(lowered)
+                lowered = remove_complex_nodes(lowered)
                 check_integrand_arity(lowered, arguments, False)
             except ArityMismatch as exc:
                 raise ValueError(
@@ -229,6 +234,17 @@ class SpaceTimeForm:
         if len(ranks) != 1:
             raise ValueError(f"integrands of one form have different arities {sorted(ranks)}")
         return ranks.pop()
+
+
+def _has_derivatives_beyond_grad(e: ufl.core.expr.Expr) -> bool:
+    """Whether ``e`` has a derivative node other than ``grad`` (``diff``, ``derivative``)."""
+    from ufl.classes import Derivative, Grad, ReferenceGrad
+    from ufl.corealg.traversal import unique_pre_traversal
+
+    return any(
+        isinstance(o, Derivative) and not isinstance(o, (Grad, ReferenceGrad))
+        for o in unique_pre_traversal(e)
+    )
 
 
 class _QuadratureCoefficient:
