@@ -339,12 +339,14 @@ class SpaceTimeLinearProblem:
         pattern = zero * ufl.inner(u_, v_) * ufl.dx(1) + zero * ufl.inner(
             ufl.avg(u_), ufl.avg(v_)
         ) * ufl.dS(2)
-        S = space.scalar_space
-        w_, z_ = ufl.TrialFunction(S), ufl.TestFunction(S)
-        scalar_pattern = zero * w_ * z_ * ufl.dx(1) + zero * ufl.avg(w_) * ufl.avg(z_) * ufl.dS(2)
-        self._pattern, self._scalar_pattern = (
+        # the matrix of the factorised parts: blocks (test, trial) of the time factors
+        factors = space.factor_space(max(self._a.factor_size, 1))
+        w_, z_ = ufl.TrialFunction(factors), ufl.TestFunction(factors)
+        w_, z_ = (f if f.ufl_shape == () else f[0] for f in (w_, z_))
+        factor_pattern = zero * w_ * z_ * ufl.dx(1) + zero * ufl.avg(w_) * ufl.avg(z_) * ufl.dS(2)
+        self._pattern, self._factor_pattern = (
             FormFactory(c)
-            for c in compile_forms(mesh.comm, [pattern, scalar_pattern], jit_options=jit_options)
+            for c in compile_forms(mesh.comm, [pattern, factor_pattern], jit_options=jit_options)
         )
         self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
         options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
@@ -383,15 +385,15 @@ class SpaceTimeLinearProblem:
     def _assemble_forms(self, A: dolfinx.la.MatrixCSR, b: Any) -> None:
         r"""Assemble a and L into the block matrix ``A`` and the block vector ``b``.
 
-        Time-factorised parts (:meth:`SpaceTimeFunctionSpace.factorise`) are assembled as
-        scalar spatial matrices, one per time point and pair of time factors, into a scalar
-        CSR matrix of the same pattern; the time blocks are then one matrix product
+        Time-factorised parts (:meth:`SpaceTimeFunctionSpace.factorise`) are assembled once
+        per time point as spatial matrices whose blocks are the pairs of time factors, into
+        a CSR matrix of the same pattern; the time blocks are then one matrix product
         :math:`\sum_{j,pq} (g^q_j \otimes f^p_j)\, S_{j,pq}`. Other parts are assembled
         blocked as they are.
         """
         st = self.space
         nt = st.num_time_dofs
-        scalar = None
+        factored = None
         blocks = A.data.reshape(-1, nt * nt)
         positions: dict[str, npt.NDArray] = {}
         for _, group in itertools.groupby(self._a.evaluations(), key=lambda e: id(e[0])):
@@ -401,46 +403,44 @@ class SpaceTimeLinearProblem:
                 if p.pairs is None:  # not time-factorised
                     fem.assemble_matrix(A, form)
                     continue
-                if scalar is None:
-                    scalar = fem.create_matrix(self._pattern_form(self._scalar_pattern))
+                if factored is None:
+                    factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
                     if not (
-                        np.array_equal(scalar.indptr, A.indptr)
-                        and np.array_equal(scalar.indices, A.indices)
+                        np.array_equal(factored.indptr, A.indptr)
+                        and np.array_equal(factored.indices, A.indices)
                     ):
-                        raise RuntimeError("scalar and block sparsity patterns differ")
+                        raise RuntimeError("factor and block sparsity patterns differ")
+                    block_values = factored.data.reshape(-1, self._a.factor_size**2)
                 if not values and not p.steady:
                     # a part assembled at several time points: work on its cells' entries
                     # only (a cell integral writes nothing else), not on the whole matrix
                     entries = self._cell_entries(A, st.cells_of(p.kind, p.part), positions)
-                coefficients = fem.pack_coefficients(form)
-                for pair in p.pairs:
-                    st.set_factors(pair, 2)
-                    scalar.data[entries] = 0.0
-                    fem.assemble_matrix(scalar, form, coeffs=coefficients)
-                    values.append(scalar.data[entries].copy())
-                    weights.append(st.time_block_weights(p.kind, p.part, pair, j, 2).ravel())
+                block_values[entries] = 0.0
+                fem.assemble_matrix(factored, form)
+                values.append(block_values[entries][:, p.columns])
+                weights.extend(
+                    st.time_block_weights(p.kind, p.part, pair, j, 2).ravel() for pair in p.pairs
+                )
             if values:
-                blocks[entries] += (np.asarray(weights).T @ np.asarray(values)).T
+                blocks[entries] += np.hstack(values) @ np.asarray(weights)
         local = b.array.reshape(-1, nt)
-        vector = np.zeros(local.shape[0])
+        vector = np.zeros(local.shape[0] * max(self._L.factor_size, 1))
         rows: slice | npt.NDArray = slice(None)
         current = None
         for p, form, j in self._L.evaluations():
             if p.pairs is None:
                 fem.assemble_vector(b.array, form)
                 continue
+            factor_values = vector.reshape(local.shape[0], -1)
             if p is not current:
                 current = p
                 cells = st.cells_of(p.kind, p.part)
                 rows = slice(None) if p.steady else np.unique(st.space.cell_dofs[cells])
-            coefficients = fem.pack_coefficients(form)
-            for pair in p.pairs:
-                st.set_factors(pair, 1)
-                vector[rows] = 0.0
-                fem.assemble_vector(vector, form, coeffs=coefficients)
-                local[rows] += np.outer(
-                    vector[rows], st.time_block_weights(p.kind, p.part, pair, j, 1)
-                )
+            factor_values[rows] = 0.0
+            fem.assemble_vector(vector, form)
+            local[rows] += factor_values[rows][:, p.columns] @ np.asarray(
+                [st.time_block_weights(p.kind, p.part, pair, j, 1) for pair in p.pairs]
+            )
 
     def _cell_entries(
         self, A: dolfinx.la.MatrixCSR, cells: npt.NDArray[np.int32], cache: dict[str, Any]

@@ -430,7 +430,7 @@ class SpaceTimeFunctionSpace:
         self._trial_basis_derivative = fem.Constant(mesh, np.zeros(nt))
         self._test_basis = fem.Constant(mesh, np.zeros(nt))
         self._test_basis_derivative = fem.Constant(mesh, np.zeros(nt))
-        self._factors = [fem.Constant(mesh, 0.0) for _ in range(4)]  # trial v, d, test v, d
+        self._factor_spaces: dict[int, fem.FunctionSpace] = {1: self.scalar_space}
         self._geometry_basis = fem.Constant(mesh, np.zeros(ng))
         self._geometry_basis_derivative = fem.Constant(mesh, np.zeros(ng))
         self._scale = fem.Constant(mesh, 0.0)
@@ -946,62 +946,91 @@ class SpaceTimeFunctionSpace:
             return e * ufl.Measure("dx", domain=self.mesh, metadata=metadata)(part)
         return e * self._dx[part](part)
 
-    def factorise(self, ufl_form: ufl.Form, rank: int) -> tuple[ufl.Form, list | None]:
-        r"""Split a blocked form into one scalar spatial form with four factor Constants.
+    def time_factors(self, ufl_form: ufl.Form, rank: int) -> tuple[list[int], list[int]]:
+        r"""The time factors of the trial and the test function that occur in a form.
+
+        Factor 0 is the value :math:`\psi_m(\tau)`, factor 1 the derivative
+        :math:`\partial_t\psi_m` (absent for :math:`k_t = 0`, where it is zero). Returns
+        ``(trial, test)``, each a sorted list of the factors used (``trial`` empty for
+        ``rank < 2``).
+        """
+        used = set(ufl_form.constants())
+
+        def occurring(value: Any, derivative: Any) -> list[int]:
+            return [
+                f
+                for f, c in enumerate((value, derivative))
+                if c in used and (f == 0 or self.num_time_dofs > 1)
+            ]
+
+        test = occurring(self._test_basis, self._test_basis_derivative)
+        if rank < 2:
+            return [], test
+        return occurring(self._trial_basis, self._trial_basis_derivative), test
+
+    def factor_space(self, size: int) -> fem.FunctionSpace:
+        """P^{k_s} with ``size`` components (1: the scalar space): the time factors' blocks."""
+        if size not in self._factor_spaces:
+            self._factor_spaces[size] = fem.functionspace(
+                self.mesh, ("Lagrange", self.degree, (size,))
+            )
+        return self._factor_spaces[size]
+
+    def factorise(
+        self, ufl_form: ufl.Form, rank: int, trial: list[int], test: list[int]
+    ) -> tuple[ufl.Form, list | None, list[int]]:
+        r"""Split a blocked form into one spatial form on the time factors' blocks.
 
         The trial function is :math:`\sum_m \psi_m(\tau)\hat u_m` (its time derivative
         :math:`\sum_m \psi'_m \hat u_m`), so a bilinear form at a time point is
         :math:`\sum_{pq} f^{p}_m g^{q}_l\, a_{pq}(\hat w, \hat z)` with :math:`f^0 = \psi`,
-        :math:`f^1 = \psi'` (trial) and :math:`g^0, g^1` (test): the scalar forms
-        :math:`a_{pq}` on P^{k_s} are assembled with the factors set to 0/1 and the time
-        blocks formed afterwards (ffcx kernels of size :math:`n_d^2` instead of
-        :math:`(n_d (k_t + 1))^2`).
+        :math:`f^1 = \psi'` (trial) and :math:`g^0, g^1` (test). The spatial forms
+        :math:`a_{pq}` are the blocks of one form on P^{k_s} with :math:`n` components (for
+        a bilinear form :math:`n` = ``max(len(trial), len(test))``, as dolfinx assembles
+        square blocks only; component ``i`` of the trial function stands for
+        :math:`f^{trial[i]}\hat u`, the components beyond the factors are unused): one ffcx
+        kernel and one assembly give all of them, and the
+        time blocks are formed afterwards (kernels of size :math:`(n_d \cdot 2)^2` at most
+        instead of :math:`(n_d (k_t + 1))^2`). ``trial`` and ``test`` come from
+        :meth:`time_factors` (the union over a form's parts, so that its parts share one
+        block layout). The blocked arguments must enter through :meth:`trial_function` and
+        :meth:`test_function` (and :meth:`dt` of them).
 
         Returns:
-            The scalar form and the pairs ``(p, q)`` that occur, or ``(ufl_form, None)``
-            where the form does not split (an argument used outside the time basis).
+            The spatial form, its pairs ``(p, q)`` and for each pair its entry in the
+            row-major :math:`n \times n` block (``n`` for a linear form), or
+            ``(ufl_form, None, [])`` where the form does not split.
         """
         nt = self.num_time_dofs
-        zeros = [0] * (nt - 1)
+        if not test or (rank == 2 and not trial):
+            return ufl_form, None, []
+        size = max(len(trial), len(test)) if rank == 2 else len(test)
         arguments = {a.number(): a for a in ufl_form.arguments()}
-        w = ufl.TrialFunction(self.scalar_space)
-        z = ufl.TestFunction(self.scalar_space)
-        a_v, a_d, b_v, b_d = self._factors
-        mapping: dict[Any, Any] = {
-            arguments[0]: ufl.as_vector([z, *zeros]),
-            self._test_basis: ufl.as_vector([b_v, *zeros]),
-            self._test_basis_derivative: ufl.as_vector([b_d, *zeros]),
-        }
+        sides = [(0, test, ufl.TestFunction, self._test_basis, self._test_basis_derivative)]
         if rank == 2:
-            mapping.update(
-                {
-                    arguments[1]: ufl.as_vector([w, *zeros]),
-                    self._trial_basis: ufl.as_vector([a_v, *zeros]),
-                    self._trial_basis_derivative: ufl.as_vector([a_d, *zeros]),
-                }
+            sides.append(
+                (1, trial, ufl.TrialFunction, self._trial_basis, self._trial_basis_derivative)
             )
+        mapping: dict[Any, Any] = {}
+        spaces = []
+        for number, factors, argument, value, derivative in sides:
+            space = self.factor_space(size)
+            spaces.append(space)
+            w = argument(space)
+            components = [w] if size == 1 else [w[i] for i in range(len(factors))]
+            mapping[arguments[number]] = ufl.as_vector(components + [0.0] * (nt - len(factors)))
+            for f, constant in enumerate((value, derivative)):
+                unit = [0.0] * nt
+                if f in factors:
+                    unit[factors.index(f)] = 1.0
+                mapping[constant] = ufl.as_vector(unit)
         scalar = ufl.replace(ufl_form, mapping)
-        if any(a.ufl_function_space() != self.scalar_space for a in scalar.arguments()):
-            return ufl_form, None
-        used = set(scalar.constants())
-        trial = [p for p, c in enumerate((a_v, a_d)) if c in used] if rank == 2 else [0]
-        test = [q for q, c in enumerate((b_v, b_d)) if c in used]
-        return scalar, [(p, q) for p in trial for q in test]
-
-    def set_factors(self, pair: tuple[int, int], rank: int) -> None:
-        """Set the factor Constants to select the scalar form of ``(trial p, test q)``."""
-        p, q = pair
-        for c, value in zip(
-            self._factors,
-            (
-                float(rank == 2 and p == 0),
-                float(rank == 2 and p == 1),
-                float(q == 0),
-                float(q == 1),
-            ),
-            strict=True,
-        ):
-            c.value = value
+        if any(a.ufl_function_space() not in spaces for a in scalar.arguments()):
+            return ufl_form, None, []
+        if rank == 1:
+            return scalar, [(0, q) for q in test], list(range(len(test)))
+        pairs = [(p, q) for q in test for p in trial]
+        return scalar, pairs, [test.index(q) * size + trial.index(p) for p, q in pairs]
 
     def time_block_weights(
         self, kind: str, part: int, pair: tuple[int, int], j: int, rank: int
@@ -1160,6 +1189,8 @@ class _CompiledPart:
     # time-factorised: the pairs (trial factor, test factor) of the scalar form, 0 = value,
     # 1 = derivative; None: the blocked form
     pairs: list[tuple[int, int]] | None = None
+    # per pair its entry in the row-major block of the spatial form's arguments
+    columns: list[int] = field(default_factory=list)
     # the same at every time point but for the time weight and factors (undeformed cells,
     # no coefficient or Constant that changes with t): assembled once per slab
     steady: bool = False
@@ -1195,42 +1226,53 @@ class CompiledSpaceTimeForm:
         self.parts: list[_CompiledPart] = []
         comm = st.mesh.comm
         pending = []
-        for kind, integrand in form.integrands.items():
-            for part in st.parts(kind):
-                ufl_form = st.integral(kind, part, integrand, quadrature_degree=quadrature_degree)
-                pairs = None
-                if self.rank > 0:
-                    ufl_form, pairs = st.factorise(ufl_form, self.rank)
-                used = set(ufl_form.coefficients())
-                callables = [
-                    c for c in st._callables if any(f in used for f in c.functions.values())
-                ]
-                if (
-                    callables
-                    and part != _CUT
-                    and quadrature_degree not in (None, st.quadrature_degree)
-                ):
-                    raise ValueError(
-                        "a form with a callable coefficient (st.coefficient, "
-                        "st.quadrature_coefficient) is sampled on the space's rule: build a "
-                        f"SpaceTimeFunctionSpace with quadrature_degree={quadrature_degree} "
-                        "instead of passing it to the form"
-                    )
-                steady = (
-                    part == _FIXED
-                    and (self.rank == 0 or pairs is not None)
-                    and not callables
-                    and not (set(ufl_form.constants()) & st._time_dependent_constants())
+        integrals = [
+            (kind, part, st.integral(kind, part, integrand, quadrature_degree=quadrature_degree))
+            for kind, integrand in form.integrands.items()
+            for part in st.parts(kind)
+        ]
+        # one block layout of the time factors for all parts: the union of those used
+        trial: set[int] = set()
+        test: set[int] = set()
+        if self.rank > 0:
+            for *_, ufl_form in integrals:
+                used_trial, used_test = st.time_factors(ufl_form, self.rank)
+                trial.update(used_trial)
+                test.update(used_test)
+        self.factor_size = max(len(test), len(trial))
+        """Components of the arguments of the factorised parts' spatial forms."""
+        for kind, part, ufl_form in integrals:
+            pairs, columns = None, []
+            if self.rank > 0:
+                ufl_form, pairs, columns = st.factorise(
+                    ufl_form, self.rank, sorted(trial), sorted(test)
                 )
-                pending.append((kind, part, ufl_form, callables, pairs, steady))
+            used = set(ufl_form.coefficients())
+            callables = [c for c in st._callables if any(f in used for f in c.functions.values())]
+            if callables and part != _CUT and quadrature_degree not in (None, st.quadrature_degree):
+                raise ValueError(
+                    "a form with a callable coefficient (st.coefficient, "
+                    "st.quadrature_coefficient) is sampled on the space's rule: build a "
+                    f"SpaceTimeFunctionSpace with quadrature_degree={quadrature_degree} "
+                    "instead of passing it to the form"
+                )
+            steady = (
+                part == _FIXED
+                and (self.rank == 0 or pairs is not None)
+                and not callables
+                and not (set(ufl_form.constants()) & st._time_dependent_constants())
+            )
+            pending.append((kind, part, ufl_form, callables, (pairs, columns), steady))
         compiled = compile_forms(
             comm,
             [p[2] for p in pending],
             form_compiler_options=form_compiler_options,
             jit_options=jit_options,
         )
-        for (kind, part, _, callables, pairs, steady), c in zip(pending, compiled, strict=True):
-            self.parts.append(_CompiledPart(kind, part, c, callables, pairs, steady))
+        for (kind, part, _, callables, (pairs, columns), steady), c in zip(
+            pending, compiled, strict=True
+        ):
+            self.parts.append(_CompiledPart(kind, part, c, callables, pairs, columns, steady))
 
     def forms(self) -> list[tuple[_CompiledPart, fem.Form]]:
         """Dolfinx Forms on the current slab's cells (one per part)."""

@@ -259,6 +259,42 @@ def test_matrices_apply_to_functionals(kite) -> None:
         problem.destroy()
 
 
+@pytest.mark.parametrize("time_degree", [0, 1, 2])
+def test_factorised_assembly_equals_blocked(kite, monkeypatch, time_degree) -> None:
+    """Assembled through the blocks of the time factors, A and b equal the blocked assembly.
+
+    The form uses all four pairs (value, derivative) x (value, derivative) of trial and test
+    factors, on inside, deformed and cut cells and at the slab start; k_t = 0 has no
+    derivative factor (it is zero).
+    """
+    st = SpaceTimeFunctionSpace(kite, 2, time_degree).update()
+    u, v = st.trial_function(), st.test_function()
+    w = ufl.as_vector([1.0 - st.x[1] ** 2, 0.3 * st.x[0]])
+    a = (
+        (st.dt(u) + ufl.dot(w, st.grad(u))) * v * st.dQ
+        + (1.0 + st.x[0] ** 2) * ufl.inner(st.grad(u), st.grad(v)) * st.dQ
+        + 0.7 * u * st.dt(v) * st.dQ
+        + 0.2 * st.dt(u) * st.dt(v) * st.dQ
+        + u * v * st.dOmega_start
+    )
+    L = (st.x[0] + st.t) * v * st.dQ + 0.4 * st.dt(v) * st.dQ + v * st.dOmega_start
+
+    def assembled():
+        problem = SpaceTimeLinearProblem(a, L, st)
+        A, b = problem.assemble()
+        dense, rhs = A.convert("dense").getDenseArray().copy(), b.array.copy()
+        problem.destroy()
+        return dense, rhs
+
+    A_factorised, b_factorised = assembled()
+    monkeypatch.setattr(st, "factorise", lambda form, *args: (form, None, []))
+    A_blocked, b_blocked = assembled()
+    # observed: <= 4e-16 relative to the largest entry
+    scale = np.abs(A_blocked).max()
+    assert np.abs(A_factorised - A_blocked).max() <= 1e-13 * scale
+    assert np.abs(b_factorised - b_blocked).max() <= 1e-13 * np.abs(b_blocked).max()
+
+
 # --- 3. cut cells against a refined reference ---------------------------------------------
 
 
