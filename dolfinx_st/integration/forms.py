@@ -1186,8 +1186,8 @@ class _CompiledPart:
     part: int
     compiled: Any
     callables: list[Any]
-    # time-factorised: the pairs (trial factor, test factor) of the scalar form, 0 = value,
-    # 1 = derivative; None: the blocked form
+    # time-factorised: the pairs (trial factor, test factor) of the spatial form's blocks,
+    # 0 = value, 1 = derivative; None: the blocked form
     pairs: list[tuple[int, int]] | None = None
     # per pair its entry in the row-major block of the spatial form's arguments
     columns: list[int] = field(default_factory=list)
