@@ -31,6 +31,7 @@ __all__ = [
     "invert_deformed_maps",
     "monomial_coefficients",
     "negative_part_simplices",
+    "take_time_blocks",
 ]
 
 
@@ -470,4 +471,49 @@ def cut_cell_moments(
         np.ascontiguousarray(weights, dtype=np.float64),
         np.ascontiguousarray(alphas, dtype=np.int64),
         int(num_time),
+    )
+
+
+@numba.njit(cache=True)
+def _take_time_blocks(data, block, entries, columns, weights, out):  # pragma: no cover
+    n_entries = entries.shape[0]
+    n_columns = columns.shape[0]
+    n_out = weights.shape[1]
+    for i in range(n_entries):
+        e = entries[i]
+        base = e * block
+        for c in range(n_columns):
+            value = data[base + columns[c]]
+            if value != 0.0:
+                for t in range(n_out):
+                    out[e, t] += value * weights[c, t]
+        for c in range(block):
+            data[base + c] = 0.0
+
+
+def take_time_blocks(
+    data: npt.NDArray[np.float64],
+    block: int,
+    entries: npt.NDArray[np.int64],
+    columns: npt.NDArray[np.int64],
+    weights: npt.NDArray[np.float64],
+    out: npt.NDArray[np.float64],
+) -> None:
+    r"""Add one time point's spatial blocks, times their time factors, to the time blocks.
+
+    ``data`` holds the CSR values of the factorised form, ``block`` values per nonzero (its
+    argument blocks, row-major); for each nonzero position ``e`` in ``entries`` (distinct)
+    and used column ``c`` of the block, :math:`S_{ec}\, w_c` (``weights[c]``:
+    :math:`g^q_j\otimes f^p_j` flattened, ``(n_columns, (k_t + 1)^2)``) is added to the time
+    block ``out[e]`` (``out``: the blocked matrix's values, ``(nnz, (k_t + 1)^2)``), and the
+    entry's values are set to zero for the next assembly: one pass instead of a zeroing, a
+    copy, a product and a scatter.
+    """
+    _take_time_blocks(
+        data,
+        int(block),
+        np.ascontiguousarray(entries, dtype=np.int64),
+        np.ascontiguousarray(columns, dtype=np.int64),
+        np.ascontiguousarray(weights, dtype=np.float64),
+        out,
     )

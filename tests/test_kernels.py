@@ -6,7 +6,7 @@ import basix
 import numpy as np
 import pytest
 
-from dolfinx_st._kernels import cut_cell_moments, invert_deformed_maps
+from dolfinx_st._kernels import cut_cell_moments, invert_deformed_maps, take_time_blocks
 from dolfinx_st.geometry.space import derivative_multi_indices
 from dolfinx_st.integration.forms import _weighted_moments
 from dolfinx_st.integration.rules import negative_part_simplices, simplex_rule
@@ -102,3 +102,23 @@ def test_cut_moments_of_a_straight_cut_are_exact() -> None:
     # int y over it: int_0^{1/2} (1 - x)^2 / 2 dx = 7/48; P_1(2 tau - 1) = 0 at tau = 1/2
     assert np.allclose(moments[0, :, 0], [3 / 8, 1 / 12, 7 / 48], rtol=1e-14, atol=0)
     assert np.allclose(moments[0, :, 1], 0.0, atol=1e-16)
+
+
+@pytest.mark.parametrize("block, columns", [(1, [0]), (4, [0, 1]), (4, [0, 1, 2, 3])])
+def test_time_blocks_are_the_weighted_sum_and_the_entries_are_cleared(block, columns) -> None:
+    """out[e] += sum_c S[e, c] w_c on the given entries only; their S values become zero."""
+    rng = np.random.default_rng(block + len(columns))
+    nnz, nt2 = 40, 9
+    data = rng.standard_normal(nnz * block)
+    data[::7] = 0.0  # zeros are skipped, not mishandled
+    entries = np.sort(rng.choice(nnz, 25, replace=False)).astype(np.int64)
+    weights = rng.standard_normal((len(columns), nt2))
+    out = rng.standard_normal((nnz, nt2))
+    expected = out.copy()
+    expected[entries] += data.reshape(nnz, block)[entries][:, columns] @ weights
+    untouched = np.setdiff1d(np.arange(nnz), entries)
+    before = data.reshape(nnz, block)[untouched].copy()
+    take_time_blocks(data, block, entries, np.asarray(columns), weights, out)
+    np.testing.assert_allclose(out, expected, rtol=1e-14, atol=1e-14)
+    assert np.all(data.reshape(nnz, block)[entries] == 0.0)
+    assert np.array_equal(data.reshape(nnz, block)[untouched], before)

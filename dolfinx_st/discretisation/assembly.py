@@ -33,6 +33,7 @@ import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
+from dolfinx_st._kernels import take_time_blocks
 from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
 from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import (
@@ -387,42 +388,45 @@ class SpaceTimeLinearProblem:
 
         Time-factorised parts (:meth:`SpaceTimeFunctionSpace.factorise`) are assembled once
         per time point as spatial matrices whose blocks are the pairs of time factors, into
-        a CSR matrix of the same pattern; the time blocks are then one matrix product
-        :math:`\sum_{j,pq} (g^q_j \otimes f^p_j)\, S_{j,pq}`. Other parts are assembled
-        blocked as they are.
+        a CSR matrix of the same pattern, and after each assembly the time blocks get
+        :math:`\sum_{pq} (g^q_j \otimes f^p_j)\, S_{j,pq}` (one compiled pass,
+        :func:`~dolfinx_st._kernels.take_time_blocks`). Other parts are assembled blocked as
+        they are.
         """
         st = self.space
         nt = st.num_time_dofs
         factored = None
         blocks = A.data.reshape(-1, nt * nt)
+        entries: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
+        columns = entries
         positions: dict[str, npt.NDArray] = {}
-        for _, group in itertools.groupby(self._a.evaluations(), key=lambda e: id(e[0])):
-            values, weights = [], []
-            entries: slice | npt.NDArray = slice(None)
-            for p, form, j in group:
-                if p.pairs is None:  # not time-factorised
-                    fem.assemble_matrix(A, form)
-                    continue
-                if factored is None:
-                    factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
-                    if not (
-                        np.array_equal(factored.indptr, A.indptr)
-                        and np.array_equal(factored.indices, A.indices)
-                    ):
-                        raise RuntimeError("factor and block sparsity patterns differ")
-                    block_values = factored.data.reshape(-1, self._a.factor_size**2)
-                if not values and not p.steady:
-                    # a part assembled at several time points: work on its cells' entries
-                    # only (a cell integral writes nothing else), not on the whole matrix
-                    entries = self._cell_entries(A, st.cells_of(p.kind, p.part), positions)
-                block_values[entries] = 0.0
-                fem.assemble_matrix(factored, form)
-                values.append(block_values[entries][:, p.columns])
-                weights.extend(
-                    st.time_block_weights(p.kind, p.part, pair, j, 2).ravel() for pair in p.pairs
+        current = None
+        for p, form, j in self._a.evaluations():
+            if p.pairs is None:  # not time-factorised
+                fem.assemble_matrix(A, form)
+                continue
+            if factored is None:
+                factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
+                if not (
+                    np.array_equal(factored.indptr, A.indptr)
+                    and np.array_equal(factored.indices, A.indices)
+                ):
+                    raise RuntimeError("factor and block sparsity patterns differ")
+            if p is not current:
+                current = p
+                # a part assembled at several time points works on its cells' entries only
+                # (a cell integral writes nothing else), not on the whole matrix
+                entries = (
+                    np.arange(blocks.shape[0])
+                    if p.steady
+                    else self._cell_entries(A, st.cells_of(p.kind, p.part), positions)
                 )
-            if values:
-                blocks[entries] += np.hstack(values) @ np.asarray(weights)
+                columns = np.asarray(p.columns, dtype=np.int64)
+            fem.assemble_matrix(factored, form)
+            weights = [st.time_block_weights(p.kind, p.part, q, j, 2).ravel() for q in p.pairs]
+            take_time_blocks(
+                factored.data, self._a.factor_size**2, entries, columns, weights, blocks
+            )
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0] * max(self._L.factor_size, 1))
         rows: slice | npt.NDArray = slice(None)
