@@ -429,13 +429,13 @@ class SpaceTimeLinearProblem:
             )
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0] * max(self._L.factor_size, 1))
+        factor_values = vector.reshape(local.shape[0], -1)  # a view: (dofs, test factors)
         rows: slice | npt.NDArray = slice(None)
         current = None
         for p, form, j in self._L.evaluations():
             if p.pairs is None:
                 fem.assemble_vector(b.array, form)
                 continue
-            factor_values = vector.reshape(local.shape[0], -1)
             if p is not current:
                 current = p
                 cells = st.cells_of(p.kind, p.part)

@@ -1012,10 +1012,8 @@ class SpaceTimeFunctionSpace:
                 (1, trial, ufl.TrialFunction, self._trial_basis, self._trial_basis_derivative)
             )
         mapping: dict[Any, Any] = {}
-        spaces = []
+        space = self.factor_space(size)
         for number, factors, argument, value, derivative in sides:
-            space = self.factor_space(size)
-            spaces.append(space)
             w = argument(space)
             components = [w] if size == 1 else [w[i] for i in range(len(factors))]
             mapping[arguments[number]] = ufl.as_vector(components + [0.0] * (nt - len(factors)))
@@ -1025,7 +1023,7 @@ class SpaceTimeFunctionSpace:
                     unit[factors.index(f)] = 1.0
                 mapping[constant] = ufl.as_vector(unit)
         scalar = ufl.replace(ufl_form, mapping)
-        if any(a.ufl_function_space() not in spaces for a in scalar.arguments()):
+        if any(a.ufl_function_space() != space for a in scalar.arguments()):
             return ufl_form, None, []
         if rank == 1:
             return scalar, [(0, q) for q in test], list(range(len(test)))
@@ -1232,21 +1230,18 @@ class CompiledSpaceTimeForm:
             for part in st.parts(kind)
         ]
         # one block layout of the time factors for all parts: the union of those used
-        trial: set[int] = set()
-        test: set[int] = set()
+        used: tuple[set[int], set[int]] = (set(), set())
         if self.rank > 0:
             for *_, ufl_form in integrals:
-                used_trial, used_test = st.time_factors(ufl_form, self.rank)
-                trial.update(used_trial)
-                test.update(used_test)
+                for union, factors in zip(used, st.time_factors(ufl_form, self.rank), strict=True):
+                    union.update(factors)
+        trial, test = (sorted(union) for union in used)
         self.factor_size = max(len(test), len(trial))
         """Components of the arguments of the factorised parts' spatial forms."""
         for kind, part, ufl_form in integrals:
             pairs, columns = None, []
             if self.rank > 0:
-                ufl_form, pairs, columns = st.factorise(
-                    ufl_form, self.rank, sorted(trial), sorted(test)
-                )
+                ufl_form, pairs, columns = st.factorise(ufl_form, self.rank, trial, test)
             used = set(ufl_form.coefficients())
             callables = [c for c in st._callables if any(f in used for f in c.functions.values())]
             if callables and part != _CUT and quadrature_degree not in (None, st.quadrature_degree):
