@@ -55,8 +55,10 @@ class DistanceNewtonError(RuntimeError):
             f"distance Newton did not converge at {total} node(s) (eq. def_dhi):\n"
             + "\n".join(lines)
             + "\nThe mesh is too coarse for the geometry (|d G| must stay below "
-            "max_distance_ratio * h): refine the mesh or the time step, or raise "
-            "max_distance_ratio / max_newton_iterations."
+            "max_distance_ratio * h). Refine the mesh or the time step, or turn on the "
+            "distance limiter |d G| <= alpha_0 h (ngsxfem's threshold): `--limiter 0.5` on "
+            "the command line, `distance_limiter=0.5` in SpaceTimeMapping and the studies; "
+            "or raise max_distance_ratio / max_newton_iterations."
         )
 
 
@@ -106,8 +108,10 @@ def solve_line_polynomials(
 
     Runs :func:`~dolfinx_st._newton.batched_newton` on all points at once, with Horner
     evaluation of :math:`g` and :math:`g'`. A point has converged once its Newton step is
-    below ``step_tolerance * length_scale``; that step is still applied, so the final error
-    is of the order of its square.
+    below ``step_tolerance * length_scale`` (that step is still applied, so the final error
+    is of the order of its square), or once its residual is at the rounding level of
+    :math:`g` (a root of the polynomial to machine precision, also where a nearly
+    tangential search direction keeps the steps large).
 
     Args:
         coefficients: Shape ``(n, q + 1)``, increasing powers.
@@ -141,7 +145,36 @@ def solve_line_polynomials(
         step_tolerance=step_tolerance,
         scale=length_scale,
     )
-    return result.solution, result.converged, result.residual
+    converged = result.converged | _residual_at_rounding(
+        coefficients, target, result.solution, result.residual
+    )
+    return result.solution, converged, result.residual
+
+
+def _residual_at_rounding(
+    coefficients: npt.NDArray[np.float64],
+    target: npt.NDArray[np.float64],
+    d: npt.NDArray[np.float64],
+    residual: npt.NDArray[np.float64],
+) -> npt.NDArray[np.bool_]:
+    r"""Points whose residual :math:`g(d) - \text{target}` is at the rounding level.
+
+    The bound is :math:`64\,\varepsilon\,(\sum_m |c_m|\,|d|^m + |\text{target}|)`, a small
+    multiple of the rounding error of Horner's evaluation of :math:`g(d)` (a backward-error
+    test). A point there has solved eq. ``def_dhi`` to machine precision even where its
+    Newton step test failed (a search direction nearly tangent to the level line makes
+    :math:`g'(d)` tiny and the last step large).
+    """
+    magnitude = np.abs(target).astype(np.float64)
+    power = np.ones_like(magnitude)
+    finite_d = np.where(np.isfinite(d), np.abs(d), np.inf)
+    for m in range(coefficients.shape[1]):
+        with np.errstate(over="ignore", invalid="ignore"):
+            magnitude = magnitude + np.abs(coefficients[:, m]) * power
+            power = power * finite_d
+    bound = 64.0 * np.finfo(np.float64).eps * magnitude
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (np.abs(residual) <= bound)
 
 
 def solve_distance_reference(

@@ -240,3 +240,42 @@ def test_too_few_newton_iterations_raise(comm) -> None:
         raised = 1
         assert "residual" in str(e)
     assert comm.allreduce(raised, op=MPI.SUM) == comm.size
+
+
+def test_node_with_residual_at_rounding_has_converged() -> None:
+    """A distance solve whose residual is at rounding level counts as converged.
+
+    g(d) = a (d - r)^2 has a double root: the search line is tangent to the level line
+    there, g'(d) -> 0 and Newton's steps stay far above the step test while the residual
+    is already 1e-17. Such a node solves eq. def_dhi to machine precision.
+    """
+    rng = np.random.default_rng(0)
+    n = 50
+    root = rng.uniform(0.05, 0.4, n)
+    a = rng.uniform(0.5, 3.0, n)
+    coeffs = np.stack([a * root**2, -2.0 * a * root, a], axis=1)
+    d, converged, residual = solve_line_polynomials(
+        coeffs, np.zeros(n), np.ones(n), max_iterations=40
+    )
+    assert converged.all()
+    assert np.abs(residual).max() < 1e-14 * np.abs(coeffs).max()
+    assert np.abs(d - root).max() < 1e-7  # a double root: sqrt(eps) accuracy
+    # at least one of them failed the step test (the case of the issue's 12 nodes)
+    from dolfinx_st._newton import batched_newton
+
+    def evaluate(x, points):
+        c = coeffs[points]
+        return c[:, 0] + x * (c[:, 1] + x * c[:, 2]), c[:, 1] + 2.0 * x * c[:, 2]
+
+    plain = batched_newton(evaluate, np.zeros(n), max_iterations=40, step_tolerance=1e-10)
+    assert not plain.converged.all()
+
+
+def test_node_without_root_is_not_converged() -> None:
+    """Negative control: g(d) = d^2 + 1 has no real root, so no residual is at rounding."""
+    coeffs = np.array([[1.0, 0.0, 1.0], [1.0, 0.5, 1.0]])
+    _, converged, residual = solve_line_polynomials(
+        coeffs, np.zeros(2), np.ones(2), max_iterations=40
+    )
+    assert not converged.any()
+    assert np.all(np.abs(residual) >= 0.75)
