@@ -21,7 +21,8 @@ Built-in cases (see :func:`available_cases`):
   :math:`\Delta t_0 = 0.125`, :math:`u = \cos(\pi r / 0.7) \sin(\pi t)`.
 
 A case file is a Python file that defines ``GDIM``, ``BOX``, ``T_END`` and
-``phi(x, t)``, and optionally ``H0``, ``DT0``, ``grad_phi(x, t)`` and ``u(x, t)``;
+``phi(x, t)``, and optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
+:math:`\alpha_0`), ``grad_phi(x, t)`` and ``u(x, t)``;
 load it with :func:`load_case`.
 """
 
@@ -68,6 +69,9 @@ class Case:
             or ``None``.
         h0: Mesh size :math:`h_0` of level 0.
         dt0: Time step :math:`\Delta t_0` of level 0.
+        distance_limiter: The case's own :math:`\alpha_0` of the distance limiter
+            :math:`|d_{h,i} G_{h,i}| \le \alpha_0 h_T` (``def_dhi``), used by the studies
+            and the CLI unless the user passes one; None: no limiter.
     """
 
     name: str
@@ -79,6 +83,7 @@ class Case:
     solution: SpaceTimeCallable | None = None
     h0: float
     dt0: float
+    distance_limiter: float | None = None
 
     def __post_init__(self) -> None:
         """Validate the fields and normalise ``box`` to tuples of floats."""
@@ -94,6 +99,9 @@ class Case:
                     f"Case {self.name!r}: {field} must be a finite positive number; got {value!r}."
                 )
             object.__setattr__(self, field, float(value))
+        object.__setattr__(
+            self, "distance_limiter", check_limiter(self.distance_limiter, self.name)
+        )
         if not callable(self.levelset):
             raise TypeError(f"Case {self.name!r}: levelset must be callable phi(x, t).")
         for field, value in (
@@ -126,6 +134,18 @@ class Case:
                 "for an integer m."
             )
         return int(n)
+
+
+def check_limiter(value: Any, name: str) -> float | None:
+    r"""Validate a case's distance limiter :math:`\alpha_0`: None or a finite number > 0."""
+    if value is None:
+        return None
+    if not _is_real(value) or not (math.isfinite(value) and value > 0):
+        raise ValueError(
+            f"Case {name!r}: the distance limiter alpha_0 (LIMITER) must be a finite number "
+            f"> 0 or None; got {value!r}."
+        )
+    return float(value)
 
 
 def _check_level(level: int) -> int:
@@ -264,7 +284,7 @@ def available_cases() -> list[str]:
 
 
 def load_case(name_or_path: str | os.PathLike[str]) -> Case:
-    """Return a built-in case by name, or load a case from a Python file.
+    r"""Return a built-in case by name, or load a case from a Python file.
 
     A case file defines
 
@@ -274,7 +294,8 @@ def load_case(name_or_path: str | os.PathLike[str]) -> Case:
     - ``phi(x, t)``: the level set, ``x`` of shape ``(3, n)``, returns ``(n,)``;
 
     and optionally ``H0`` (default: 0.25 times the shortest box edge), ``DT0``
-    (default ``T_END / 4``), ``grad_phi(x, t)`` (returns ``(GDIM, n)``) and
+    (default ``T_END / 4``), ``LIMITER`` (the distance limiter :math:`\alpha_0` the
+    studies use by default; default None), ``grad_phi(x, t)`` (returns ``(GDIM, n)``) and
     ``u(x, t)``. The file is executed as a module (it may import numpy etc.).
 
     Args:
@@ -356,6 +377,7 @@ def _case_from_module(module: Any, path: Path) -> Case:
             solution=getattr(module, "u", None),
             h0=h0,
             dt0=dt0,
+            distance_limiter=getattr(module, "LIMITER", None),
         )
     except (TypeError, ValueError) as err:
         raise ValueError(f"Case file {str(path)!r}: {err}") from err

@@ -32,7 +32,7 @@ from dolfinx_st.app.report import (
     stage_seconds,
     write_json,
 )
-from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
+from dolfinx_st.app.studies import failed_levels, geometry_study, make_blending, projection_study
 
 # format_geometry_table, format_projection_table and plot_projection live in
 # dolfinx_st.app.report; they stay importable from here for existing scripts
@@ -62,6 +62,15 @@ def _parser() -> argparse.ArgumentParser:
             "--resume", action="store_true", help="skip the levels already in the --json file"
         )
         p.add_argument("--quiet", action="store_true", help="no progress bar")
+        p.add_argument(
+            "--limiter",
+            type=float,
+            default=None,
+            metavar="A0",
+            help="distance limiter alpha_0: clamp |d G| <= A0 h where the distance Newton "
+            "fails on a coarse level (ngsxfem's threshold); default: the case's own "
+            "(circle_updown 0.5, none for the others); 0 turns it off",
+        )
     geo.add_argument("--search-direction", choices=["averaged", "cellwise"], default="averaged")
     proj.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
     proj.add_argument("--quadrature-degree", type=int, default=None)
@@ -89,9 +98,6 @@ def _parser() -> argparse.ArgumentParser:
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     dg.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
     dg.add_argument("--qs", type=int, default=None, help="geometry order q_s (1: Theta_h = id)")
-    dg.add_argument(
-        "--limiter", type=float, default=None, help="distance limiter alpha_0 (|d G| <= a0 h)"
-    )
     dg.add_argument(
         "--levelset",
         choices=("interpolation", "projection"),
@@ -149,14 +155,14 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         levelset_approximation=args.levelset,
     )
     if comm.rank == 0:
-        last = info["levels"][-1]["seconds"] if info["levels"] else {}
+        levels = [r for r in info["levels"] if not r.get("failed")]
+        last = levels[-1]["seconds"] if levels else {}
         print(
             "seconds per stage (last level): " + ", ".join(f"{k} {v:.2f}" for k, v in last.items())
         )
-        if args.plot and info["levels"]:
+        if args.plot and levels:
             import matplotlib.pyplot as plt
 
-            levels = info["levels"]
             h = [r["h"] for r in levels]
             fig, ax = plt.subplots()
             for key in ("e_T", "e_max", "e_H1"):
@@ -165,7 +171,19 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
             ax.set_xlabel("h")
             ax.legend()
             fig.savefig(args.plot, dpi=120)
-    return 0
+    return _exit_status(info, comm)
+
+
+def _exit_status(info: dict[str, Any], comm: MPI.Comm) -> int:
+    """0, or 1 after a note when some level failed (its row is a failure record)."""
+    failed = failed_levels(info)
+    if failed and comm.rank == 0:
+        print(
+            f"dolfinx-st: level(s) {', '.join(map(str, failed))} failed (under-resolved "
+            "geometry, see their rows); the other levels are complete",
+            file=sys.stderr,
+        )
+    return 1 if failed else 0
 
 
 def _previous(comm: MPI.Comm, args: argparse.Namespace) -> dict[str, Any] | None:
@@ -221,6 +239,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
         "progress": not args.quiet,
         "on_level": on_level,
         "previous": previous,
+        "distance_limiter": args.limiter,
     }
     if geometry:
         info = geometry_study(
@@ -248,7 +267,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             write_json(args.json, info)
         if not geometry and args.plot:
             plot_projection(info, args.plot)
-    return 0
+    return _exit_status(info, comm)
 
 
 def main(argv: list[str] | None = None) -> int:

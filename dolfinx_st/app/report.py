@@ -40,12 +40,18 @@ def _blending(info: dict[str, Any]) -> str:
     )
 
 
+def _limiter(info: dict[str, Any]) -> str:
+    """The header's note of the distance limiter in use, if any."""
+    alpha = info.get("distance_limiter")
+    return f" limiter={alpha:g}" if alpha else ""
+
+
 def geometry_header(info: dict[str, Any]) -> str:
     """Title and column names of the geometry table."""
     return "\n".join(
         [
             f"case={info['case']} k={info['k']} {_blending(info)}"
-            f" search={info['search_direction']} mesh={info['mesh']}",
+            f" search={info['search_direction']} mesh={info['mesh']}" + _limiter(info),
             f"{'i':>2} {'h':>9} {'dt':>9} {'slabs':>5} {'cells':>8} {'active':>7} "
             f"{'dist*':>10} {'eoc':>5} {'|Th-Psi|':>10} {'|grad D|':>9} {'|dtTh|':>9} "
             f"{'solves/s':>9} {'sec':>7}",
@@ -53,8 +59,26 @@ def geometry_header(info: dict[str, Any]) -> str:
     )
 
 
+def failed_row(r: dict[str, Any]) -> str | None:
+    """The table line of a level whose row is a failure record, or None for a normal row.
+
+    The first line of the error, and the way out: a finer level, or the limiter.
+    """
+    if not r.get("failed"):
+        return None
+    first = str(r["failed"]).splitlines()[0].rstrip(":")
+    return (
+        f"level {r['level']} (h = {r['h']:.3g}) FAILED: {first}; the geometry is "
+        "under-resolved here (see the JSON for the nodes): the study goes on; `--limiter 0.5` "
+        "runs this level with the distance limiter"
+    )
+
+
 def geometry_row(r: dict[str, Any]) -> str:
     """One level of the geometry table (``r`` one entry of ``info["levels"]``)."""
+    failed = failed_row(r)
+    if failed is not None:
+        return failed
     rate = "" if r.get("eoc") is None else f"{r['eoc']:.2f}"
     return (
         f"{r['level']:>2} {r['h']:>9.3e} {r['dt']:>9.3e} {r['n_slabs']:>5} {r['n_cells']:>8} "
@@ -62,7 +86,13 @@ def geometry_row(r: dict[str, Any]) -> str:
         f"{r['mapping_error']:>10.3e} {r['deformation_gradient']:>9.3e} "
         f"{r['mapping_time_derivative']:>9.3e} {r['distance_solves_per_second']:>9.2e} "
         f"{r['seconds']['total']:>7.2f}"
-    )
+    ) + _clamped(r)
+
+
+def _clamped(r: dict[str, Any]) -> str:
+    """The limiter's note on a row: it changed the geometry at that many nodes."""
+    count = r.get("clamped_nodes", 0)
+    return f"  [fallbacks: clamped nodes {count}]" if count else ""
 
 
 def projection_header(info: dict[str, Any]) -> str:
@@ -74,7 +104,9 @@ def projection_header(info: dict[str, Any]) -> str:
         degrees += f" penalty degree={info['penalty_degree']}"
     return "\n".join(
         [
-            f"case={info['case']} k={info['k']} {_blending(info)} gamma={info['gamma']} " + degrees,
+            f"case={info['case']} k={info['k']} {_blending(info)} gamma={info['gamma']} "
+            + degrees
+            + _limiter(info),
             f"{'k':>2} {'i':>2} {'err L2(T)':>10} {'L2(Q_h)':>10} {'(eoc)':>6} {'ndofs':>8} "
             f"{'affine':>7} {'sec':>8}",
         ]
@@ -87,20 +119,24 @@ def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
     Its ``affine`` column counts the ghost-penalty points where the deformed pull-back
     does not exist and the affine one is used.
     """
+    failed = failed_row(r)
+    if failed is not None:
+        return failed
     rate = "" if r.get("eoc_Q") is None else f"({r['eoc_Q']:.1f})"
     return (
         f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
         f"{r['ndofs']:>8} {r.get('penalty_affine_points', 0):>7} {r['seconds']['total']:>8.2f}"
-    )
+    ) + _clamped(r)
 
 
 def stage_seconds(info: dict[str, Any]) -> str:
     """Seconds per stage and level (the slowest rank), one line per level."""
-    if not info["levels"]:
+    levels = [r for r in info["levels"] if not r.get("failed")]
+    if not levels:
         return ""
-    stages = [k for k in info["levels"][-1]["seconds"] if k != "total"]
+    stages = [k for k in levels[-1]["seconds"] if k != "total"]
     rows = ["seconds per stage: " + ", ".join(stages)]
-    for r in info["levels"]:
+    for r in levels:
         rows.append(
             f"  i={r['level']}: " + " ".join(f"{r['seconds'].get(k, 0.0):.3f}" for k in stages)
         )
@@ -129,12 +165,15 @@ def plot_projection(info: dict[str, Any], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    h = [r["h"] for r in info["levels"]]
+    levels = [r for r in info["levels"] if not r.get("failed")]
+    if not levels:
+        return
+    h = [r["h"] for r in levels]
     fig, ax = plt.subplots(figsize=(5, 4))
-    ax.loglog(h, [r["err_T"] for r in info["levels"]], "o-", label=r"$L^2(\Omega_h(T))$")
-    ax.loglog(h, [r["err_Q"] for r in info["levels"]], "s-", label=r"$L^2(Q_h)$")
+    ax.loglog(h, [r["err_T"] for r in levels], "o-", label=r"$L^2(\Omega_h(T))$")
+    ax.loglog(h, [r["err_Q"] for r in levels], "s-", label=r"$L^2(Q_h)$")
     k = info["k"]
-    ref = [info["levels"][-1]["err_Q"] * (x / h[-1]) ** (k + 1) for x in h]
+    ref = [levels[-1]["err_Q"] * (x / h[-1]) ** (k + 1) for x in h]
     ax.loglog(h, ref, "k--", label=f"$h^{{{k + 1}}}$")
     ax.set_xlabel("h")
     ax.set_ylabel("error")
@@ -226,7 +265,7 @@ def solve_header(info: dict[str, Any]) -> str:
     """Header of the convection–diffusion (space-time DG) table."""
     return (
         f"case={info['case']} k={info['k']} q_s={info['q_s']} {_blending(info)} "
-        f"gamma={info['gamma']}\n"
+        f"gamma={info['gamma']}{_limiter(info)}\n"
         "level  h        slabs  dofs     e_T        eoc   e_max      eoc   e_H1       eoc   "
         "mass(T)      |drift|    seconds"
     )
@@ -234,6 +273,9 @@ def solve_header(info: dict[str, Any]) -> str:
 
 def solve_row(r: dict[str, Any]) -> str:
     """One level of the convection–diffusion table (errors and EOCs, mass, dofs, seconds)."""
+    failed = failed_row(r)
+    if failed is not None:
+        return failed
 
     def num(key: str) -> str:
         value = r.get(key)

@@ -39,7 +39,13 @@ import numpy as np
 from dolfinx_st.app import report
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
-from dolfinx_st.app.studies import LevelCallback, _add_level, blending_parameters, collective
+from dolfinx_st.app.studies import (
+    LevelCallback,
+    _add_level,
+    blending_parameters,
+    resolve_limiter,
+    run_level,
+)
 from dolfinx_st.discretisation.convection_diffusion import (
     UFL,
     ConvectionDiffusionCase,
@@ -121,7 +127,9 @@ def convection_diffusion_study(
         q_s: Spatial geometry order :math:`q_s` (default :math:`k`; 1 gives
             :math:`\Theta_h = \mathrm{id}`).
         distance_limiter: :math:`\alpha_0` of the mapping's distance limiter (ngsxfem's
-            threshold 0.5 on coarse meshes); None: no limiter.
+            threshold 0.5 on coarse meshes); None: the case's own
+            (:attr:`ConvectionDiffusionCase.distance_limiter`, 0.5 for circle_updown, none
+            for the others); 0: no limiter.
         petsc_options: KSP options of the slab systems (default MUMPS LU).
         json_path: Write the study (all finished levels) to this JSON file after each level.
         progress: A progress bar over the slabs (rank 0, terminals only).
@@ -139,7 +147,9 @@ def convection_diffusion_study(
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
         ...]}``, each row with ``e_T``, ``e_max``, ``e_H1``, ``eoc_T``, ``eoc_max``,
         ``eoc_H1``, ``mass_0``, ``mass_T``, ``mass_drift``, ``ndofs``,
-        ``slab_end_mismatch``, ``transfer_failures``, ``seconds`` and ``wall``.
+        ``slab_end_mismatch``, ``transfer_failures``, ``seconds`` and ``wall``; a level
+        whose geometry is under-resolved is a failure record ``{"level", "h", "failed"}``
+        and the study goes on (:func:`~dolfinx_st.app.studies.run_level`).
 
     Raises:
         ValueError: Bad arguments (e.g. ``k < 1``, an unknown case), or from the solver
@@ -153,6 +163,7 @@ def convection_diffusion_study(
     if q_s < 1:
         raise ValueError(f"q_s must be >= 1, got {q_s}")
     blending = FEBlending() if blending is None else blending
+    distance_limiter = resolve_limiter(distance_limiter, case.distance_limiter)
     info: dict[str, Any] = {
         "case": case.name,
         "k": int(k),
@@ -178,7 +189,7 @@ def convection_diffusion_study(
             on_level(info, row)
 
     for level in levels:
-        row = collective(
+        row = run_level(
             comm,
             lambda level=level: _dg_level(
                 case,
@@ -196,6 +207,12 @@ def convection_diffusion_study(
                 levelset_approximation,
             ),
             f"convection-diffusion study, level {level}",
+            {
+                "level": int(level),
+                "h": case.mesh_size(int(level)),
+                "dt": case.t_end / case.num_slabs(int(level)),
+                "n_slabs": case.num_slabs(int(level)),
+            },
         )
         _add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
     return info

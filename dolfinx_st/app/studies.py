@@ -7,6 +7,14 @@ r"""Convergence studies over refinement levels.
 there, so a killed study keeps its finished levels), ``previous`` resumes from an earlier
 result (its levels are skipped), and each level is one collective error check: an
 exception on one rank is raised on every rank (with the failing ranks and message).
+
+A level whose geometry is under-resolved (the distance Newton fails or leaves
+:math:`\alpha_0 h`, :class:`~dolfinx_st.geometry.distance.DistanceNewtonError`) does not end
+the study: its row is a failure record ``{"level", "h", "failed": message}`` in the JSON and
+the table, the EOC next to it is left out, and the study goes on with the finer levels,
+which usually resolve the geometry (:func:`run_level`). The distance limiter (``--limiter``)
+is the other way out; it changes the coarse level's geometry, so it stays the user's (or
+the case's, :attr:`~dolfinx_st.app.cases.Case.distance_limiter`) choice.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from dolfinx_st.app.cases import Case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
+from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.errors import eoc, geometry_error, mapping_errors
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh
@@ -35,7 +44,16 @@ from dolfinx_st.integration.measures import (
     spacetime_volume,
 )
 
-__all__ = ["StudyError", "collective", "geometry_study", "make_blending", "projection_study"]
+__all__ = [
+    "StudyError",
+    "collective",
+    "failed_levels",
+    "geometry_study",
+    "make_blending",
+    "projection_study",
+    "resolve_limiter",
+    "run_level",
+]
 
 LevelCallback = Callable[[dict[str, Any], dict[str, Any]], None]
 """``on_level(info, row)``: called on every rank after each level with the study so far
@@ -84,6 +102,53 @@ def collective[T](comm: MPI.Comm, work: Callable[[], T], what: str, wait: float 
     return value  # type: ignore[return-value]
 
 
+def resolve_limiter(requested: float | None, case_default: float | None) -> float | None:
+    r"""The distance limiter :math:`\alpha_0` a study uses (``def_dhi``).
+
+    Args:
+        requested: The user's :math:`\alpha_0` (``--limiter``); None: the case's own;
+            0: no limiter, whatever the case says.
+        case_default: The case's :math:`\alpha_0` (None: no limiter).
+
+    Returns:
+        :math:`\alpha_0 > 0`, or None for no limiter.
+
+    Raises:
+        ValueError: ``requested`` is negative or not finite.
+    """
+    if requested is None:
+        return case_default
+    if not (np.isfinite(requested) and requested >= 0):
+        raise ValueError(
+            f"the distance limiter alpha_0 must be > 0 (or 0 for none), got {requested}"
+        )
+    return float(requested) if requested > 0 else None
+
+
+def run_level[T](
+    comm: MPI.Comm, work: Callable[[], T], what: str, failure_row: dict[str, Any]
+) -> T | dict[str, Any]:
+    """:func:`collective` for one level; an under-resolved geometry gives a failure record.
+
+    A :class:`~dolfinx_st.geometry.distance.DistanceNewtonError` (raised on every rank by
+    the mapping) is returned as ``failure_row`` with ``"failed"`` set to its message, so
+    that the study goes on with its next level; every other exception propagates.
+    """
+    try:
+        return collective(comm, work, what)
+    except DistanceNewtonError as exc:
+        return {
+            **failure_row,
+            "failed": f"{type(exc).__name__}: {exc}",
+            "ranks": comm.size,
+        }
+
+
+def failed_levels(info: dict[str, Any]) -> list[int]:
+    """The levels of a study whose row is a failure record (see :func:`run_level`)."""
+    return [int(r["level"]) for r in info["levels"] if r.get("failed")]
+
+
 def _check_previous(previous: dict[str, Any] | None, info: dict[str, Any]) -> list[dict]:
     """Levels of an earlier result of the same study (``--resume``), or ``[]``.
 
@@ -117,7 +182,8 @@ def _add_level(
     levels.sort(key=lambda r: r["level"])
     sizes = [r["h"] for r in levels]
     for key, name in error_keys:
-        for r, rate in zip(levels, eoc([r[key] for r in levels], sizes), strict=True):
+        values = [np.nan if r.get(key) is None else r[key] for r in levels]
+        for r, rate in zip(levels, eoc(values, sizes), strict=True):
             r[name] = None if np.isnan(rate) else float(rate)
     info["levels"] = levels
     if on_level is not None:
@@ -152,6 +218,7 @@ def geometry_study(
     progress: bool = False,
     on_level: LevelCallback | None = None,
     previous: dict[str, Any] | None = None,
+    distance_limiter: float | None = None,
 ) -> dict[str, Any]:
     r"""Geometry error study with :math:`k = q_s = q_t` over all slabs of :math:`[0, T]`.
 
@@ -175,20 +242,25 @@ def geometry_study(
         progress: A progress bar over the slabs (rank 0, terminals only).
         on_level: Called after each level, see :data:`LevelCallback`.
         previous: An earlier result of the same study: its levels are kept and skipped.
+        distance_limiter: :math:`\alpha_0` of the distance limiter (:func:`resolve_limiter`:
+            None takes the case's own, 0 none).
 
     Returns:
-        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
+        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``; a level whose
+        geometry is under-resolved is a failure record (:func:`run_level`).
 
     Raises:
         ValueError: ``previous`` was made with other parameters.
     """
     blending = FEBlending() if blending is None else blending
+    limiter = resolve_limiter(distance_limiter, case.distance_limiter)
     info: dict[str, Any] = {
         "case": case.name,
         "k": degree,
         "blending": blending.name,
         "search_direction": search_direction,
         "mesh": mesh_kind,
+        "distance_limiter": limiter,
     }
     info.update(blending_parameters(blending))
     info["levels"] = _check_previous(previous, info)
@@ -196,7 +268,7 @@ def geometry_study(
     for level in levels:
         if int(level) in done:
             continue
-        row = collective(
+        row = run_level(
             comm,
             functools.partial(
                 _geometry_level,
@@ -208,8 +280,10 @@ def geometry_study(
                 search_direction,
                 mesh_kind,
                 progress,
+                limiter,
             ),
             f"geometry study, level {level}",
+            _failure_row(case, int(level)),
         )
         _add_level(info, row, [("geometry_error", "eoc")], on_level)
     return info
@@ -224,6 +298,7 @@ def _geometry_level(
     search_direction: Literal["averaged", "cellwise"],
     mesh_kind: Literal["unstructured", "structured"],
     progress: bool,
+    distance_limiter: float | None,
 ) -> dict[str, Any]:
     """One level of :func:`geometry_study`: its row of ``info["levels"]``."""
     h = case.mesh_size(level)
@@ -234,8 +309,14 @@ def _geometry_level(
     mesh = create_box_mesh(comm, *case.box, h, kind=mesh_kind)
     seconds["mesh"] = time.perf_counter() - tic
     mapping = SpaceTimeMapping(
-        mesh, degree, degree, blending=blending, search_direction=search_direction
+        mesh,
+        degree,
+        degree,
+        blending=blending,
+        search_direction=search_direction,
+        distance_limiter=distance_limiter,
     )
+    clamped = 0
     geom = 0.0
     measures = {
         "mapping_error": 0.0,
@@ -253,6 +334,7 @@ def _geometry_level(
         for key, value in mapping.timings.items():
             seconds[key] = seconds.get(key, 0.0) + value
         solves += mapping.num_distance_solves
+        clamped += mapping.geometry.num_clamped_nodes
         local_active += mapping.owned_active_cells.size
         active = max(active, comm.allreduce(mapping.owned_active_cells.size, op=MPI.SUM))
         tic = time.perf_counter()
@@ -291,6 +373,7 @@ def _geometry_level(
         "final_area": final_area,
         "interface_measure_final": final_interface,
         "distance_solves": int(solves),
+        "clamped_nodes": int(clamped),
         "distance_solves_per_second": solves / max(distance_seconds, 1e-300),
         "ranks": comm.size,
         "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
@@ -314,6 +397,7 @@ def projection_study(
     on_level: LevelCallback | None = None,
     previous: dict[str, Any] | None = None,
     rebalance: bool = True,
+    distance_limiter: float | None = None,
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
@@ -349,9 +433,12 @@ def projection_study(
             moving domain at every time
             (:func:`~dolfinx_st.geometry.partition.rebalance_mesh`; the row's
             ``imbalance`` has the time-averaged imbalance before and after).
+        distance_limiter: :math:`\alpha_0` of the distance limiter (:func:`resolve_limiter`:
+            None takes the case's own, 0 none).
 
     Returns:
-        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``.
+        A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``; a level whose
+        geometry is under-resolved is a failure record (:func:`run_level`).
 
     Raises:
         ValueError: No solution in the case, or ``previous`` made with other parameters.
@@ -369,6 +456,7 @@ def projection_study(
         "error_degree": error_degree,
         "penalty_degree": penalty_degree,
         "solver": solver,
+        "distance_limiter": resolve_limiter(distance_limiter, case.distance_limiter),
     }
     info.update(blending_parameters(blending))
     info["levels"] = _check_previous(previous, info)
@@ -379,11 +467,12 @@ def projection_study(
         "penalty_degree": penalty_degree,
         "solver": solver,
         "rebalance": rebalance,
+        "distance_limiter": info["distance_limiter"],
     }
     for level in levels:
         if int(level) in done:
             continue
-        row = collective(
+        row = run_level(
             comm,
             functools.partial(
                 _projection_level,
@@ -398,6 +487,7 @@ def projection_study(
                 progress,
             ),
             f"projection study, level {level}",
+            _failure_row(case, int(level)),
         )
         _add_level(info, row, [("err_T", "eoc_T"), ("err_Q", "eoc_Q")], on_level)
     return info
@@ -427,14 +517,21 @@ def _projection_level(
     if options["rebalance"] and comm.size > 1:
         mesh, balance = rebalance_mesh(mesh, case.levelset, 0.0, case.t_end)
     seconds["mesh"] = time.perf_counter() - wall
-    mapping = SpaceTimeMapping(mesh, degree, degree, blending=blending)
+    mapping = SpaceTimeMapping(
+        mesh, degree, degree, blending=blending, distance_limiter=options["distance_limiter"]
+    )
     projection = SpaceTimeL2Projection(
         mapping,
         degree,
         degree,
         gamma=gamma,
-        **{key: value for key, value in options.items() if key != "rebalance"},
+        **{
+            key: value
+            for key, value in options.items()
+            if key not in ("rebalance", "distance_limiter")
+        },
     )
+    clamped = 0
     err_q = 0.0
     max_dofs = 0
     affine_points = 0
@@ -451,6 +548,7 @@ def _projection_level(
         err_q += result.error_squared
         max_dofs = max(max_dofs, result.num_dofs)
         affine_points += result.penalty_affine_points
+        clamped += mapping.geometry.num_clamped_nodes
         worst = max(worst, float(getattr(result, "penalty_max_residual", 0.0)))
         owned = mapping.space.num_owned_cells
         band = (mapping.cut_cells | mapping.inside_cells)[:owned]
@@ -482,7 +580,18 @@ def _projection_level(
         "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
         "penalty_affine_points": int(affine_points),
         "penalty_max_residual": worst,
+        "clamped_nodes": int(clamped),
         "ranks": comm.size,
         "imbalance": balance,
         "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},
+    }
+
+
+def _failure_row(case: Case, level: int) -> dict[str, Any]:
+    """The fields of a level's failure record that need no computation."""
+    return {
+        "level": level,
+        "h": case.mesh_size(level),
+        "dt": case.time_step(level),
+        "n_slabs": case.num_slabs(level),
     }

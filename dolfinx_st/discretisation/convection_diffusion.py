@@ -124,6 +124,9 @@ class ConvectionDiffusionCase:
         refine: True: the mesh of level :math:`i` is the level-0 mesh refined :math:`i`
             times (uniformly), as ngsxfem's demo does; False: a new mesh of size
             :math:`h_0 2^{-i}`.
+        distance_limiter: The case's own :math:`\alpha_0` of the mapping's distance limiter
+            :math:`|d_{h,i}G_{h,i}| \le \alpha_0 h_T`, used by the study and the CLI unless
+            the user passes one (circle_updown: 0.5, ngsxfem's demo threshold); None: none.
     """
 
     name: str
@@ -139,6 +142,7 @@ class ConvectionDiffusionCase:
     h0: float = 0.5
     dt0: float = 0.125
     refine: bool = False
+    distance_limiter: float | None = None
 
     def __post_init__(self) -> None:
         """Check the data: one of ``solution``/``source`` and a positive ``alpha``."""
@@ -150,6 +154,13 @@ class ConvectionDiffusionCase:
             raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
         if not self.t_end > 0:
             raise ValueError(f"case {self.name!r}: T_END must be > 0, got {self.t_end}")
+        if self.distance_limiter is not None and not (
+            math.isfinite(self.distance_limiter) and self.distance_limiter > 0
+        ):
+            raise ValueError(
+                f"case {self.name!r}: LIMITER (alpha_0) must be > 0 or None, got "
+                f"{self.distance_limiter}"
+            )
 
     def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
         """The level set as a dolfinx-style callable ``phi(x, t)``, ``x`` of shape (3, n)."""
@@ -207,6 +218,7 @@ _CASES: dict[str, ConvectionDiffusionCase] = {
         h0=0.5,
         dt0=0.5,
         refine=True,
+        distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
     ),
     "sphere3d": ConvectionDiffusionCase(
         name="sphere3d",
@@ -229,11 +241,12 @@ def available_dg_cases() -> list[str]:
 
 
 def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
-    """A built-in case by name, or a case file.
+    r"""A built-in case by name, or a case file.
 
     A case file defines ``GDIM``, ``BOX``, ``T_END``, ``phi(x, t, m)``, ``w(x, t, m)``
     (``gdim`` components), ``ALPHA`` and ``u(x, t, m)`` and/or ``f(x, t, m)`` and
-    ``u0(x, m)``, optionally ``H0``, ``DT0``; ``m`` is the math namespace (``m.cos``,
+    ``u0(x, m)``, optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
+    :math:`\alpha_0`); ``m`` is the math namespace (``m.cos``,
     ``m.sin``, ``m.exp``, ``m.sqrt``, ``m.pi``), so the same function gives numpy values
     and UFL expressions (from which ``f`` is derived when it is not given).
     """
@@ -267,6 +280,7 @@ def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
         initial=getattr(module, "u0", None),
         h0=float(getattr(module, "H0", 0.5)),
         dt0=float(getattr(module, "DT0", 0.125)),
+        distance_limiter=getattr(module, "LIMITER", None),
     )
 
 
