@@ -17,6 +17,12 @@ paper symbol                           where
 =====================================  ==========================================
 """
 
+# one BLAS / OpenMP / numba thread per rank under mpiexec unless the user set a thread
+# variable: before anything below loads a BLAS (dolfinx_st._threads)
+from dolfinx_st._threads import limit_threads_under_mpi, thread_pools  # isort: skip
+
+limit_threads_under_mpi()
+
 # mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack);
 # check_environment does so and names the install command if the stack is missing.
 from dolfinx_st._version import __version__, check_environment  # isort: skip
@@ -91,5 +97,6 @@ __all__ = [
     "projection_study",
     "rebalance_mesh",
     "smooth_blending_function",
+    "thread_pools",
     "time_slabs",
 ]

@@ -20,6 +20,7 @@ from typing import Any
 
 from mpi4py import MPI
 
+from dolfinx_st._threads import thread_pools
 from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.report import (
     format_geometry_table,
@@ -132,6 +133,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         nonlocal printed
         if comm.rank != 0:
             return
+        row["threads"] = thread_pools()  # rank 0's BLAS / OpenMP pools (dolfinx_st._threads)
         if not printed:
             print(solve_header(info), flush=True)
             printed = True
@@ -222,6 +224,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
         nonlocal printed_header
         if comm.rank != 0:
             return
+        row["threads"] = thread_pools()  # rank 0's BLAS / OpenMP pools (dolfinx_st._threads)
         if not printed_header:
             print(header(info), flush=True)
             for old in info["levels"]:  # resumed levels first

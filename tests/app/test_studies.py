@@ -178,3 +178,51 @@ def test_cli_solve_levelset_projection(tmp_path) -> None:
         assert info["levelset_approximation"] == approximation
         rows[approximation] = info["levels"][0]
     assert rows["projection"]["e_T"] < 0.8 * rows["interpolation"]["e_T"]
+
+
+def _cli_threads(tmp_path, env_extra: dict[str, str]) -> dict:
+    """Rank 0's thread pools in the JSON of a 2-rank ``dolfinx-st geometry`` job."""
+    from dolfinx_st._threads import THREAD_VARIABLES
+
+    path = tmp_path / f"threads{len(env_extra)}.json"
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    env.update(env_extra)
+    cmd = [str(MPIEXEC), "-n", "2", sys.executable, "-m", "dolfinx_st.app.cli", "geometry"]
+    cmd += ["--case", "kite", "--k", "1", "--levels", "0", "--quiet", "--json", str(path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    return json.loads(path.read_text())["levels"][0]["threads"]
+
+
+@pytest.mark.skip_in_parallel
+def test_cli_on_two_ranks_runs_one_thread_per_rank(tmp_path) -> None:
+    """With no thread variable set, a 2-rank job limits every BLAS and OpenMP pool to one
+    thread per rank (numpy's OpenBLAS would start one thread per core, 2 here); a user's
+    explicit setting wins."""
+    from dolfinx_st._threads import THREAD_VARIABLES
+
+    default = _cli_threads(tmp_path, {})
+    assert default["launched_ranks"] == 2
+    assert default["set_by_dolfinx_st"] == list(THREAD_VARIABLES)
+    assert all(value == "1" for value in default["variables"].values())
+    assert default["openblas"] and set(default["openblas"].values()) == {1}
+    explicit = _cli_threads(tmp_path, {"OPENBLAS_NUM_THREADS": "2"})
+    assert explicit["set_by_dolfinx_st"] == [] and explicit["set_by_user"] == [
+        "OPENBLAS_NUM_THREADS"
+    ]
+    assert explicit["variables"]["OMP_NUM_THREADS"] is None
+    assert max(explicit["openblas"].values()) == 2  # numpy's OpenBLAS keeps the user's 2
+
+
+def test_thread_limit_only_under_a_launcher_and_only_unset() -> None:
+    """limit_threads_under_mpi: serial environments and user settings are left alone."""
+    from dolfinx_st._threads import THREAD_VARIABLES, launched_ranks, limit_threads_under_mpi
+
+    assert launched_ranks({}) == 1 and launched_ranks({"PMI_SIZE": "4"}) == 4
+    serial: dict[str, str] = {}
+    assert limit_threads_under_mpi(serial) == [] and serial == {}
+    launched = {"OMPI_COMM_WORLD_SIZE": "2"}
+    assert limit_threads_under_mpi(launched) == list(THREAD_VARIABLES)
+    assert all(launched[name] == "1" for name in THREAD_VARIABLES)
+    user = {"PMI_SIZE": "2", "OMP_NUM_THREADS": "3"}
+    assert limit_threads_under_mpi(user) == [] and user == {"PMI_SIZE": "2", "OMP_NUM_THREADS": "3"}
