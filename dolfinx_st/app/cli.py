@@ -87,7 +87,13 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="spatial quadrature degree of the ghost penalty (the paper: 2k)",
     )
-    proj.add_argument("--solver", choices=["mumps", "asm", "cg"], default="mumps")
+    proj.add_argument(
+        "--solver",
+        choices=["auto", "direct", "iterative", "mumps", "asm", "cg"],
+        default="auto",
+        help="slab solver: auto (by the measured crossover: direct in 2D), direct (= mumps, "
+        "MUMPS Cholesky), iterative (CG with the nearest-Kronecker preconditioner), asm, cg",
+    )
     for p in (proj, dg):
         p.add_argument(
             "--partition",
@@ -107,9 +113,16 @@ def _parser() -> argparse.ArgumentParser:
         "projection (NGSolve's Set, as ngsxfem's demo)",
     )
     dg.add_argument(
+        "--solver",
+        choices=["auto", "direct", "iterative"],
+        default="auto",
+        help="slab solver: auto (by the measured crossover: direct in 2D), direct (MUMPS LU), "
+        "iterative (GMRES with the nearest-Kronecker preconditioner)",
+    )
+    dg.add_argument(
         "--iterative",
         action="store_true",
-        help="GMRES with additive Schwarz / ILU instead of the direct MUMPS LU",
+        help="GMRES with additive Schwarz / ILU(2) (ITERATIVE_PETSC_OPTIONS; overrides --solver)",
     )
     dg.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     return parser
@@ -155,6 +168,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         on_level=on_level,
         rebalance=args.partition == "balanced",
         levelset_approximation=args.levelset,
+        solver=args.solver,
     )
     if comm.rank == 0:
         levels = [r for r in info["levels"] if not r.get("failed")]

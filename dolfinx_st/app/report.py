@@ -124,9 +124,13 @@ def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
         return failed
     rate = "" if r.get("eoc_Q") is None else f"({r['eoc_Q']:.1f})"
     return (
-        f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
-        f"{r['ndofs']:>8} {r.get('penalty_affine_points', 0):>7} {r['seconds']['total']:>8.2f}"
-    ) + _clamped(r)
+        (
+            f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
+            f"{r['ndofs']:>8} {r.get('penalty_affine_points', 0):>7} {r['seconds']['total']:>8.2f}"
+        )
+        + _clamped(r)
+        + _krylov(r)
+    )
 
 
 def stage_seconds(info: dict[str, Any]) -> str:
@@ -298,7 +302,15 @@ def solve_row(r: dict[str, Any]) -> str:
         "transfer failures": r.get("transfer_failures", 0),
     }
     used = [f"{name} {count}" for name, count in fallbacks.items() if count]
-    return row + (f"  [fallbacks: {', '.join(used)}]" if used else "")
+    return row + (f"  [fallbacks: {', '.join(used)}]" if used else "") + _krylov(r)
+
+
+def _krylov(r: dict[str, Any]) -> str:
+    """The row's note of the Krylov iterations per slab, where an iterative solver ran."""
+    its = r.get("iterations") or {}
+    if not its.get("max", 0) or its.get("max", 0) <= 1:
+        return ""
+    return f"  [iterations {its['min']}-{its['max']}, mean {its['mean']:.1f}]"
 
 
 def write_json(path: str | os.PathLike, info: dict[str, Any]) -> None:

@@ -58,7 +58,14 @@ from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
 from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
 
-__all__ = ["MeshFactory", "case_mesh", "convection_diffusion_study", "write_json"]
+__all__ = [
+    "MeshFactory",
+    "case_mesh",
+    "convection_diffusion_study",
+    "iteration_summary",
+    "peak_memory_mb",
+    "write_json",
+]
 
 MeshFactory = Callable[[MPI.Comm, int], dolfinx.mesh.Mesh]
 """``mesh_factory(comm, level)``: the background mesh :math:`\\mathcal{T}_h` of a level."""
@@ -80,6 +87,22 @@ def case_mesh(case: ConvectionDiffusionCase, comm: MPI.Comm, level: int) -> dolf
         mesh.topology.create_entities(1)
         mesh = dolfinx.mesh.refine(mesh)[0]
     return mesh
+
+
+def iteration_summary(iterations: Sequence[int]) -> dict[str, float]:
+    """``{"min", "mean", "max"}`` of the Krylov iterations over a level's slabs."""
+    values = np.asarray(iterations, dtype=np.float64)
+    if values.size == 0:
+        return {"min": 0, "mean": 0.0, "max": 0}
+    return {"min": int(values.min()), "mean": float(values.mean()), "max": int(values.max())}
+
+
+def peak_memory_mb(comm: MPI.Comm) -> float:
+    """The largest peak resident set size of a rank of ``comm`` so far, in MB (collective)."""
+    import resource
+
+    peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KB on Linux
+    return float(comm.allreduce(peak_kb, op=MPI.MAX)) / 1024.0
 
 
 def write_json(path: str | os.PathLike, info: dict[str, Any], comm: MPI.Comm) -> None:
@@ -106,6 +129,7 @@ def convection_diffusion_study(
     on_level: LevelCallback | None = None,
     rebalance: bool = True,
     levelset_approximation: str = "interpolation",
+    solver: str = "auto",
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
@@ -130,7 +154,11 @@ def convection_diffusion_study(
             threshold 0.5 on coarse meshes); None: the case's own
             (:attr:`ConvectionDiffusionCase.distance_limiter`, 0.5 for circle_updown, none
             for the others); 0: no limiter.
-        petsc_options: KSP options of the slab systems (default MUMPS LU).
+        petsc_options: KSP options of the slab systems (they override ``solver``).
+        solver: ``"direct"``, ``"iterative"`` or ``"auto"`` (default) for the slab systems
+            (:class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`); the row
+            records what each slab got (``solver_used``) and the Krylov iterations
+            (``iterations``: min, mean, max over the slabs).
         json_path: Write the study (all finished levels) to this JSON file after each level.
         progress: A progress bar over the slabs (rank 0, terminals only).
         mesh_factory: ``mesh_factory(comm, level)`` instead of :func:`case_mesh`.
@@ -147,7 +175,9 @@ def convection_diffusion_study(
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
         ...]}``, each row with ``e_T``, ``e_max``, ``e_H1``, ``eoc_T``, ``eoc_max``,
         ``eoc_H1``, ``mass_0``, ``mass_T``, ``mass_drift``, ``ndofs``,
-        ``slab_end_mismatch``, ``transfer_failures``, ``seconds`` and ``wall``; a level
+        ``slab_end_mismatch``, ``transfer_failures``, ``solver_used``, ``iterations``,
+        ``peak_rss_mb`` (the largest peak resident memory of a rank so far, MB),
+        ``seconds`` and ``wall``; a level
         whose geometry is under-resolved is a failure record ``{"level", "h", "failed"}``
         and the study goes on (:func:`~dolfinx_st.app.studies.run_level`).
 
@@ -176,6 +206,7 @@ def convection_diffusion_study(
         "distance_limiter": distance_limiter,
         "levelset_approximation": levelset_approximation,
         "petsc_options": petsc_options,
+        "solver": solver,
         "ranks": comm.size,
         "has_solution": case.solution is not None,
     }
@@ -205,6 +236,7 @@ def convection_diffusion_study(
                 mesh_factory,
                 rebalance,
                 levelset_approximation,
+                solver,
             ),
             f"convection-diffusion study, level {level}",
             {
@@ -232,6 +264,7 @@ def _dg_level(
     mesh_factory: MeshFactory | None,
     rebalance: bool,
     levelset_approximation: str,
+    solver_choice: str,
 ) -> dict[str, Any]:
     """One level of :func:`convection_diffusion_study`: its row."""
     wall = time.perf_counter()
@@ -251,8 +284,16 @@ def _dg_level(
         levelset_approximation=levelset_approximation,  # type: ignore[arg-type]
     )
     solver = SpaceTimeConvectionDiffusion(
-        mapping, case, k, k, gamma=gamma, petsc_options=petsc_options
+        mapping,
+        case,
+        k,
+        k,
+        gamma=gamma,
+        petsc_options=petsc_options,
+        solver=solver_choice,  # type: ignore[arg-type]
     )
+    iterations: list[int] = []
+    used: set[str] = set()
     st = solver.space
     u0 = case.initial(st.x, UFL) if case.initial is not None else case.solution(st.x, 0.0, UFL)
     initial_mass = CompiledSpaceTimeForm(st, u0 * st.dOmega_start)
@@ -282,6 +323,8 @@ def _dg_level(
         failures += result.transfer_newton_failures
         affine_points += result.penalty_affine_points
         clamped += result.clamped_nodes
+        iterations.append(solver.problem.iterations)
+        used.add(solver.problem.solver_used)
         bar.update()
     bar.close()
     assert result is not None
@@ -306,6 +349,9 @@ def _dg_level(
         "transfer_failures": int(failures),
         "penalty_affine_points": int(affine_points),
         "clamped_nodes": int(clamped),
+        "solver_used": sorted(used),
+        "iterations": iteration_summary(iterations),
+        "peak_rss_mb": peak_memory_mb(comm),
         "ranks": comm.size,
         "imbalance": balance,
         "seconds": seconds,

@@ -393,7 +393,7 @@ def projection_study(
     error_degree: int | None = None,
     penalty_degree: int | None = None,
     progress: bool = False,
-    solver: Literal["mumps", "asm", "cg"] = "mumps",
+    solver: Literal["mumps", "direct", "iterative", "auto", "asm", "cg"] = "mumps",
     on_level: LevelCallback | None = None,
     previous: dict[str, Any] | None = None,
     rebalance: bool = True,
@@ -419,7 +419,10 @@ def projection_study(
         blending: FE (default) or smooth blending.
         gamma: Ghost-penalty parameter :math:`\gamma` (paper: 0.05).
         mesh_kind: ``"unstructured"`` (gmsh) or ``"structured"``.
-        solver: ``"mumps"``, ``"asm"`` or ``"cg"``.
+        solver: ``"mumps"`` (= ``"direct"``), ``"iterative"``, ``"auto"``, ``"asm"`` or
+            ``"cg"`` (:class:`~dolfinx_st.discretisation.projection.SpaceTimeL2Projection`);
+            the row records the Krylov iterations (``iterations``: min, mean, max over
+            the slabs) and the peak memory (``peak_rss_mb``).
         quadrature_degree: Spatial degree of the assembly rule (default :math:`2k + 2`).
         error_degree: Spatial degree of the rule of the errors (the paper measured with
             :math:`2k`; default: ``quadrature_degree``).
@@ -505,6 +508,7 @@ def _projection_level(
     progress: bool,
 ) -> dict[str, Any]:
     """One level of :func:`projection_study`: its row of ``info["levels"]``."""
+    from dolfinx_st.app.solve import iteration_summary, peak_memory_mb
     from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 
     assert case.solution is not None
@@ -532,6 +536,7 @@ def _projection_level(
         },
     )
     clamped = 0
+    iterations: list[int] = []
     err_q = 0.0
     max_dofs = 0
     affine_points = 0
@@ -549,6 +554,7 @@ def _projection_level(
         max_dofs = max(max_dofs, result.num_dofs)
         affine_points += result.penalty_affine_points
         clamped += mapping.geometry.num_clamped_nodes
+        iterations.append(projection.problem.iterations)
         worst = max(worst, float(getattr(result, "penalty_max_residual", 0.0)))
         owned = mapping.space.num_owned_cells
         band = (mapping.cut_cells | mapping.inside_cells)[:owned]
@@ -581,6 +587,8 @@ def _projection_level(
         "penalty_affine_points": int(affine_points),
         "penalty_max_residual": worst,
         "clamped_nodes": int(clamped),
+        "iterations": iteration_summary(iterations),
+        "peak_rss_mb": peak_memory_mb(comm),
         "ranks": comm.size,
         "imbalance": balance,
         "seconds": {k: comm.allreduce(v, op=MPI.MAX) for k, v in seconds.items()},

@@ -35,6 +35,11 @@ from dolfinx import fem
 
 from dolfinx_st._kernels import take_time_blocks
 from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+from dolfinx_st.discretisation.solvers import (
+    SolverChoice,
+    choose_solver,
+    solver_petsc_options,
+)
 from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
@@ -294,8 +299,16 @@ class SpaceTimeLinearProblem:
         penalty: Optional :class:`PatchGhostPenalty` added to the matrix.
         u: Solution :class:`~dolfinx_st.integration.forms.SpaceTimeFunction` (created if
             None).
-        petsc_options: PETSc options of the KSP (default: MUMPS LU, ``ksp_type preonly``).
+        petsc_options: PETSc options of the KSP; they override ``solver`` (default: the
+            preset of ``solver``).
         petsc_options_prefix: Options prefix (default: a unique ``dolfinx_st_problem_N_``).
+        solver: ``"direct"`` (MUMPS LU, or Cholesky where ``symmetric``), ``"iterative"``
+            (GMRES, or CG where ``symmetric``, with the nearest-Kronecker preconditioner
+            :class:`~dolfinx_st.discretisation.solvers.KroneckerPreconditioner`) or
+            ``"auto"`` (default): per slab, by the measured crossover in unknowns and
+            dimension (:func:`~dolfinx_st.discretisation.solvers.choose_solver`; direct in
+            2D). :attr:`solver_used` and :attr:`iterations` say what each slab got.
+        symmetric: ``a`` is symmetric positive definite (Cholesky, CG, SBAIJ blocks).
         matrix_type: PETSc type of ``A``: ``"aij"``, ``"baij"`` or ``"sbaij"`` (blocks of the
             :math:`k_t + 1` time dofs of a spatial dof; ``"sbaij"`` keeps the blocks on and
             above the diagonal, for a symmetric ``a``). ``"auto"``: SBAIJ for MUMPS Cholesky,
@@ -320,8 +333,11 @@ class SpaceTimeLinearProblem:
         petsc_options_prefix: str | None = None,
         jit_options: dict[str, Any] | None = None,
         matrix_type: Literal["auto", "aij", "baij", "sbaij"] = "auto",
+        solver: SolverChoice = "auto",
+        symmetric: bool = False,
     ):
         """Compile the forms (ffcx, once) and create the solver."""
+        choose_solver(solver, 0, 2)  # validates the name
         self.space = space
         self._a = CompiledSpaceTimeForm(space, a, jit_options=jit_options)
         self._L = CompiledSpaceTimeForm(space, L, jit_options=jit_options)
@@ -350,9 +366,23 @@ class SpaceTimeLinearProblem:
             for c in compile_forms(mesh.comm, [pattern, factor_pattern], jit_options=jit_options)
         )
         self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
-        options = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps"}
-        options.update(petsc_options or {})
+        # petsc_options override everything; otherwise the preset of the choice, resolved
+        # per slab for "auto" (the matrix type is that of the direct preset)
+        self.solver_choice: SolverChoice | Literal["petsc_options"] = (
+            "petsc_options" if petsc_options else solver
+        )
+        self.symmetric = bool(symmetric)
+        gdim = space.mesh.geometry.dim
+        options = (
+            dict(petsc_options)
+            if petsc_options
+            else solver_petsc_options(
+                "iterative" if solver == "iterative" else "direct", self.symmetric, gdim
+            )
+        )
         self.petsc_options = options
+        self.solver_used: str = "petsc_options" if petsc_options else str(solver)
+        self.iterations = 0
         self.matrix_type = _matrix_type(matrix_type, options)
         opts = PETSc.Options()
         for key, value in options.items():
@@ -550,6 +580,8 @@ class SpaceTimeLinearProblem:
         """Assemble, solve and scatter the solution into ``u`` (all local dofs)."""
         A, b = self.assemble()
         tic = time.perf_counter()
+        if self.solver_choice not in ("petsc_options", "direct", "iterative"):
+            self._use_preset(choose_solver("auto", A.getSize()[0], self.space.mesh.geometry.dim))
         # a new operator of new (local) sizes each slab: reset the one KSP, keep its options
         self.solver.reset()
         self.solver.setOptionsPrefix(self.petsc_options_prefix)
@@ -557,6 +589,7 @@ class SpaceTimeLinearProblem:
         self.solver.setOperators(A)
         x = A.createVecRight()
         self.solver.solve(b, x)
+        self.iterations = int(self.solver.getIterationNumber())
         reason = self.solver.getConvergedReason()
         if reason < 0:
             detail = ""
@@ -581,6 +614,21 @@ class SpaceTimeLinearProblem:
         self.seconds["solve"] = time.perf_counter() - tic
         PETSc.garbage_cleanup(self.space.mesh.comm)
         return self.u
+
+    def _use_preset(self, choice: str) -> None:
+        """Put the preset of ``choice`` (``"direct"`` / ``"iterative"``) under the prefix."""
+        if choice == self.solver_used:
+            return
+        self._remove_options()
+        self.petsc_options = solver_petsc_options(
+            choice,  # type: ignore[arg-type]
+            self.symmetric,
+            self.space.mesh.geometry.dim,
+        )
+        opts = PETSc.Options()
+        for key, value in self.petsc_options.items():
+            opts[f"{self.petsc_options_prefix}{key}"] = value
+        self.solver_used = choice
 
     def _remove_options(self) -> None:
         opts = PETSc.Options()

@@ -55,6 +55,7 @@ from ufl.algorithms.apply_derivatives import apply_derivatives
 
 from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.solvers import SolverChoice
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
@@ -337,11 +338,16 @@ class SpaceTimeConvectionDiffusion:
             4.4e-05 where the converged value is 5.0e-05.
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
-        petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU with
-            the QAMD ordering in 2D and METIS in 3D, measured 25 % faster than MUMPS's
-            default on circle_updown k = 2 level 4; :data:`ITERATIVE_PETSC_OPTIONS` for
-            GMRES with additive Schwarz / ILU on any number of ranks).
+        petsc_options: KSP options of the non-symmetric slab systems; they override
+            ``solver`` (:data:`ITERATIVE_PETSC_OPTIONS` for GMRES with additive Schwarz /
+            ILU on any number of ranks).
         petsc_options_prefix: Options prefix.
+        solver: ``"direct"`` (MUMPS LU,
+            :func:`~dolfinx_st.discretisation.solvers.direct_options`: QAMD in 2D, METIS in
+            3D, 25 % faster than MUMPS's default on circle_updown k = 2 level 4),
+            ``"iterative"`` (GMRES with the nearest-Kronecker preconditioner) or ``"auto"``
+            (default: by the measured crossover,
+            :func:`~dolfinx_st.discretisation.solvers.choose_solver`).
 
     Call :meth:`step` for each slab in order; :attr:`solution` is :math:`u_h` on the
     current slab.
@@ -361,6 +367,7 @@ class SpaceTimeConvectionDiffusion:
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
         petsc_options_prefix: str | None = None,
+        solver: SolverChoice = "auto",
     ):
         """Write the forms in UFL and compile them."""
         if case.gdim != mapping.mesh.geometry.dim:
@@ -411,20 +418,9 @@ class SpaceTimeConvectionDiffusion:
             L,
             st,
             penalty=self.penalty,
-            petsc_options=petsc_options
-            or {
-                "ksp_type": "preonly",
-                "pc_type": "lu",
-                "pc_factor_mat_solver_type": "mumps",
-                "mat_mumps_icntl_7": 6 if mapping.mesh.geometry.dim == 2 else 5,
-                # 100 % more workspace than MUMPS estimates: its estimate was too small
-                # (INFOG(1) = -9) for sphere3d k = 3 on 2 ranks
-                "mat_mumps_icntl_14": 100,
-                # no row/column scaling: the slab systems are well scaled (mass + penalty)
-                # and MUMPS's scaling took a third of the solve (70 -> 46 ms, k = 2 level 4)
-                "mat_mumps_icntl_8": 0,
-            },
+            petsc_options=petsc_options,
             petsc_options_prefix=petsc_options_prefix,
+            solver=solver,
         )
         uh = self.problem.u.value
         check_quadrature_degree("error_quadrature_degree", error_quadrature_degree)

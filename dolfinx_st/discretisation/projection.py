@@ -35,6 +35,7 @@ from dolfinx import fem
 
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.solvers import direct_options, iterative_options
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
@@ -46,7 +47,6 @@ from dolfinx_st.integration.forms import (
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
 
 # MUMPS ICNTL(7): sequential fill-reducing orderings
-_MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}
 
 
 @dataclass
@@ -78,27 +78,18 @@ def solver_options(
 ) -> dict[str, Any]:
     """PETSc options of the named solvers of the (SPD) projection system.
 
-    ``"mumps"``: MUMPS Cholesky (``ICNTL(7)`` = ``mumps_ordering``; ``"auto"`` is QAMD in
-    2D and METIS in 3D, measured fastest); ``"asm"``: CG with additive Schwarz (overlap
-    1) and a MUMPS Cholesky per rank; ``"cg"``: CG with Jacobi.
+    ``"mumps"`` / ``"direct"``: MUMPS Cholesky (:func:`~dolfinx_st.discretisation.solvers.
+    direct_options`, ``ICNTL(7)`` = ``mumps_ordering``; ``"auto"`` is QAMD in 2D and METIS
+    in 3D, measured fastest); ``"iterative"``: CG with the nearest-Kronecker preconditioner
+    (:func:`~dolfinx_st.discretisation.solvers.iterative_options`); ``"asm"``: CG with
+    additive Schwarz (overlap 1) and a MUMPS Cholesky per rank; ``"cg"``: CG with Jacobi.
     """
-    if mumps_ordering == "auto":
-        mumps_ordering = "qamd" if gdim == 2 else "metis"
-    if mumps_ordering not in _MUMPS_ORDERINGS:
-        raise ValueError(
-            f"mumps_ordering must be 'auto' or one of {sorted(_MUMPS_ORDERINGS)}, "
-            f"got {mumps_ordering!r}"
-        )
-    icntl = _MUMPS_ORDERINGS[mumps_ordering]
-    if solver == "mumps":
-        return {
-            "ksp_type": "preonly",
-            "pc_type": "cholesky",
-            "pc_factor_mat_solver_type": "mumps",
-            "mat_mumps_icntl_7": icntl,
-            "mat_mumps_icntl_14": 100,  # workspace margin (parallel 3D estimates were short)
-            "mat_mumps_icntl_8": 0,  # no scaling: mass + penalty is well scaled (-15 % time)
-        }
+    direct = direct_options(True, gdim, mumps_ordering)
+    icntl = direct["mat_mumps_icntl_7"]
+    if solver in ("mumps", "direct"):
+        return direct
+    if solver == "iterative":
+        return iterative_options(True, max(rtol, 1e-12))
     if solver == "asm":
         return {
             "ksp_type": "cg",
@@ -121,7 +112,9 @@ def solver_options(
             "ksp_max_it": 10000,
             "pc_type": "jacobi",
         }
-    raise ValueError(f"solver must be 'mumps', 'asm' or 'cg', got {solver!r}")
+    raise ValueError(
+        f"solver must be 'auto', 'direct', 'iterative', 'mumps', 'asm' or 'cg', got {solver!r}"
+    )
 
 
 class SpaceTimeL2Projection:
@@ -144,8 +137,11 @@ class SpaceTimeL2Projection:
         penalty_degree: Spatial degree of the penalty's patch rule (default: the library's).
         error_degree: Spatial degree of the error integrals (default ``quadrature_degree``;
             the paper measured with :math:`2k`).
-        solver: ``"mumps"`` (default), ``"asm"`` or ``"cg"`` (:func:`solver_options`);
-            ignored where ``petsc_options`` are given.
+        solver: ``"mumps"`` (default; = ``"direct"``), ``"iterative"`` (CG with the
+            nearest-Kronecker preconditioner, h-robust: 14–16 iterations), ``"auto"`` (per
+            slab by the measured crossover,
+            :func:`~dolfinx_st.discretisation.solvers.choose_solver`), ``"asm"`` or
+            ``"cg"`` (:func:`solver_options`); ignored where ``petsc_options`` are given.
         solver_rtol: Relative tolerance of ``"asm"`` and ``"cg"``.
         mumps_ordering: MUMPS ``ICNTL(7)`` ordering (``"auto"``: QAMD 2D, METIS 3D).
         petsc_options: PETSc options of the KSP (replace the ``solver`` preset).
@@ -170,7 +166,7 @@ class SpaceTimeL2Projection:
         penalty_time_points: int | None = None,
         penalty_degree: int | None = None,
         error_degree: int | None = None,
-        solver: Literal["mumps", "asm", "cg"] = "mumps",
+        solver: Literal["mumps", "direct", "iterative", "auto", "asm", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",
         petsc_options: dict[str, Any] | None = None,
@@ -179,7 +175,10 @@ class SpaceTimeL2Projection:
     ):
         """Write the forms in UFL and compile them; nothing is assembled before :meth:`solve`."""
         gdim = mapping.mesh.geometry.dim
-        options = petsc_options or solver_options(solver, gdim, mumps_ordering, solver_rtol)
+        auto = solver == "auto" and not petsc_options and mumps_ordering == "auto"
+        options = petsc_options or solver_options(
+            "mumps" if auto else solver, gdim, mumps_ordering, solver_rtol
+        )
         self.solver = solver
         self.mumps_ordering = (
             ("qamd" if gdim == 2 else "metis") if mumps_ordering == "auto" else mumps_ordering
@@ -217,9 +216,11 @@ class SpaceTimeL2Projection:
             L,
             st,
             penalty=self.penalty,
-            petsc_options=options,
+            petsc_options=None if auto else options,
             petsc_options_prefix=petsc_options_prefix,
             matrix_type=matrix_type,
+            solver="auto" if auto else "direct",
+            symmetric=True,
         )
 
         # its errors, on a rule of the error degree

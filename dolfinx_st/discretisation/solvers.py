@@ -1,0 +1,296 @@
+r"""Slab solvers: the presets, the nearest-Kronecker preconditioner, and the automatic choice.
+
+A slab system of :math:`V_h^n = P^{k_s} \otimes P^{k_t}` has one block of size
+:math:`n_t = k_t + 1` per pair of spatial dofs: :math:`A_{ij} \in \mathbb{R}^{n_t \times n_t}`
+(rows and columns numbered node-major, ``i * n_t + a``). Where the domain and the
+coefficients do not change within the slab, :math:`A_{ij} = S_{ij} T` for one time matrix
+:math:`T` (the projection: the time mass matrix; on undeformed cells the whole matrix is of
+this form). :class:`KroneckerPreconditioner` fits the nearest Kronecker product
+:math:`A \approx S \otimes T` in the Frobenius norm (Van Loan & Pitsianis: alternating least
+squares over the blocks) and applies
+
+.. math::
+    P^{-1} = S^{-1} \otimes T^{-1}: \qquad Y = S^{-1}\, X\, T^{-\mathsf T},
+    \quad X \in \mathbb{R}^{n_x \times n_t},
+
+with one sparse factorisation of the spatial :math:`S` (MUMPS; :math:`n_x = n / n_t`
+unknowns, so a 3D factorisation costs about :math:`n_t^2` times less than that of
+:math:`A`) and :math:`n_t` solves with it per application. Its Krylov iteration counts,
+measured by ``benchmarks/slab_solvers.py``: 14–16 for the projection at every level (kite,
+sphere3d), 40–70 for the DG slabs whose domain moves slowly (kite, sphere3d, growing
+by 1.2× a level); on DG slabs where the domain crosses more than a cell per slab
+(circle_updown's first and last slabs at speed 2) it is no good, and the direct solver stays.
+
+The presets: :func:`direct_options` (MUMPS LU or Cholesky), :func:`iterative_options`
+(GMRES or CG with :class:`KroneckerPreconditioner`); :func:`choose_solver` resolves
+``"auto"`` by the measured crossover (:data:`ITERATIVE_MIN_UNKNOWNS`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "ITERATIVE_MIN_UNKNOWNS",
+    "MUMPS_ORDERINGS",
+    "KroneckerPreconditioner",
+    "SolverChoice",
+    "choose_solver",
+    "direct_options",
+    "iterative_options",
+    "nearest_kronecker",
+    "solver_petsc_options",
+]
+
+SolverChoice = Literal["direct", "iterative", "auto"]
+
+MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}
+"""MUMPS's fill-reducing orderings, ``ICNTL(7)``."""
+
+
+def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[str, Any]:
+    """``petsc_options`` of the direct slab solve: MUMPS LU, or Cholesky where ``symmetric``.
+
+    The one MUMPS preset of the library (the DG slabs and the projection):
+
+    - ``ICNTL(7)``: ``ordering``; ``"auto"`` is QAMD in 2D and METIS in 3D (measured
+      fastest on both systems);
+    - ``ICNTL(14) = 100``: twice the workspace MUMPS estimates (its estimate was short,
+      ``INFOG(1) = -9``, for sphere3d k = 3 on 2 ranks);
+    - ``ICNTL(8) = 0``: no scaling; mass + penalty systems are well scaled, and the scaling
+      took a third of the solve (70 -> 46 ms, DG circle_updown k = 2, level 4).
+
+    Args:
+        symmetric: Cholesky (SBAIJ) instead of LU.
+        gdim: Space dimension (for the ordering).
+        ordering: A key of :data:`MUMPS_ORDERINGS` or ``"auto"``.
+
+    Returns:
+        The options.
+    """
+    if ordering == "auto":
+        ordering = "qamd" if gdim == 2 else "metis"
+    if ordering not in MUMPS_ORDERINGS:
+        raise ValueError(
+            f"mumps_ordering must be 'auto' or one of {sorted(MUMPS_ORDERINGS)}, got {ordering!r}"
+        )
+    return {
+        "ksp_type": "preonly",
+        "pc_type": "cholesky" if symmetric else "lu",
+        "pc_factor_mat_solver_type": "mumps",
+        "mat_mumps_icntl_7": MUMPS_ORDERINGS[ordering],
+        "mat_mumps_icntl_14": 100,
+        "mat_mumps_icntl_8": 0,
+    }
+
+
+ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 20_000}
+r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dimension.
+
+Measured serially on sphere3d k = 2 (``benchmarks/slab_solvers.py``): at level 2 (20 274
+unknowns) the projection took 1.4 s per slab with the Kronecker preconditioner against
+3.1 s with MUMPS, the DG slab 2.4 s against 2.4 s; at level 1 (3 648) MUMPS is 1.7× faster.
+In 2D MUMPS wins at every level measured (up to 15 000 unknowns: 0.06 against 0.12 s for
+the projection), so 2D stays direct."""
+
+
+def iterative_options(symmetric: bool, rtol: float = 1e-10) -> dict[str, Any]:
+    r"""``petsc_options`` of the iterative slab solve with :class:`KroneckerPreconditioner`.
+
+    Args:
+        symmetric: CG (symmetric positive definite :math:`A`, e.g. the projection's mass +
+            penalty) or GMRES(200) (the DG slabs).
+        rtol: Relative residual tolerance (1e-10 gives the direct solution to about 1e-9
+            relative in the errors).
+
+    Returns:
+        The options (``pc_type python`` with this module's preconditioner).
+    """
+    restart = {} if symmetric else {"ksp_gmres_restart": 200}
+    return {
+        "ksp_type": "cg" if symmetric else "gmres",
+        **restart,
+        "ksp_rtol": rtol,
+        "ksp_atol": 0.0,
+        "ksp_max_it": 2000,
+        "ksp_initial_guess_nonzero": False,
+        "pc_type": "python",
+        "pc_python_type": f"{__name__}.KroneckerPreconditioner",
+    }
+
+
+def choose_solver(
+    solver: SolverChoice, num_unknowns: int, gdim: int
+) -> Literal["direct", "iterative"]:
+    """Resolve ``"auto"`` by the measured crossover :data:`ITERATIVE_MIN_UNKNOWNS`.
+
+    Args:
+        solver: ``"direct"``, ``"iterative"`` or ``"auto"``.
+        num_unknowns: Unknowns of the slab system (all ranks).
+        gdim: Space dimension.
+
+    Returns:
+        ``"direct"`` or ``"iterative"``.
+    """
+    if solver not in ("direct", "iterative", "auto"):
+        raise ValueError(f"solver must be 'direct', 'iterative' or 'auto', got {solver!r}")
+    if solver != "auto":
+        return solver
+    return "iterative" if num_unknowns >= ITERATIVE_MIN_UNKNOWNS.get(gdim, np.inf) else "direct"
+
+
+def solver_petsc_options(
+    solver: Literal["direct", "iterative"], symmetric: bool, gdim: int, rtol: float = 1e-10
+) -> dict[str, Any]:
+    """The preset of a resolved choice: :func:`direct_options` or :func:`iterative_options`."""
+    if solver == "direct":
+        return direct_options(symmetric, gdim)
+    return iterative_options(symmetric, rtol)
+
+
+def nearest_kronecker(
+    blocks: npt.NDArray[np.float64], comm: MPI.Comm | None = None, iterations: int = 5
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""The nearest Kronecker product :math:`A \approx S \otimes T` of a block matrix.
+
+    Minimises :math:`\sum_{ij} \|A_{ij} - s_{ij} T\|_F^2` by alternating least squares
+    (:math:`s_{ij} = \langle A_{ij}, T\rangle / \|T\|^2`,
+    :math:`T = \sum s_{ij} A_{ij} / \|s\|^2`), started from :math:`T = I`, the sums over
+    the blocks of all ranks of ``comm``. The sign is fixed so that
+    :math:`\operatorname{tr} T > 0`.
+
+    Args:
+        blocks: This rank's :math:`A_{ij}`, shape ``(num_blocks, n_t, n_t)``.
+        comm: Communicator whose ranks hold the other blocks (None: these are all).
+        iterations: Alternating steps.
+
+    Returns:
+        ``(s, T)``: this rank's :math:`s_{ij}`, shape ``(num_blocks,)``, and :math:`T`,
+        shape ``(n_t, n_t)`` (the same on every rank).
+    """
+
+    def total(value: Any) -> Any:
+        return value if comm is None else comm.allreduce(value, op=MPI.SUM)
+
+    tiny = np.finfo(np.float64).tiny
+    T = np.eye(blocks.shape[1])
+    for _ in range(iterations):
+        s = np.einsum("kab,ab->k", blocks, T) / np.sum(T * T)
+        T = total(np.einsum("kab,k->ab", blocks, s)) / max(total(float(s @ s)), tiny)
+    if np.trace(T) < 0:
+        T = -T
+    return np.einsum("kab,ab->k", blocks, T) / np.sum(T * T), T
+
+
+def _owned_blocks(
+    A: PETSc.Mat, nt: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    r"""Owned node rows, global node columns and the :math:`n_t \times n_t` blocks of ``A``."""
+    source = A
+    if A.getType().endswith("sbaij"):  # rows hold the upper triangle only: take the full matrix
+        source = A.convert("aij", PETSc.Mat())
+    indptr, indices, data = source.getValuesCSR()
+    rstart, rend = source.getOwnershipRange()
+    rows = np.repeat(np.arange(rstart, rend, dtype=np.int64), np.diff(indptr))
+    columns = np.asarray(indices, dtype=np.int64)
+    num_nodes = source.getSize()[1] // nt
+    key = (rows // nt) * num_nodes + columns // nt
+    pairs, where = np.unique(key, return_inverse=True)
+    blocks = np.zeros((pairs.size, nt, nt))
+    np.add.at(blocks, (where, rows % nt, columns % nt), data)
+    if source is not A:
+        source.destroy()
+    return pairs // num_nodes, pairs % num_nodes, blocks
+
+
+class KroneckerPreconditioner:
+    r"""PETSc Python preconditioner :math:`P^{-1} = S^{-1} \otimes T^{-1}` (module docstring).
+
+    Used through ``petsc_options`` (``pc_type python``, ``pc_python_type
+    dolfinx_st.discretisation.solvers.KroneckerPreconditioner``, see
+    :func:`iterative_options`). The block size :math:`n_t` is the matrix's block size (the
+    slab matrices have :math:`k_t + 1`); :math:`S` is factorised by MUMPS (Cholesky where
+    :math:`A` is marked symmetric or is SBAIJ, LU otherwise), on the communicator of
+    :math:`A`. Attributes after ``setUp``: ``time_matrix`` (:math:`T`), ``num_nodes``
+    (:math:`n_x`, all ranks), ``fit_residual`` (relative Frobenius misfit
+    :math:`\|A - S \otimes T\| / \|A\|`, all ranks).
+    """
+
+    def __init__(self) -> None:
+        """Empty: PETSc calls :meth:`setUp` with the operator."""
+        self._ksp: PETSc.KSP | None = None
+        self._S: PETSc.Mat | None = None
+
+    def setUp(self, pc: PETSc.PC) -> None:
+        r"""Fit :math:`S \otimes T` to the operator and factorise :math:`S` (collective)."""
+        A, _ = pc.getOperators()
+        comm = A.getComm().tompi4py()
+        nt = max(int(A.getBlockSize()), 1)
+        symmetric = A.getType().endswith("sbaij") or bool(
+            A.isSymmetricKnown()[0] and A.isSymmetricKnown()[1]
+        )
+        rows, columns, blocks = _owned_blocks(A, nt)
+        s, T = nearest_kronecker(blocks, comm)
+        misfit = comm.allreduce(float(np.sum((blocks - s[:, None, None] * T) ** 2)), op=MPI.SUM)
+        total = comm.allreduce(float(np.sum(blocks**2)), op=MPI.SUM)
+        self.fit_residual = float(np.sqrt(misfit / max(total, np.finfo(float).tiny)))
+        self.time_matrix = T
+        self._time_inverse_t = np.linalg.inv(T).T
+        rstart, rend = A.getOwnershipRange()
+        n_local = (rend - rstart) // nt
+        self.num_nodes = A.getSize()[0] // nt
+        counts = np.bincount(rows - rstart // nt, minlength=n_local)
+        indptr = np.concatenate([[0], np.cumsum(counts)]).astype(PETSc.IntType)
+        self._destroy()
+        S = PETSc.Mat().createAIJ(
+            size=((n_local, self.num_nodes), (n_local, self.num_nodes)),
+            csr=(indptr, columns.astype(PETSc.IntType), s),
+            comm=comm,
+        )
+        S.assemble()
+        ksp = PETSc.KSP().create(comm)
+        ksp.setType("preonly")
+        factor = ksp.getPC()
+        if symmetric:
+            S.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            factor.setType("cholesky")
+        else:
+            factor.setType("lu")
+        factor.setFactorSolverType("mumps")
+        ksp.setOperators(S)
+        ksp.setUp()
+        self._S, self._ksp, self._nt = S, ksp, nt
+        self._rhs, self._sol = S.createVecRight(), S.createVecRight()
+
+    def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
+        r""":math:`y = (S^{-1} \otimes T^{-1}) x`: one solve with :math:`S` per time column."""
+        assert self._ksp is not None
+        X = x.array_r.reshape(-1, self._nt) @ self._time_inverse_t
+        Y = y.array.reshape(-1, self._nt)
+        for a in range(self._nt):
+            self._rhs.array[:] = X[:, a]
+            self._ksp.solve(self._rhs, self._sol)
+            Y[:, a] = self._sol.array_r
+
+    def view(self, pc: PETSc.PC, viewer: PETSc.Viewer) -> None:
+        """One line for ``-ksp_view``."""
+        viewer.printfASCII(
+            f"Kronecker S (x) T: n_x = {getattr(self, 'num_nodes', 0)}, "
+            f"fit residual {getattr(self, 'fit_residual', float('nan')):.3e}\n"
+        )
+
+    def _destroy(self) -> None:
+        for obj in (self._ksp, self._S):
+            if obj is not None:
+                obj.destroy()
+        self._ksp = self._S = None
+
+    def destroy(self, pc: PETSc.PC) -> None:
+        """Free the factorisation of :math:`S`."""
+        self._destroy()
