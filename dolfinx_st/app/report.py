@@ -300,6 +300,7 @@ def solve_row(r: dict[str, Any]) -> str:
         "penalty affine points": r.get("penalty_affine_points", 0),
         "clamped nodes": r.get("clamped_nodes", 0),
         "transfer failures": r.get("transfer_failures", 0),
+        "slabs solved by MUMPS after the iterative solve failed": r.get("iterative_fallbacks", 0),
     }
     used = [f"{name} {count}" for name, count in fallbacks.items() if count]
     return row + (f"  [fallbacks: {', '.join(used)}]" if used else "") + _krylov(r)

@@ -350,6 +350,7 @@ def _dg_level(
         "penalty_affine_points": int(affine_points),
         "clamped_nodes": int(clamped),
         "solver_used": sorted(used),
+        "iterative_fallbacks": int(solver.problem.iterative_fallbacks),
         "iterations": iteration_summary(iterations),
         "peak_rss_mb": peak_memory_mb(comm),
         "ranks": comm.size,

@@ -588,6 +588,7 @@ def _projection_level(
         "penalty_max_residual": worst,
         "clamped_nodes": int(clamped),
         "iterations": iteration_summary(iterations),
+        "iterative_fallbacks": int(projection.problem.iterative_fallbacks),
         "peak_rss_mb": peak_memory_mb(comm),
         "ranks": comm.size,
         "imbalance": balance,

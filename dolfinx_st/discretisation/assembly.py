@@ -383,6 +383,8 @@ class SpaceTimeLinearProblem:
         self.petsc_options = options
         self.solver_used: str = "petsc_options" if petsc_options else str(solver)
         self.iterations = 0
+        # slabs whose iterative solve failed and that MUMPS solved instead
+        self.iterative_fallbacks = 0
         self.matrix_type = _matrix_type(matrix_type, options)
         opts = PETSc.Options()
         for key, value in options.items():
@@ -580,8 +582,9 @@ class SpaceTimeLinearProblem:
         """Assemble, solve and scatter the solution into ``u`` (all local dofs)."""
         A, b = self.assemble()
         tic = time.perf_counter()
-        if self.solver_choice not in ("petsc_options", "direct", "iterative"):
-            self._use_preset(choose_solver("auto", A.getSize()[0], self.space.mesh.geometry.dim))
+        if self.solver_choice in ("auto", "iterative"):
+            gdim = self.space.mesh.geometry.dim
+            self._use_preset(choose_solver(self.solver_choice, A.getSize()[0], gdim))
         # a new operator of new (local) sizes each slab: reset the one KSP, keep its options
         self.solver.reset()
         self.solver.setOptionsPrefix(self.petsc_options_prefix)
@@ -591,6 +594,24 @@ class SpaceTimeLinearProblem:
         self.solver.solve(b, x)
         self.iterations = int(self.solver.getIterationNumber())
         reason = self.solver.getConvergedReason()
+        if reason < 0 and self.solver_used == "iterative":
+            # the direct solve gives the same solution (to the Krylov tolerance): no silent
+            # change of results, but the slab is counted and the user is told
+            self.iterative_fallbacks += 1
+            warnings.warn(
+                f"the iterative slab solve did not converge (KSP reason {reason} after "
+                f"{self.iterations} iterations, {A.getSize()[0]} unknowns); this slab was "
+                "solved by MUMPS instead (solver='direct' avoids the retry)",
+                UserWarning,
+                stacklevel=2,
+            )
+            self._use_preset("direct")
+            self.solver.reset()
+            self.solver.setOptionsPrefix(self.petsc_options_prefix)
+            self.solver.setFromOptions()
+            self.solver.setOperators(A)
+            self.solver.solve(b, x)
+            reason = self.solver.getConvergedReason()
         if reason < 0:
             detail = ""
             try:  # MUMPS says why a factorisation failed (e.g. -9: workspace too small)
