@@ -364,6 +364,8 @@ class SpaceTimeLinearProblem:
         self.b: PETSc.Vec | None = None
         self.x: PETSc.Vec | None = None
         self._active_local = np.zeros(0, dtype=np.int64)
+        self._layout: dict[str, Any] = {}
+        self._keep_data = False  # keep a copy of A's blocks in _layout (nonlinear problems)
         self.seconds: dict[str, float] = {}
         self.num_active_dofs = 0
 
@@ -393,6 +395,11 @@ class SpaceTimeLinearProblem:
         :func:`~dolfinx_st._kernels.take_time_blocks`). Other parts are assembled blocked as
         they are.
         """
+        self._assemble_matrix(A)
+        self._assemble_vector(b)
+
+    def _assemble_matrix(self, A: dolfinx.la.MatrixCSR) -> None:
+        """Add a (all its parts, every time point) into the block matrix ``A``."""
         st = self.space
         nt = st.num_time_dofs
         factored = None
@@ -427,6 +434,11 @@ class SpaceTimeLinearProblem:
             take_time_blocks(
                 factored.data, self._a.factor_size**2, entries, columns, weights, blocks
             )
+
+    def _assemble_vector(self, b: Any) -> None:
+        """Add L (all its parts, every time point) into the block vector ``b``."""
+        st = self.space
+        nt = st.num_time_dofs
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0] * max(self._L.factor_size, 1))
         factor_values = vector.reshape(local.shape[0], -1)  # a view: (dofs, test factors)
@@ -501,6 +513,7 @@ class SpaceTimeLinearProblem:
         # active dofs: owned rows with entries; number them contiguously across ranks
         n_owned = imap.size_local
         indptr = A.indptr[: n_owned + 1].astype(np.int64)
+        indptr_owned = indptr
         counts = np.diff(indptr)
         active = np.flatnonzero(counts > 0)
         n_active = active.size
@@ -521,6 +534,8 @@ class SpaceTimeLinearProblem:
         data = A.data[: indptr[-1] * nt * nt].reshape(-1, nt * nt)
         # rows are sorted; columns within a row are sorted by local index, which is the
         # order of the active numbers except for ghost columns (parallel): sort only then
+        order: npt.NDArray[np.int64] | None = None
+        upper: npt.NDArray[np.bool_] | None = None
         if cols.size > 1 and not np.all((np.diff(cols) > 0) | (np.diff(rows) > 0)):
             # rows sorted, each row's owned columns sorted, its ghost columns behind them:
             # timsort (numpy's stable sort) runs through the sorted runs in linear time
@@ -541,10 +556,32 @@ class SpaceTimeLinearProblem:
         self.b = self.A.createVecLeft()
         self.b.array[:] = b.array.reshape(-1, nt)[active].ravel()
         self._active_local = active
+        # how the blocks of dolfinx's owned rows became A's (CSR) blocks: re-used by
+        # SpaceTimeNonlinearProblem to refill A's values in place
+        self._layout = {
+            "blocks": int(indptr_owned[-1]),
+            "order": order,
+            "upper": upper,
+            "csr": _petsc_csr(indptr, cols, np.zeros(0))[:2],
+            "data": np.array(data) if self._keep_data else None,
+        }
         self.num_active_dofs = total * nt
         seconds["petsc_matrix"] = time.perf_counter() - tic
         self.seconds = seconds
         return self.A, self.b
+
+    @property
+    def active_dofs(self) -> npt.NDArray[np.int64]:
+        r"""Owned local (block) dofs of the rows of ``A``, in the order of ``A``'s rows.
+
+        Block ``i`` of ``A``'s local rows (the :math:`k_t + 1` time coefficients
+        :math:`(\hat u_0, \dots, \hat u_{k_t})` of one spatial dof) is the owned dof
+        ``active_dofs[i]`` of ``u.coefficients``: ``u.coefficients.x.array.reshape(-1, k_t
+        + 1)[active_dofs] = x.array_r.reshape(-1, k_t + 1)`` (then ``scatter_forward``) puts
+        a vector of ``A``'s layout into the Function, the other owned dofs being zero. Set by
+        :meth:`assemble` (empty before it).
+        """
+        return self._active_local
 
     def solve(self) -> SpaceTimeFunction:
         """Assemble, solve and scatter the solution into ``u`` (all local dofs)."""
