@@ -32,6 +32,7 @@ from dolfinx_st.discretisation.convection_diffusion import (
     SpaceTimeConvectionDiffusion,
     load_dg_case,
 )
+from dolfinx_st.discretisation.nonlinear import SpaceTimeNonlinearProblem, derivative
 from dolfinx_st.discretisation.projection import ProjectionResult, SpaceTimeL2Projection
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blending_function
@@ -71,6 +72,7 @@ __all__ = [
     "SpaceTimeLevelSet",
     "SpaceTimeLinearProblem",
     "SpaceTimeMapping",
+    "SpaceTimeNonlinearProblem",
     "TimeSlab",
     "__version__",
     "assemble_scalar",
@@ -78,6 +80,7 @@ __all__ = [
     "check_environment",
     "classify_cells",
     "create_box_mesh",
+    "derivative",
     "eoc",
     "geometry_error",
     "geometry_study",

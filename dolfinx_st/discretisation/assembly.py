@@ -365,6 +365,8 @@ class SpaceTimeLinearProblem:
         self.x: PETSc.Vec | None = None
         self._active_local = np.zeros(0, dtype=np.int64)
         self._layout: dict[str, Any] = {}
+        self._cache_state: Any = None
+        self._cache: dict[str, Any] = {}
         self._keep_data = False  # keep a copy of A's blocks in _layout (nonlinear problems)
         self.seconds: dict[str, float] = {}
         self.num_active_dofs = 0
@@ -406,14 +408,20 @@ class SpaceTimeLinearProblem:
         blocks = A.data.reshape(-1, nt * nt)
         entries: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         columns = entries
-        positions: dict[str, npt.NDArray] = {}
+        # kept per slab: a nonlinear problem assembles into the same pattern repeatedly
+        cache = self._slab_cache()
+        positions: dict[str, npt.NDArray] = cache.setdefault("positions", {})
         current = None
         for p, form, j in self._a.evaluations():
             if p.pairs is None:  # not time-factorised
                 fem.assemble_matrix(A, form)
                 continue
             if factored is None:
-                factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
+                factored = cache.get("factored")
+                if factored is None:
+                    factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
+                    cache["factored"] = factored
+                factored.data[:] = 0.0
                 if not (
                     np.array_equal(factored.indptr, A.indptr)
                     and np.array_equal(factored.indices, A.indices)
@@ -434,6 +442,14 @@ class SpaceTimeLinearProblem:
             take_time_blocks(
                 factored.data, self._a.factor_size**2, entries, columns, weights, blocks
             )
+
+    def _slab_cache(self) -> dict[str, Any]:
+        """A dict kept while the space stays on one slab (emptied by ``space.update()``)."""
+        state = self.space._require_state()
+        if self._cache_state is not state:
+            self._cache_state = state
+            self._cache = {}
+        return self._cache
 
     def _assemble_vector(self, b: Any) -> None:
         """Add L (all its parts, every time point) into the block vector ``b``."""
