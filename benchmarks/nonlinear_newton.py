@@ -80,8 +80,10 @@ def main() -> None:
     penalty = PatchGhostPenalty(st, 0.05, h_power=1.0)
     problem = SpaceTimeNonlinearProblem(F, u, st, penalty=penalty)
     if comm.rank == 0:
-        print(f"k = {k}, level {level}, {comm.size} rank(s); setup and JIT "
-              f"{time.perf_counter() - tic:.2f} s")
+        print(
+            f"k = {k}, level {level}, {comm.size} rank(s); setup and JIT "
+            f"{time.perf_counter() - tic:.2f} s"
+        )
     slabs = list(time_slabs(T_END, round(T_END / DT0) * 2**level, k))
     for n, slab in enumerate(slabs[: args.slabs]):
         mapping.update(phi, slab)
@@ -89,21 +91,30 @@ def main() -> None:
         problem.solve()
         setup = problem.seconds
         newton = problem.newton_seconds
-        first_total = sum(setup.values()) + newton[0]["total"]
+        slab_setup = sum(setup.values())
+        first_total = slab_setup + newton[0]["total"]
         if comm.rank == 0:
-            print(f"\nslab {n} [{slab.t_start:.5f}, {slab.t_end:.5f}]: "
-                  f"{problem.num_active_dofs} unknowns, {problem.iterations} iterations, "
-                  f"residuals {' '.join(f'{r:.1e}' for r in problem.residual_norms)}")
-            print("  per-slab setup: " + ", ".join(f"{key} {1e3 * s:.1f} ms"
-                                                   for key, s in setup.items()))
-            print("  iteration | residual ms | jacobian ms | solve+rest ms | total ms | "
-                  "/ first (setup incl.) | / first iteration")
+            print(
+                f"\nslab {n} [{slab.t_start:.5f}, {slab.t_end:.5f}]: "
+                f"{problem.num_active_dofs} unknowns, {problem.iterations} iterations, "
+                f"residuals {' '.join(f'{r:.1e}' for r in problem.residual_norms)}"
+            )
+            print(
+                "  per-slab setup: "
+                + ", ".join(f"{key} {1e3 * s:.1f} ms" for key, s in setup.items())
+            )
+            print(
+                "  iteration | residual ms | jacobian ms | solve+rest ms | total ms | "
+                "/ first (setup incl.) | / first iteration"
+            )
             for i, stages in enumerate(newton):
-                print(f"  {i + 1:9d} | {1e3 * stages['residual']:11.1f} | "
-                      f"{1e3 * stages['jacobian']:11.1f} | {1e3 * stages['solve']:13.1f} | "
-                      f"{1e3 * stages['total']:8.1f} | "
-                      f"{(stages['total'] + (sum(setup.values()) if i == 0 else 0)) / first_total:21.2f} | "
-                      f"{stages['total'] / newton[0]['total']:17.2f}")
+                print(
+                    f"  {i + 1:9d} | {1e3 * stages['residual']:11.1f} | "
+                    f"{1e3 * stages['jacobian']:11.1f} | {1e3 * stages['solve']:13.1f} | "
+                    f"{1e3 * stages['total']:8.1f} | "
+                    f"{(stages['total'] + (slab_setup if i == 0 else 0)) / first_total:21.2f} | "
+                    f"{stages['total'] / newton[0]['total']:17.2f}"
+                )
         previous.x.array[:] = u.values_at(1.0)
         first.value = 0.0
         u.coefficients.x.array.reshape(-1, k + 1)[:] = previous.x.array[:, None]

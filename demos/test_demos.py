@@ -20,10 +20,23 @@ SMALL = {
 }
 
 
+def _nonlinear_rate(output: str) -> None:
+    """demo_nonlinear_reaction (k = 2, levels 1-2): e_T converges like h^{k+1} (2.90)."""
+    line = next(line for line in output.splitlines() if line.startswith("k = 2: EOC (last)"))
+    assert float(line.split()[-1]) >= 2.7, output
+
+
+# mathematical facts checked in a demo's output, beyond its exit code
+CHECKS = {"demo_nonlinear_reaction.py": _nonlinear_rate}
+
+
 def _run(cmd: list[str], tmp_path: Path) -> None:
     env = {**os.environ, **SMALL}
     result = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    check = CHECKS.get(Path(cmd[-1]).name)
+    if check is not None:
+        check(result.stdout)
 
 
 @pytest.mark.skip_in_parallel

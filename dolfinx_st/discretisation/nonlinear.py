@@ -83,7 +83,11 @@ class _Substitute(MultiFunction):
 
 
 def _value_nodes(u: SpaceTimeFunction) -> tuple[Any, Any]:
-    r"""The UFL nodes :math:`\sum_m \psi_m \hat u_m` and :math:`\sum_m \partial_t\psi_m \hat u_m`."""
+    r"""The UFL nodes :math:`\sum_m \psi_m \hat u_m`, :math:`\sum_m \partial_t\psi_m \hat u_m`.
+
+    Returns:
+        ``(value, time derivative)`` as ``u.value`` and ``st.dt`` write them.
+    """
     st = u.space
     return (
         ufl.dot(st.time_basis_values, u.coefficients),
@@ -126,7 +130,9 @@ class _Linearisation:
             else:
                 argument = direction.coefficients
             return apply_derivatives(
-                ufl.derivative(apply_algebra_lowering(self.expression), self.u.coefficients, argument)
+                ufl.derivative(
+                    apply_algebra_lowering(self.expression), self.u.coefficients, argument
+                )
             )
         d = sum(
             ufl.derivative(self.expression, p, w)
@@ -164,7 +170,9 @@ class _Linearisation:
             zero = ufl.as_vector([0.0] * self.u.space.num_time_dofs)
             return apply_derivatives(ufl.replace(self.expression, {self.u.coefficients: zero}))
         zero = ufl.as_ufl(0.0)
-        return apply_derivatives(ufl.replace(self.expression, dict.fromkeys(self.placeholders, zero)))
+        return apply_derivatives(
+            ufl.replace(self.expression, dict.fromkeys(self.placeholders, zero))
+        )
 
 
 def _terms(e: Any, limit: int = 64) -> list[Any]:
@@ -225,9 +233,12 @@ def derivative(
 
 
 def _split(form: SpaceTimeForm, u: SpaceTimeFunction) -> dict[str, dict[str, Any]]:
-    r"""Sort the terms of :math:`F`: ``constant`` (free of u, with the affine terms at u = 0),
-    ``linear`` (the derivative of the affine terms), ``nonlinear`` (the other terms) and
-    ``jacobian`` (their derivative); each ``{measure: integrand}``."""
+    r"""Sort the terms of :math:`F` by how they depend on u.
+
+    Returns ``constant`` (free of u, with the affine terms at u = 0), ``linear`` (the
+    derivative of the affine terms), ``nonlinear`` (the other terms) and ``jacobian``
+    (their derivative), each ``{measure: integrand}``.
+    """
     out: dict[str, dict[str, Any]] = {
         key: {} for key in ("constant", "linear", "nonlinear", "jacobian")
     }
@@ -435,7 +446,7 @@ class SpaceTimeNonlinearProblem:
             return
         self._destroy_slab_objects()
         comm = st.mesh.comm
-        A, b = self._affine.assemble()
+        A, _ = self._affine.assemble()
         seconds = dict(self._affine.seconds)
         layout = self._affine._layout
         base = self._affine
@@ -473,8 +484,10 @@ class SpaceTimeNonlinearProblem:
 
     @property
     def active_dofs(self) -> npt.NDArray[np.int64]:
-        """Owned local block dofs of ``u.coefficients`` of the rows of :attr:`A` (see
-        :attr:`SpaceTimeLinearProblem.active_dofs`); the slab is set up on first use."""
+        """Owned local block dofs of ``u.coefficients`` of the rows of :attr:`A`.
+
+        As :attr:`SpaceTimeLinearProblem.active_dofs`; the slab is set up on first use.
+        """
         self._setup_slab()
         return self._affine.active_dofs
 
@@ -495,8 +508,10 @@ class SpaceTimeNonlinearProblem:
         x.array[:] = values[self._affine.active_dofs].ravel()
 
     def vector_to_function(self, x: PETSc.Vec) -> None:
-        """Write ``x`` (active dofs, the layout of :attr:`x`) into ``u`` (ghosts updated;
-        the inactive dofs are zero)."""
+        """Write ``x`` (active dofs, the layout of :attr:`x`) into ``u``.
+
+        The ghosts are updated; the inactive dofs are zero.
+        """
         nt = self.space.num_time_dofs
         values = self.u.coefficients.x.array.reshape(-1, nt)
         values[:] = 0.0
@@ -591,7 +606,10 @@ class SpaceTimeNonlinearProblem:
         newton = []
         for i, record in enumerate(self._records[:n]):
             total = self._marks[i + 1] - self._marks[i]
-            stages = {"residual": record.get("residual", 0.0), "jacobian": record.get("jacobian", 0.0)}
+            stages = {
+                "residual": record.get("residual", 0.0),
+                "jacobian": record.get("jacobian", 0.0),
+            }
             stages["solve"] = total - stages["residual"] - stages["jacobian"]
             stages["total"] = total
             newton.append(stages)

@@ -272,7 +272,9 @@ def test_rates(k: int) -> None:
         iterations.append(max(result["iterations"]))
     h = H0 * 2.0 ** -np.array(levels, dtype=float)
     rate = np.polyfit(np.log(h), np.log(errors), 1)[0]
-    print(f"k = {k}: e_T {errors}, EOC {eoc(errors)}, fitted {rate:.2f}, "
-          f"max iterations {iterations}, {time.perf_counter() - tic:.1f} s")
+    print(
+        f"k = {k}: e_T {errors}, EOC {eoc(errors, h)}, fitted {rate:.2f}, "
+        f"max iterations {iterations}, {time.perf_counter() - tic:.1f} s"
+    )
     assert rate >= k + 0.8, (errors, rate)
     assert max(iterations) <= 6
