@@ -140,8 +140,10 @@ def test_jacobian_is_the_derivative_of_the_residual() -> None:
     direction = rng.standard_normal(base.shape)
     u.coefficients.x.array[:] = base
     problem = case.problem()
-    x = problem.x  # sets the slab up, from u
+    x = problem.x  # sets the slab up, from u (before any solve)
     assert problem.solver is not None and problem.A is not None
+    nt = st.num_time_dofs
+    assert np.array_equal(x.array, base.reshape(-1, nt)[problem.active_dofs].ravel())
     problem.solver.computeJacobian(x, problem.A, problem.A)
     w = x.duplicate()
     u.coefficients.x.array[:] = direction
@@ -168,7 +170,8 @@ def test_jacobian_by_hand_gives_the_same_newton() -> None:
     # observed: identical iterations and residual histories to 1e-12
     default = ReactionDiffusion(1, 1).run(slabs=2)
     case = ReactionDiffusion(1, 1)
-    by_hand = case.run(slabs=2, J=derivative(case.F, case.u))
+    # (and the Jacobian's values written into an AIJ matrix instead of BAIJ)
+    by_hand = case.run(slabs=2, J=derivative(case.F, case.u), matrix_type="aij")
     assert by_hand["iterations"] == default["iterations"]
     for a, b in zip(by_hand["histories"], default["histories"], strict=True):
         assert np.allclose(a, b, rtol=1e-8, atol=1e-12 * b[0])
@@ -218,6 +221,29 @@ def test_linear_problem_converges_in_one_iteration() -> None:
     assert np.max(np.abs(nonlinear - reference)) <= 1e-12 * np.max(np.abs(reference))
     problem.destroy()
     linear.destroy()
+
+
+def test_symmetric_jacobian_by_cholesky() -> None:
+    # a nonlinear L2 projection, (u + u^3 - g) v: its Jacobian (1 + 3 u^2) is symmetric, so
+    # MUMPS Cholesky on the SBAIJ upper triangle gives the LU answer
+    # observed: 4 iterations each, largest difference 3.2e-15 of the largest coefficient
+    case = ReactionDiffusion(1, 1)
+    case.enter(0)
+    st, u = case.st, case.u
+    v = st.test_function()
+    g = st.coefficient(lambda x, t: np.cos(x[0]) + t)
+    F = (u.value + u.value**3 - g - g**3) * v * st.dQ
+    answers = []
+    for options in ({}, {"pc_type": "cholesky"}):
+        u.coefficients.x.array[:] = 1.0
+        problem = SpaceTimeNonlinearProblem(F, u, st, penalty=case.penalty, petsc_options=options)
+        problem.solve()
+        assert problem.iterations <= 6
+        answers.append((problem.matrix_type, u.coefficients.x.array.copy()))
+        problem.destroy()
+    assert [a[0] for a in answers] == ["baij", "sbaij"]
+    lu, cholesky = (a[1] for a in answers)
+    assert np.max(np.abs(lu - cholesky)) <= 1e-10 * np.max(np.abs(lu))
 
 
 # --- 4. MPI = serial --------------------------------------------------------------------------
