@@ -576,6 +576,15 @@ class SpaceTimeNonlinearProblem:
             self._marks.append(time.perf_counter())
             self._records.append({})
 
+    def rebuild(self) -> None:
+        """Forget the slab's once-per-slab parts: the next use assembles them again.
+
+        The terms of F free of u (and A + P, b) are assembled once per slab, at the first
+        use after ``space.update()``; call this after changing, within one slab, a Constant
+        or coefficient that they contain (e.g. data of the previous slab).
+        """
+        self._destroy_slab_objects()
+
     # -- solve ----------------------------------------------------------------------------
     def residual(self) -> PETSc.Vec:
         """The residual :math:`R(x)` of the current ``u`` on the active dofs (:attr:`b`)."""
@@ -633,6 +642,14 @@ class SpaceTimeNonlinearProblem:
     def iterations(self) -> int:
         """Newton iterations of the last solve."""
         return int(self.solver.getIterationNumber()) if self.solver is not None else 0
+
+    @property
+    def tolerances(self) -> tuple[float, float, float, int]:
+        """SNES ``(rtol, atol, stol, max_it)`` (from ``petsc_options``; set up on first use)."""
+        self._setup_slab()
+        assert self.solver is not None
+        rtol, atol, stol, max_it = self.solver.getTolerances()
+        return float(rtol), float(atol), float(stol), int(max_it)
 
     @property
     def linear_iterations(self) -> int:

@@ -260,6 +260,31 @@ def test_mpi_equals_serial() -> None:
         assert np.allclose(a, b, rtol=1e-8, atol=1e-10 * b[0])
 
 
+def test_rebuild_takes_changed_slab_data() -> None:
+    # the upwind data enter the once-per-slab vector b: after a change within the slab,
+    # rebuild() gives what a new problem gives (observed: 4 iterations each, equal)
+    case = ReactionDiffusion(1, 1)
+    case.enter(0)
+    problem = case.problem(petsc_options={"snes_rtol": 1e-12})
+    assert problem.tolerances[0] == 1e-12
+    problem.solve()
+    before = case.u.coefficients.x.array.copy()
+    case.first.value = 0.5  # u_minus = u_0 / 2
+    problem.rebuild()
+    case.u.coefficients.x.array[:] = 0.0  # the same initial guess for both
+    problem.solve()
+    rebuilt = case.u.coefficients.x.array.copy()
+    fresh = case.problem(petsc_options={"snes_rtol": 1e-12})
+    case.u.coefficients.x.array[:] = 0.0
+    fresh.solve()
+    assert fresh.iterations >= 3
+    scale = np.max(np.abs(rebuilt))
+    assert np.max(np.abs(rebuilt - before)) > 1e-2 * scale
+    assert np.max(np.abs(rebuilt - case.u.coefficients.x.array)) <= 1e-12 * scale
+    problem.destroy()
+    fresh.destroy()
+
+
 # --- 5. errors --------------------------------------------------------------------------------
 
 
