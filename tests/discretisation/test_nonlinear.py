@@ -131,7 +131,8 @@ def observed_orders(norms: np.ndarray) -> np.ndarray:
 
 
 def test_jacobian_is_the_derivative_of_the_residual() -> None:
-    # observed: relative difference 3.1e-10 (epsilon 1e-4, central differences of a cubic)
+    # observed: relative difference 2.0e-11 (1.4e-11 on 2 ranks; epsilon 1e-4, central
+    # differences of a cubic residual)
     case = ReactionDiffusion(2, 1)
     case.enter(0)
     st, u = case.st, case.u
@@ -157,7 +158,7 @@ def test_jacobian_is_the_derivative_of_the_residual() -> None:
         residuals.append(problem.residual().copy())
     difference = (residuals[0] - residuals[1]) / (2 * eps)
     difference.axpy(-1.0, jw)
-    assert difference.norm() <= 1e-7 * jw.norm(), (difference.norm(), jw.norm())
+    assert difference.norm() <= 1e-9 * jw.norm(), (difference.norm(), jw.norm())
     # the Gateaux derivative along a function is the Jacobian applied to it (rank 1)
     direction_function = st.function("w")
     direction_function.coefficients.x.array[:] = direction
@@ -167,7 +168,7 @@ def test_jacobian_is_the_derivative_of_the_residual() -> None:
 
 
 def test_jacobian_by_hand_gives_the_same_newton() -> None:
-    # observed: identical iterations and residual histories to 1e-12
+    # observed: the same iterations [4, 3], residual histories and e_T to the last bit
     default = ReactionDiffusion(1, 1).run(slabs=2)
     case = ReactionDiffusion(1, 1)
     # (and the Jacobian's values written into an AIJ matrix instead of BAIJ)
@@ -198,7 +199,7 @@ def test_reaction_diffusion_one_level() -> None:
 
 
 def test_linear_problem_converges_in_one_iteration() -> None:
-    # observed: 1 iteration, largest difference 1.6e-15 of the largest coefficient
+    # observed: 1 iteration, largest difference 1.4e-15 of the largest coefficient
     case = ReactionDiffusion(2, 1, cubic=False)
     case.enter(0)
     st = case.st
@@ -250,7 +251,8 @@ def test_symmetric_jacobian_by_cholesky() -> None:
 
 
 def test_mpi_equals_serial() -> None:
-    # observed (2 ranks): e_T equal to 1e-15 relative, the same iterations
+    # observed (2 ranks): e_T equal to 2.5e-15 relative, residual histories to 1.3e-15 of
+    # the first residual, the same iterations [4, 3]
     parallel = ReactionDiffusion(1, 1, MPI.COMM_WORLD).run(slabs=2)
     serial = ReactionDiffusion(1, 1, MPI.COMM_SELF).run(slabs=2)
     assert parallel["iterations"] == serial["iterations"]
