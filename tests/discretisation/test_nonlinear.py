@@ -247,6 +247,26 @@ def test_symmetric_jacobian_by_cholesky() -> None:
     assert np.max(np.abs(lu - cholesky)) <= 1e-10 * np.max(np.abs(lu))
 
 
+def test_one_symbolic_factorisation_per_slab() -> None:
+    # the Jacobian's values go into the same PETSc matrix: MUMPS analyses it once per slab
+    # and factorises it once per Newton iteration (observed: iterations [4, 3])
+    from petsc4py import PETSc
+
+    PETSc.Log.begin()
+    symbolic, numeric = (PETSc.Log.Event(f"MatLUFactor{e}") for e in ("Sym", "Num"))
+    case = ReactionDiffusion(1, 1)
+    problem = case.problem()
+    for n in range(2):
+        case.enter(n)
+        counts = [e.getPerfInfo()["count"] for e in (symbolic, numeric)]
+        problem.solve()
+        assert problem.iterations >= 2
+        assert symbolic.getPerfInfo()["count"] - counts[0] == 1
+        assert numeric.getPerfInfo()["count"] - counts[1] == problem.iterations
+        case.next_guess()
+    problem.destroy()
+
+
 # --- 4. MPI = serial --------------------------------------------------------------------------
 
 
