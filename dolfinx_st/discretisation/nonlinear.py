@@ -195,6 +195,23 @@ def _is_zero(e: Any) -> bool:
     return isinstance(e, ufl.constantvalue.Zero)
 
 
+def _blocked_trial(e: Any, st: SpaceTimeFunctionSpace) -> Any:
+    r"""The trial function's time factors written blocked, :math:`\psi\cdot\hat w`.
+
+    A form's time factorisation needs the trial function to enter only through
+    ``st.trial_function()``; where one term has the blocked trial function (a derivative
+    along ``u.coefficients``), every term of that form is written blocked (the same values
+    at every time point).
+    """
+    return ufl.replace(
+        e,
+        {
+            st._trial_basis: st.time_basis_values,
+            st._trial_basis_derivative: st.time_basis_derivatives,
+        },
+    )
+
+
 def derivative(
     form: SpaceTimeForm, u: SpaceTimeFunction, direction: SpaceTimeFunction | None = None
 ) -> SpaceTimeForm:
@@ -225,10 +242,15 @@ def derivative(
             f"derivative is taken in a SpaceTimeFunction (st.function()), got {type(u).__name__}"
         )
     integrands = {}
+    blocked = False
     for kind, e in form.integrands.items():
-        d = _Linearisation(e, u).derivative(direction)
+        lin = _Linearisation(e, u)
+        blocked = blocked or lin.blocked
+        d = lin.derivative(direction)
         if not _is_zero(d):
             integrands[kind] = d
+    if blocked and direction is None:
+        integrands = {kind: _blocked_trial(e, u.space) for kind, e in integrands.items()}
     return SpaceTimeForm(integrands)
 
 
@@ -249,6 +271,7 @@ def _split(form: SpaceTimeForm, u: SpaceTimeFunction) -> dict[str, dict[str, Any
         group = out[key]
         group[kind] = group[kind] + e if kind in group else e
 
+    blocked = {"linear": False, "jacobian": False}
     for kind, integrand in form.integrands.items():
         for term in _terms(integrand):
             lin = _Linearisation(term, u)
@@ -256,12 +279,16 @@ def _split(form: SpaceTimeForm, u: SpaceTimeFunction) -> dict[str, dict[str, Any
                 add("constant", kind, term)
                 continue
             d = lin.derivative(None)
-            if lin.affine(d):
-                add("linear", kind, d)
+            group = "linear" if lin.affine(d) else "jacobian"
+            blocked[group] = blocked[group] or lin.blocked
+            add(group, kind, d)
+            if group == "linear":
                 add("constant", kind, lin.at_zero())
             else:
                 add("nonlinear", kind, term)
-                add("jacobian", kind, d)
+    for group, is_blocked in blocked.items():
+        if is_blocked:
+            out[group] = {k: _blocked_trial(e, u.space) for k, e in out[group].items()}
     return out
 
 

@@ -167,6 +167,26 @@ def test_jacobian_is_the_derivative_of_the_residual() -> None:
     problem.destroy()
 
 
+def test_blocked_derivative_where_u_enters_otherwise() -> None:
+    # u^3 written with the time basis on the other side of the dot is not the node of
+    # u.value: its derivative is taken along the blocked trial function (not
+    # time-factorised), with the same Newton (observed: 4 iterations both, equal to 9e-16)
+    case = ReactionDiffusion(1, 1)
+    case.enter(0)
+    st, u = case.st, case.u
+    other = ufl.dot(u.coefficients, st.time_basis_values) ** 3 * st.test_function() * st.dQ
+    answers = []
+    for F in (case.F, case.F - u.value**3 * st.test_function() * st.dQ + other):
+        u.coefficients.x.array[:] = 0.0
+        problem = SpaceTimeNonlinearProblem(F, u, st, penalty=case.penalty)
+        problem.solve()
+        answers.append((problem.iterations, u.coefficients.x.array.copy()))
+        problem.destroy()
+    (n_a, a), (n_b, b) = answers
+    assert n_a == n_b
+    assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(a))
+
+
 def test_jacobian_by_hand_gives_the_same_newton() -> None:
     # observed: the same iterations [4, 3], residual histories and e_T to the last bit
     default = ReactionDiffusion(1, 1).run(slabs=2)
