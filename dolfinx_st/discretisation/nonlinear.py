@@ -341,7 +341,10 @@ class SpaceTimeNonlinearProblem:
             and it holds the solution afterwards.
         space: The :class:`~dolfinx_st.integration.forms.SpaceTimeFunctionSpace`.
         J: The Jacobian :math:`F'(u)[\delta u, v]` (bilinear in ``st.trial_function()`` and
-            ``st.test_function()``); default :func:`derivative` ``(F, u)``.
+            ``st.test_function()``, through which alone the arguments may enter, as for
+            :class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`); default
+            :func:`derivative` ``(F, u)``. Its terms free of ``u`` are assembled once per
+            slab, the others at every iteration.
         penalty: Optional :class:`PatchGhostPenalty` :math:`P`: :math:`P x` is added to the
             residual and :math:`P` to the Jacobian.
         petsc_options: SNES, KSP and PC options (defaults :data:`DEFAULT_PETSC_OPTIONS`:
