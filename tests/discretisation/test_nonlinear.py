@@ -16,7 +16,8 @@ What is asserted:
 3. a linear problem posed as a nonlinear one converges in one iteration to the
    :class:`~dolfinx_st.SpaceTimeLinearProblem` solution (1e-12);
 4. 2 ranks give the serial answer (1e-10);
-5. (slow) the fitted rate of :math:`e_T` is at least :math:`k + 0.8` for k = 1, 2, 3.
+5. (slow) the fitted rate of :math:`e_T` is at least :math:`k + 0.8` for k = 1, 2, 3
+   (:math:`T = 0.25`, for k = 3 :math:`T = 0.125`).
 """
 
 from __future__ import annotations
@@ -63,8 +64,9 @@ def exact(x, t, m):
 class ReactionDiffusion:
     """The space, the forms and the Newton solver of the module's problem at one level."""
 
-    def __init__(self, k: int, level: int, comm=MPI.COMM_WORLD, *, cubic: bool = True):
-        t_end = 0.25
+    def __init__(
+        self, k: int, level: int, comm=MPI.COMM_WORLD, *, cubic: bool = True, t_end: float = 0.25
+    ):
         self.k = k
         mesh = create_box_mesh(comm, [-0.7, -0.7], [0.9, 0.7], H0 * 2.0**-level, kind="structured")
         self.mapping = SpaceTimeMapping(mesh, k, k, blending=SmoothBlending(0.25, 4))
@@ -87,7 +89,7 @@ class ReactionDiffusion:
         self.error = CompiledSpaceTimeForm(
             st, (uh - apply_derivatives(ue)) ** 2 * st.dOmega_end, quadrature_degree=2 * k + 4
         )
-        self.slabs = list(time_slabs(t_end, round(t_end / DT0) * 2**level, k))
+        self.slabs = list(time_slabs(t_end, round(t_end / DT0 * 2**level), k))
 
     def problem(self, **kwargs) -> SpaceTimeNonlinearProblem:
         return SpaceTimeNonlinearProblem(self.F, self.u, self.st, penalty=self.penalty, **kwargs)
@@ -356,11 +358,13 @@ def test_bad_arguments() -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_rates(k: int) -> None:
+    # observed: fitted 1.91 (k = 1), 2.96 (k = 2), 4.08 (k = 3, on T = 0.125 to halve the
+    # 60 s of its level 4); at most 4 Newton iterations a slab; 5, 24 and 78 s
     levels = [1, 2, 3, 4]
     tic = time.perf_counter()
     errors, iterations = [], []
     for level in levels:
-        result = ReactionDiffusion(k, level).run()
+        result = ReactionDiffusion(k, level, t_end=0.125 if k == 3 else 0.25).run()
         errors.append(result["e_T"])
         iterations.append(max(result["iterations"]))
     h = H0 * 2.0 ** -np.array(levels, dtype=float)
