@@ -49,7 +49,7 @@ from ufl.corealg.multifunction import MultiFunction
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.integration.forms import SpaceTimeForm, SpaceTimeFunction, SpaceTimeFunctionSpace
 
-__all__ = ["SpaceTimeNonlinearProblem", "derivative"]
+__all__ = ["DEFAULT_PETSC_OPTIONS", "SpaceTimeNonlinearProblem", "derivative"]
 
 _counter = itertools.count()
 

@@ -359,7 +359,7 @@ def test_bad_arguments() -> None:
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_rates(k: int) -> None:
     # observed: fitted 1.91 (k = 1), 2.96 (k = 2), 4.08 (k = 3, on T = 0.125 to halve the
-    # 60 s of its level 4); at most 4 Newton iterations a slab; 5, 24 and 78 s
+    # 60 s of its level 4); at most 4 Newton iterations a slab; 11, 38 and 74 s (loaded)
     levels = [1, 2, 3, 4]
     tic = time.perf_counter()
     errors, iterations = [], []
