@@ -368,6 +368,7 @@ class SpaceTimeLinearProblem:
         self._cache_state: Any = None
         self._cache: dict[str, Any] = {}
         self._keep_data = False  # keep a copy of A's blocks in _layout (nonlinear problems)
+        self._reuse = False  # keep the factor matrix and block positions per slab (same)
         self.seconds: dict[str, float] = {}
         self.num_active_dofs = 0
 
@@ -408,8 +409,8 @@ class SpaceTimeLinearProblem:
         blocks = A.data.reshape(-1, nt * nt)
         entries: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         columns = entries
-        # kept per slab: a nonlinear problem assembles into the same pattern repeatedly
-        cache = self._slab_cache()
+        # kept per slab where the same pattern is assembled repeatedly (nonlinear problems)
+        cache = self._slab_cache() if self._reuse else {}
         positions: dict[str, npt.NDArray] = cache.setdefault("positions", {})
         current = None
         for p, form, j in self._a.evaluations():

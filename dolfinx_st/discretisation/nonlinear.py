@@ -418,6 +418,7 @@ class SpaceTimeNonlinearProblem:
                 matrix_type=matrix_type,
             )
             problem._keep_data = keep
+            problem._reuse = True
             return problem
 
         # residual R(x) = (A + P) x + b + F_nl(x)
