@@ -396,6 +396,11 @@ class SpaceTimeLinearProblem:
         self.b: PETSc.Vec | None = None
         self.x: PETSc.Vec | None = None
         self._active_local = np.zeros(0, dtype=np.int64)
+        self._layout: dict[str, Any] = {}
+        self._cache_state: Any = None
+        self._cache: dict[str, Any] = {}
+        self._keep_data = False  # keep a copy of A's blocks in _layout (nonlinear problems)
+        self._reuse = False  # keep the factor matrix and block positions per slab (same)
         self.seconds: dict[str, float] = {}
         self.num_active_dofs = 0
 
@@ -425,20 +430,31 @@ class SpaceTimeLinearProblem:
         :func:`~dolfinx_st._kernels.take_time_blocks`). Other parts are assembled blocked as
         they are.
         """
+        self._assemble_matrix(A)
+        self._assemble_vector(b)
+
+    def _assemble_matrix(self, A: dolfinx.la.MatrixCSR) -> None:
+        """Add a (all its parts, every time point) into the block matrix ``A``."""
         st = self.space
         nt = st.num_time_dofs
         factored = None
         blocks = A.data.reshape(-1, nt * nt)
         entries: npt.NDArray[np.int64] = np.zeros(0, dtype=np.int64)
         columns = entries
-        positions: dict[str, npt.NDArray] = {}
+        # kept per slab where the same pattern is assembled repeatedly (nonlinear problems)
+        cache = self._slab_cache() if self._reuse else {}
+        positions: dict[str, npt.NDArray] = cache.setdefault("positions", {})
         current = None
         for p, form, j in self._a.evaluations():
             if p.pairs is None:  # not time-factorised
                 fem.assemble_matrix(A, form)
                 continue
             if factored is None:
-                factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
+                factored = cache.get("factored")
+                if factored is None:
+                    factored = fem.create_matrix(self._pattern_form(self._factor_pattern))
+                    cache["factored"] = factored
+                factored.data[:] = 0.0
                 if not (
                     np.array_equal(factored.indptr, A.indptr)
                     and np.array_equal(factored.indices, A.indices)
@@ -459,6 +475,19 @@ class SpaceTimeLinearProblem:
             take_time_blocks(
                 factored.data, self._a.factor_size**2, entries, columns, weights, blocks
             )
+
+    def _slab_cache(self) -> dict[str, Any]:
+        """A dict kept while the space stays on one slab (emptied by ``space.update()``)."""
+        state = self.space._require_state()
+        if self._cache_state is not state:
+            self._cache_state = state
+            self._cache = {}
+        return self._cache
+
+    def _assemble_vector(self, b: Any) -> None:
+        """Add L (all its parts, every time point) into the block vector ``b``."""
+        st = self.space
+        nt = st.num_time_dofs
         local = b.array.reshape(-1, nt)
         vector = np.zeros(local.shape[0] * max(self._L.factor_size, 1))
         factor_values = vector.reshape(local.shape[0], -1)  # a view: (dofs, test factors)
@@ -533,6 +562,7 @@ class SpaceTimeLinearProblem:
         # active dofs: owned rows with entries; number them contiguously across ranks
         n_owned = imap.size_local
         indptr = A.indptr[: n_owned + 1].astype(np.int64)
+        indptr_owned = indptr
         counts = np.diff(indptr)
         active = np.flatnonzero(counts > 0)
         n_active = active.size
@@ -553,6 +583,8 @@ class SpaceTimeLinearProblem:
         data = A.data[: indptr[-1] * nt * nt].reshape(-1, nt * nt)
         # rows are sorted; columns within a row are sorted by local index, which is the
         # order of the active numbers except for ghost columns (parallel): sort only then
+        order: npt.NDArray[np.int64] | None = None
+        upper: npt.NDArray[np.bool_] | None = None
         if cols.size > 1 and not np.all((np.diff(cols) > 0) | (np.diff(rows) > 0)):
             # rows sorted, each row's owned columns sorted, its ghost columns behind them:
             # timsort (numpy's stable sort) runs through the sorted runs in linear time
@@ -573,10 +605,32 @@ class SpaceTimeLinearProblem:
         self.b = self.A.createVecLeft()
         self.b.array[:] = b.array.reshape(-1, nt)[active].ravel()
         self._active_local = active
+        # how the blocks of dolfinx's owned rows became A's (CSR) blocks: re-used by
+        # SpaceTimeNonlinearProblem to refill A's values in place
+        self._layout = {
+            "blocks": int(indptr_owned[-1]),
+            "order": order,
+            "upper": upper,
+            "csr": _petsc_csr(indptr, cols, np.zeros(0))[:2],
+            "data": np.array(data) if self._keep_data else None,
+        }
         self.num_active_dofs = total * nt
         seconds["petsc_matrix"] = time.perf_counter() - tic
         self.seconds = seconds
         return self.A, self.b
+
+    @property
+    def active_dofs(self) -> npt.NDArray[np.int64]:
+        r"""Owned local (block) dofs of the rows of ``A``, in the order of ``A``'s rows.
+
+        Block ``i`` of ``A``'s local rows (the :math:`k_t + 1` time coefficients
+        :math:`(\hat u_0, \dots, \hat u_{k_t})` of one spatial dof) is the owned dof
+        ``active_dofs[i]`` of ``u.coefficients``: ``u.coefficients.x.array.reshape(-1, k_t
+        + 1)[active_dofs] = x.array_r.reshape(-1, k_t + 1)`` (then ``scatter_forward``) puts
+        a vector of ``A``'s layout into the Function, the other owned dofs being zero. Set by
+        :meth:`assemble` (empty before it).
+        """
+        return self._active_local
 
     def solve(self) -> SpaceTimeFunction:
         """Assemble, solve and scatter the solution into ``u`` (all local dofs)."""
