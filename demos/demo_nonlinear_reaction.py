@@ -131,8 +131,6 @@ for k in orders:
         sizes.append(0.4 * 2.0**-level)
         rate = eoc(errors, sizes)[-1]
         if comm.rank == 0:
-            print(
-                f"  {level:5d} | {e_T:.3e} | {rate:4.2f} | {iterations!s:26s} | {seconds:.3f} s"
-            )
+            print(f"  {level:5d} | {e_T:.3e} | {rate:4.2f} | {iterations!s:26s} | {seconds:.3f} s")
     if comm.rank == 0 and len(errors) > 1:
         print(f"k = {k}: EOC (last) {eoc(errors, sizes)[-1]:.2f}")

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import warnings
 
-from mpi4py import MPI
-
 import numpy as np
 import pytest
 
