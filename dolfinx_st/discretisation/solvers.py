@@ -100,22 +100,32 @@ In 2D MUMPS wins at every level measured (up to 15 000 unknowns: 0.06 against 0.
 the projection), so 2D stays direct."""
 
 
-def iterative_options(symmetric: bool, rtol: float = 1e-10) -> dict[str, Any]:
+def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
     r"""``petsc_options`` of the iterative slab solve with :class:`KroneckerPreconditioner`.
 
     Args:
         symmetric: CG (symmetric positive definite :math:`A`, e.g. the projection's mass +
             penalty) or GMRES(200) (the DG slabs).
-        rtol: Relative residual tolerance (1e-10 gives the direct solution to about 1e-9
-            relative in the errors).
+        rtol: Relative tolerance of the true residual (1e-11 gives e_T of the direct solve
+            to 4e-8 or better on the DG kite k = 3, to 1e-12 on the projection).
 
     Returns:
         The options (``pc_type python`` with this module's preconditioner).
     """
-    restart = {} if symmetric else {"ksp_gmres_restart": 200}
+    # the true residual decides convergence (GMRES preconditioned from the right, CG on
+    # the unpreconditioned norm): a preconditioned residual of 1e-10 left the DG kite
+    # k = 3 solution 1.7e-3 away from the direct one
+    side = (
+        {"ksp_norm_type": "unpreconditioned"}
+        if symmetric
+        else {
+            "ksp_gmres_restart": 200,
+            "ksp_pc_side": "right",
+        }
+    )
     return {
         "ksp_type": "cg" if symmetric else "gmres",
-        **restart,
+        **side,
         "ksp_rtol": rtol,
         "ksp_atol": 0.0,
         "ksp_max_it": 2000,
@@ -146,7 +156,7 @@ def choose_solver(
 
 
 def solver_petsc_options(
-    solver: Literal["direct", "iterative"], symmetric: bool, gdim: int, rtol: float = 1e-10
+    solver: Literal["direct", "iterative"], symmetric: bool, gdim: int, rtol: float = 1e-11
 ) -> dict[str, Any]:
     """The preset of a resolved choice: :func:`direct_options` or :func:`iterative_options`."""
     if solver == "direct":
