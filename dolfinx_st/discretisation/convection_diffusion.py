@@ -53,7 +53,6 @@ import numpy.typing as npt
 import ufl
 from ufl.algorithms.apply_derivatives import apply_derivatives
 
-from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
@@ -384,7 +383,22 @@ class SpaceTimeConvectionDiffusion:
 
         # the method, as a user writes it
         u, v = st.trial_function(), st.test_function()
-        u_previous = st.quadrature_coefficient(self._previous_values)
+        uh_function = st.function("u")
+        if case.initial is not None:
+            initial = case.initial
+
+            def u0(x):
+                return initial(x, NUMPY)
+        else:
+            solution = case.solution
+            assert solution is not None
+
+            def u0(x):
+                return solution(x, 0.0, NUMPY)
+
+        # u_h^{n-1,-} at t_{n-1} (u_0 on the first slab), the public transfer
+        self.transfer = st.previous(uh_function, u0)
+        u_previous = self.transfer.value
         a = (
             (st.dt(u) + ufl.dot(w, st.grad(u)) + div_w * u) * v * st.dQ
             + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ
@@ -411,6 +425,7 @@ class SpaceTimeConvectionDiffusion:
                 "mat_mumps_icntl_8": 0,
             },
             petsc_options_prefix=petsc_options_prefix,
+            u=uh_function,
         )
         uh = self.problem.u.value
         check_quadrature_degree("error_quadrature_degree", error_quadrature_degree)
@@ -433,74 +448,12 @@ class SpaceTimeConvectionDiffusion:
                 ufl.inner(grad_error, grad_error) * st.dQ,
                 quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
-        self._previous: dict[str, Any] | None = None
-        self._previous_ready = False
         self._last_end: float | None = None
-        self.transfer_failures = 0
-        self._transfer_seconds = 0.0
 
     @property
     def solution(self):
         """:math:`u_h` on the current slab (a SpaceTimeFunction)."""
         return self.problem.u
-
-    def _previous_values(self, cells, reference_points, physical_points, t):
-        """:math:`u_h^{n-1,-}` (or :math:`u_0`) at the start quadrature points ``(n, q)``."""
-        tic = time.perf_counter()
-        try:
-            return self._upwind_values(cells, reference_points, physical_points, t)
-        finally:
-            self._transfer_seconds += time.perf_counter() - tic
-
-    def _upwind_values(self, cells, reference_points, physical_points, t):
-        """The work of :meth:`_previous_values` (timed there as the transfer)."""
-        if self._previous is None:
-            x = np.zeros((3, physical_points.shape[0] * physical_points.shape[1]))
-            x[: physical_points.shape[2]] = physical_points.reshape(-1, physical_points.shape[2]).T
-            case = self.case
-            if case.initial is not None:
-                values = case.initial(x, NUMPY)
-            else:
-                assert case.solution is not None
-                values = case.solution(x, t, NUMPY)
-            values = np.asarray(values, dtype=np.float64) + 0.0 * x[0]
-            if not np.all(np.isfinite(values)):
-                raise ValueError("the initial value u0 returned NaN or inf")
-            return values.reshape(physical_points.shape[:2])
-        prev = self._previous
-        n, q = physical_points.shape[:2]
-        if n == 0:
-            return np.zeros((0, q))
-        gspace = self.mapping.space
-        tdim = gspace.tdim
-        cell_dofs = gspace.cell_dofs[cells]
-        dofs_d = prev["deformation"][cell_dofs]  # (n, nd, gdim)
-        xi = np.tile(reference_points, (n, 1, 1))  # (n, q, tdim)
-        # where the two maps coincide on the cell (smooth blending everywhere, FE blending
-        # away from the interface) the preimage is the reference point itself
-        moved = np.flatnonzero(np.any(dofs_d != prev["current"][cell_dofs], axis=(1, 2)))
-        if moved.size:
-            target = physical_points[moved] - gspace.cell_vertices[cells[moved], 0][:, None]
-            x, _, residual_over_h, _ = invert_deformed_maps(
-                gspace.element,
-                gspace.jacobians[cells[moved]],
-                dofs_d[moved],
-                target,
-                xi[moved],
-                gspace.cell_diameters[cells[moved]],
-                tolerance=1e-13,
-                max_iterations=20,
-            )
-            # 1e-13 h is the target; 1e-10 h where rounding stalls Newton above it
-            ok = residual_over_h <= 1e-10
-            self.transfer_failures += int(np.count_nonzero(~ok))
-            xi[moved] = np.where(ok[..., None], x, xi[moved])
-        xi = xi.reshape(n * q, tdim)
-        cell_of = np.repeat(cells, q)
-        uspace = self.space.space
-        tab_u = uspace.element.tabulate(0, xi)[0, :, :, 0]  # (N, nd_u)
-        values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])
-        return values.reshape(n, q)
 
     def step(self, slab) -> SlabResult:
         """Update the mapping to ``slab``, assemble, solve and measure (collective)."""
@@ -520,41 +473,28 @@ class SpaceTimeConvectionDiffusion:
                 f"slab [{slab.t_start}, {slab.t_end}] does not start where the last one ended "
                 f"(t = {self._last_end}): step through consecutive slabs"
             )
-        if self._previous_ready:
-            gdim = mapping.space.gdim
-            self._previous = {
-                "deformation": mapping.deformation_values_at([1.0])[0].reshape(-1, gdim),
-                "top": self.problem.u.values_at(1.0).copy(),
-            }
         tic = time.perf_counter()
         mapping.update(self.case.phi, slab)
         seconds["mapping"] = time.perf_counter() - tic
         tic = time.perf_counter()
-        self.space.update()
+        self.space.update()  # the transfer takes u_h(t_{n-1}^-) of the last slab here
         seconds["quadrature"] = time.perf_counter() - tic
-        self.transfer_failures = 0
-        if self._previous is not None:
-            current = mapping.deformation_values_at([0.0])[0].reshape(-1, mapping.space.gdim)
-            self._previous["current"] = current
-            local = float(np.max(np.abs(current - self._previous["deformation"]), initial=0.0))
-            mismatch = float(comm.allreduce(local, op=MPI.MAX))
+        mismatch = self.transfer.slab_end_mismatch()
         if comm.allreduce(self.space.active_cells().size, op=MPI.SUM) == 0:
             raise ValueError(
                 f"the domain is empty on the slab [{slab.t_start}, {slab.t_end}]: phi > 0 at "
                 "every vertex; check the level set and the box"
             )
-        self._transfer_seconds = 0.0
         self.problem.solve()
         seconds.update(self.problem.seconds)
         # the transfer of u_h^{n-1,-} (u_0 on the first slab) runs inside the assembly
-        seconds["transfer"] = self._transfer_seconds
-        seconds["assembly"] = seconds.get("assembly", 0.0) - self._transfer_seconds
-        self._previous_ready = True
+        seconds["transfer"] = self.transfer.seconds
+        seconds["assembly"] = seconds.get("assembly", 0.0) - self.transfer.seconds
         self._last_end = float(slab.t_end)
         tic = time.perf_counter()
         values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
         seconds["errors"] = time.perf_counter() - tic
-        failures = int(comm.allreduce(self.transfer_failures, op=MPI.SUM))
+        failures = self.transfer.global_failures()
         return SlabResult(
             error_end_squared=values.get("error_end", 0.0),
             gradient_error_squared=values.get("gradient_error", 0.0),

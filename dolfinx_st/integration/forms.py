@@ -58,7 +58,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mpi4py import MPI
 
@@ -84,6 +84,9 @@ from dolfinx_st.integration.rules import (
     interface_rule,
     spatial_rule_at,
 )
+
+if TYPE_CHECKING:
+    from dolfinx_st.integration.transfer import SlabTransfer
 
 __all__ = [
     "SpaceTimeForm",
@@ -470,7 +473,12 @@ class SpaceTimeFunctionSpace:
         self.dOmega_end = SpaceTimeMeasure("end")
         self.dGamma = SpaceTimeMeasure("interface")
         self._callables: list[_QuadratureCoefficient] = []
+        self._transfers: list[SlabTransfer] = []
         self._state: dict[str, Any] | None = None
+        self.h = ufl.CellDiameter(mesh)
+        r"""Cell size :math:`h_T` (UFL ``CellDiameter`` of the background cell, the longest
+        edge; :math:`\Theta_h` changes it by :math:`O(h^{q_s+1})`), e.g. for a Nitsche
+        penalty :math:`\lambda k_s^2/h`."""
 
     # -- arguments and operators --------------------------------------------------------
     def trial_function(self) -> ufl.core.expr.Expr:
@@ -537,18 +545,42 @@ class SpaceTimeFunctionSpace:
         self._callables.append(coefficient)
         return coefficient.placeholder
 
-    def quadrature_coefficient(self, evaluate: Any) -> fem.Function:
+    def quadrature_coefficient(self, evaluate: Any, *, cache_key: Any = None) -> fem.Function:
         r"""A coefficient given by its values at the quadrature points of each time point.
 
         ``evaluate(cells, reference_points, physical_points, t)`` gets the owned cells
         ``(n,)``, the reference points of the rule ``(q, tdim)``, their images
         :math:`\Theta_h(\hat x_q, t)` ``(n, q, gdim)`` and the time, and returns the values
         ``(n, q)``. Used for values that are not a function of the physical point alone,
-        e.g. the previous slab's solution through the previous mapping.
+        e.g. the previous slab's solution through the previous mapping (see
+        :meth:`previous`). ``cache_key`` (hashable): the values depend on the slab alone and
+        are computed once per slab and part, shared by every form (None: at every assembly).
         """
-        coefficient = _QuadratureCoefficient(evaluate, self._quadrature_spaces)
+        coefficient = _QuadratureCoefficient(evaluate, self._quadrature_spaces, cache_key=cache_key)
         self._callables.append(coefficient)
         return coefficient.placeholder
+
+    def previous(
+        self, u: SpaceTimeFunction, initial: Any, *, on_failure: str = "warn"
+    ) -> SlabTransfer:
+        r"""The upwind value :math:`u_h^{n-1,-}` on :math:`\Omega_h^n(t_{n-1})` (``u_0`` first).
+
+        Returns a :class:`~dolfinx_st.integration.transfer.SlabTransfer`; its ``.value`` is a
+        coefficient for integrands on :attr:`dOmega_start`, e.g. the DG coupling
+        ``u * v * st.dOmega_start`` in ``a`` and ``prev.value * v * st.dOmega_start`` in
+        ``L``. On the first slab it is ``initial`` (a callable ``u0(x)``, ``x`` of shape
+        ``(3, n)``, or a scalar dolfinx Function on the background mesh); on each later
+        slab, :math:`\hat u(\cdot, 1)` of ``u`` as it stood when :meth:`update` moved on,
+        evaluated through the inverse of the previous mapping at :math:`t_{n-1}` (exact at
+        the quadrature points; no Newton where the two mappings agree on a cell, i.e.
+        everywhere with smooth blending). Failures of the inverse map are counted in
+        ``failures`` and warned about (``on_failure="raise"``: a ValueError on every rank).
+        """
+        from dolfinx_st.integration.transfer import SlabTransfer
+
+        transfer = SlabTransfer(self, u, initial, on_failure=on_failure)  # type: ignore[arg-type]
+        self._transfers.append(transfer)
+        return transfer
 
     # -- slab data ----------------------------------------------------------------------
     def update(self) -> SpaceTimeFunctionSpace:
@@ -556,8 +588,17 @@ class SpaceTimeFunctionSpace:
         mapping = self.mapping
         slab = mapping.current_slab()
         phi = mapping.levelset
+        if self._transfers and self._state is not None and self._state["slab"] is not slab:
+            # the slab just ended: its u_h(., 1) and D(., 1) for st.previous
+            ended = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
+            for transfer in self._transfers:
+                transfer._take(self._state["slab"], ended)
         for d, source in zip(self._deformations, mapping.deformation, strict=True):
             d.x.array[:] = source.x.array
+        if self._transfers:
+            started = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
+            for transfer in self._transfers:
+                transfer._start(started)
         for i, f in enumerate(self._phi_lin):
             f.x.array[:] = phi.linear_function(i).x.array
         space = self.space
