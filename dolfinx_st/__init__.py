@@ -49,6 +49,7 @@ from dolfinx_st.integration.forms import (
     SpaceTimeFunctionSpace,
     assemble_scalar,
 )
+from dolfinx_st.integration.transfer import SlabTransfer
 from dolfinx_st.io import MovingDomainWriter
 
 __all__ = [
@@ -62,6 +63,7 @@ __all__ = [
     "PatchGhostPenalty",
     "ProjectionResult",
     "SlabGeometry",
+    "SlabTransfer",
     "SmoothBlending",
     "SpaceTimeConvectionDiffusion",
     "SpaceTimeForm",

@@ -342,6 +342,14 @@ class SpaceTimeFunctionSpace:
             degree ``cut_time_points - 1`` in :math:`\tau` (default :math:`2k_t + 1`).
         moment_time_points: Gauss points per time piece for the moments of the cut parts
             (default ``cut_time_points + q_t``).
+        interface_time_points: Points in time of the fitted rule of :attr:`dGamma` (default
+            ``cut_time_points + 2`` = :math:`2k_t + 3`, chosen by measurement: the moving
+            normal and the Nanson factor are not polynomial in :math:`\tau`; with it a Nitsche
+            problem whose solution lies in :math:`V_h^n` is reproduced to 7e-11 (k = 1) and
+            1e-14 (k = 2) at level 2 of ``tests/integration/test_nitsche.py``, against 2e-8
+            and 9e-12 with :math:`2k_t + 1`).
+        interface_moment_time_points: Gauss points per time piece for the moments of the
+            interface (default ``interface_time_points + q_t``).
     """
 
     def __init__(
@@ -355,6 +363,8 @@ class SpaceTimeFunctionSpace:
         fixed_time_points: int | None = None,
         cut_time_points: int | None = None,
         moment_time_points: int | None = None,
+        interface_time_points: int | None = None,
+        interface_moment_time_points: int | None = None,
     ):
         """Create the blocked space, the symbolic operators and the weight Functions."""
         if int(degree) != degree or degree < 1:
@@ -377,12 +387,18 @@ class SpaceTimeFunctionSpace:
         self.fixed_time_points = given(fixed_time_points, self.time_degree + 2)
         self.cut_time_points = given(cut_time_points, 2 * self.time_degree + 1)
         self.moment_time_points = given(moment_time_points, self.cut_time_points + qt)
+        self.interface_time_points = given(interface_time_points, self.cut_time_points + 2)
+        self.interface_moment_time_points = given(
+            interface_moment_time_points, self.interface_time_points + qt
+        )
         for name in (
             "quadrature_degree",
             "time_points",
             "fixed_time_points",
             "cut_time_points",
             "moment_time_points",
+            "interface_time_points",
+            "interface_moment_time_points",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -464,8 +480,10 @@ class SpaceTimeFunctionSpace:
         grad_lin = ufl.grad(phi_lin)
         mapped = ufl.dot(ufl.transpose(self._inverse_gradient), grad_lin)
         self.n = mapped / ufl.sqrt(ufl.dot(mapped, mapped))
-        r"""Unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0`:
-        :math:`(\nabla\Theta_h)^{-T}\nabla\phi^{lin}`, normalised."""
+        r"""Unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0`, i.e. the outward
+        normal of :math:`\Omega_h(t) = \{\phi < 0\}`:
+        :math:`(\nabla\Theta_h)^{-T}\nabla\phi^{lin}`, normalised (UFL vector, shape
+        ``(gdim,)``); :math:`\partial_n u` = ``ufl.dot(st.grad(u), st.n)``."""
         self._nanson = ufl.sqrt(ufl.dot(mapped, mapped)) / ufl.sqrt(ufl.dot(grad_lin, grad_lin))
 
         self.dQ = SpaceTimeMeasure("Q")
@@ -618,7 +636,7 @@ class SpaceTimeFunctionSpace:
         }
         tau_in, w_in = gauss_legendre(self.time_points)
         tau_cut, _ = gauss_legendre(self.cut_time_points)
-        degree, moment_points = self.quadrature_degree, self.moment_time_points
+        degree = self.quadrature_degree
         local = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
         deformed = np.any(local[:, mapping.space.cell_dofs] != 0.0, axis=(0, 2, 3))
         state["cells"][("Q", _INSIDE)] = inside[deformed[inside]]
@@ -626,13 +644,15 @@ class SpaceTimeFunctionSpace:
         state["times"][("Q", _INSIDE)] = (tau_in, w_in * slab.dt)
         tau_fixed, w_fixed = gauss_legendre(self.fixed_time_points)
         state["times"][("Q", _FIXED)] = (tau_fixed, w_fixed * slab.dt)
-        for kind in ("Q", "interface"):
+        tau_gamma, _ = gauss_legendre(self.interface_time_points)
+        for kind, tau in (("Q", tau_cut), ("interface", tau_gamma)):
             state["cells"][(kind, _CUT)] = cut
-            state["times"][(kind, _CUT)] = (tau_cut, np.ones_like(tau_cut))
+            state["times"][(kind, _CUT)] = (tau, np.ones_like(tau))
         # Q: moments straight from the subdivision (compiled); the interface from its rule
         state["fits"][("Q", _CUT)] = functools.partial(self._cut_cell_weights, cut, tau_cut)
+        gamma_points = self.interface_moment_time_points
         state["fits"][("interface", _CUT)] = lambda: self._fitted_weights(
-            interface_rule(phi, cut, degree=degree, time_points=moment_points), cut, tau_cut
+            interface_rule(phi, cut, degree=degree, time_points=gamma_points), cut, tau_gamma
         )
         band = owned[(mapping.cut_cells | mapping.inside_cells)[owned]]
         for kind, tau in (("start", 0.0), ("end", 1.0)):
