@@ -153,15 +153,90 @@ def _monomials(points: npt.NDArray[np.float64], alphas: npt.NDArray[np.int64]) -
     return out
 
 
+def _kind_of(base: str, degree: int | None, time_degree: int | None) -> str:
+    """The key of a measure with its own rule: ``base`` or ``"base|q|t"``."""
+    if degree is None and time_degree is None:
+        return base
+    return f"{base}|{'' if degree is None else degree}|{'' if time_degree is None else time_degree}"
+
+
+def _parse_kind(kind: str) -> tuple[str, int | None, int | None]:
+    """``(base, degree, time_degree)`` of a measure key made by :func:`_kind_of`."""
+    base, _, rest = kind.partition("|")
+    if not rest:
+        return base, None, None
+    q, _, t = rest.partition("|")
+    return base, (int(q) if q else None), (int(t) if t else None)
+
+
 @dataclass(frozen=True)
 class SpaceTimeMeasure:
-    """One of the measures of a slab; ``integrand * measure`` is a :class:`SpaceTimeForm`."""
+    """One of the measures of a slab; ``integrand * measure`` is a :class:`SpaceTimeForm`.
+
+    Calling it sets its own rule, in UFL's way: ``st.dQ(degree=6, time_degree=5)`` or
+    ``st.dGamma(metadata={"quadrature_degree": 6, "time_degree": 9})``, also on the cut part
+    (see :meth:`__call__`).
+    """
 
     kind: str
 
     def __rmul__(self, integrand: Any) -> SpaceTimeForm:
         """``integrand * dQ``."""
         return SpaceTimeForm({self.kind: ufl.as_ufl(integrand)})
+
+    def __call__(
+        self,
+        degree: int | None = None,
+        time_degree: int | None = None,
+        *,
+        metadata: dict[str, Any] | None = None,
+    ) -> SpaceTimeMeasure:
+        r"""The same measure with its own rule, on every part (inside and cut).
+
+        Args:
+            degree: Spatial degree of exactness in :math:`\hat x`: the plain Gauss rule of
+                this degree on inside cells; on cut cells the weights fitted to the moments
+                :math:`|\alpha| \le` ``degree`` on basix's rule of twice the degree.
+            time_degree: Degree of exactness in :math:`\tau` (``Q`` and ``interface``
+                only): ``time_degree + 1`` fitted time points on cut cells,
+                ``time_degree // 2 + 1`` Gauss–Legendre points on inside cells.
+            metadata: UFL's way: ``{"quadrature_degree": q, "time_degree": t}``.
+
+        A callable coefficient (``st.coefficient``) is sampled on the measure's rule.
+        """
+        metadata = dict(metadata or {})
+        unknown = set(metadata) - {"quadrature_degree", "time_degree"}
+        if unknown:
+            raise ValueError(
+                f"unknown metadata {sorted(unknown)}: use 'quadrature_degree' and 'time_degree'"
+            )
+        for name, value, key in (
+            ("degree", degree, "quadrature_degree"),
+            ("time_degree", time_degree, "time_degree"),
+        ):
+            if value is not None and key in metadata and metadata[key] != value:
+                raise ValueError(f"{name}={value} and metadata[{key!r}]={metadata[key]} differ")
+        degree = metadata.get("quadrature_degree", degree)
+        time_degree = metadata.get("time_degree", time_degree)
+        base, old_degree, old_time = _parse_kind(self.kind)
+        degree = old_degree if degree is None else degree
+        time_degree = old_time if time_degree is None else time_degree
+        if degree is not None and (int(degree) != degree or degree < 1):
+            raise ValueError(f"the measure's degree must be an integer >= 1, got {degree}")
+        if time_degree is not None:
+            if base in ("start", "end"):
+                raise ValueError(
+                    f"dOmega_{base} is a spatial measure at one time: it takes no time_degree"
+                )
+            if int(time_degree) != time_degree or time_degree < 0:
+                raise ValueError(f"time_degree must be an integer >= 0, got {time_degree}")
+        return SpaceTimeMeasure(
+            _kind_of(
+                base,
+                None if degree is None else int(degree),
+                None if time_degree is None else int(time_degree),
+            )
+        )
 
 
 class SpaceTimeForm:
@@ -173,7 +248,7 @@ class SpaceTimeForm:
 
     def __init__(self, integrands: dict[str, Any]):
         """Wrap ``{measure: integrand}``; integrands that UFL simplified to zero are dropped."""
-        unknown = set(integrands) - set(MEASURES)
+        unknown = {k for k in integrands if _parse_kind(k)[0] not in MEASURES}
         if unknown:
             raise ValueError(f"unknown space-time measure(s) {sorted(unknown)}; use {MEASURES}")
         self.integrands = {
@@ -271,6 +346,21 @@ class _QuadratureCoefficient:
         self.sample_all = sample_all
         self.cache_key = cache_key
         self.functions = {part: fem.Function(V) for part, V in spaces.items()}
+        # the same on the rules of other spatial degrees (measures with their own rule)
+        self.by_degree: dict[int, dict[int, fem.Function]] = {}
+
+    def function(self, degree: int | None, part: int, spaces: Any) -> fem.Function:
+        """The Function of a part on the rule of ``degree`` (None: the space's own)."""
+        key = _CUT if part == _CUT else _INSIDE
+        if degree is None:
+            return self.functions[key]
+        if degree not in self.by_degree:
+            self.by_degree[degree] = {p: fem.Function(V) for p, V in spaces(degree).items()}
+        return self.by_degree[degree][key]
+
+    def all_functions(self) -> list[fem.Function]:
+        """Every Function of the coefficient (all rules)."""
+        return [*self.functions.values(), *(f for d in self.by_degree.values() for f in d.values())]
 
     def sample(self, cells, reference_points, physical_points, times) -> npt.NDArray:
         """Values at all time points of a part, shape ``(n_t, n, q)``."""
@@ -428,6 +518,8 @@ class SpaceTimeFunctionSpace:
             self._reference_weights[part] = wts
         self._reference_points[_FIXED] = self._reference_points[_INSIDE]
         self._reference_weights[_FIXED] = self._reference_weights[_INSIDE]
+        # rules of measures with their own spatial degree: degree -> resources
+        self._rules: dict[int, dict[str, Any]] = {}
         self._dx = {
             part: ufl.Measure(
                 "dx",
@@ -456,6 +548,7 @@ class SpaceTimeFunctionSpace:
         self.t = fem.Constant(mesh, 0.0)
         """The time :math:`t` of the current time point (a dolfinx Constant)."""
         self._weight = fem.Function(self._quadrature_spaces[_CUT], name="fitted_weight")
+        self._custom_kinds: list[str] = []
         self._deformations = [
             fem.Function(mapping.space.vector_space, name=f"D_{i}") for i in range(ng)
         ]
@@ -634,28 +727,108 @@ class SpaceTimeFunctionSpace:
             "samples": {},
             "dofs": {},
         }
-        tau_in, w_in = gauss_legendre(self.time_points)
-        tau_cut, _ = gauss_legendre(self.cut_time_points)
-        degree = self.quadrature_degree
         local = np.stack([d.x.array.reshape(-1, self.gdim) for d in self._deformations])
         deformed = np.any(local[:, mapping.space.cell_dofs] != 0.0, axis=(0, 2, 3))
-        state["cells"][("Q", _INSIDE)] = inside[deformed[inside]]
-        state["cells"][("Q", _FIXED)] = inside[~deformed[inside]]
-        state["times"][("Q", _INSIDE)] = (tau_in, w_in * slab.dt)
-        tau_fixed, w_fixed = gauss_legendre(self.fixed_time_points)
-        state["times"][("Q", _FIXED)] = (tau_fixed, w_fixed * slab.dt)
-        tau_gamma, _ = gauss_legendre(self.interface_time_points)
-        for kind, tau in (("Q", tau_cut), ("interface", tau_gamma)):
-            state["cells"][(kind, _CUT)] = cut
-            state["times"][(kind, _CUT)] = (tau, np.ones_like(tau))
-        # Q: moments straight from the subdivision (compiled); the interface from its rule
-        state["fits"][("Q", _CUT)] = functools.partial(self._cut_cell_weights, cut, tau_cut)
-        gamma_points = self.interface_moment_time_points
-        state["fits"][("interface", _CUT)] = lambda: self._fitted_weights(
-            interface_rule(phi, cut, degree=degree, time_points=gamma_points), cut, tau_gamma
-        )
         band = owned[(mapping.cut_cells | mapping.inside_cells)[owned]]
-        for kind, tau in (("start", 0.0), ("end", 1.0)):
+        state["shared"] = {"cut": cut, "inside": inside, "deformed": deformed, "band": band}
+        for kind in (*MEASURES, *self._custom_kinds):
+            self._setup_kind(state, kind)
+        self._state = state
+        return self
+
+    def _rule_of(self, kind: str) -> dict[str, int]:
+        """Spatial degree and time points of a measure key (its own rule or the defaults)."""
+        base, degree, time_degree = _parse_kind(kind)
+        qt = self.mapping.time_degree
+        if time_degree is None:
+            interface = base == "interface"
+            cut = self.interface_time_points if interface else self.cut_time_points
+            moment = self.interface_moment_time_points if interface else self.moment_time_points
+            inside, fixed = self.time_points, self.fixed_time_points
+        else:
+            cut, moment = time_degree + 1, time_degree + 1 + qt
+            inside = fixed = time_degree // 2 + 1
+        return {
+            "degree": self.quadrature_degree if degree is None else degree,
+            "cut": cut,
+            "moment": moment,
+            "inside": inside,
+            "fixed": fixed,
+        }
+
+    def _resources(self, degree: int | None) -> dict[str, Any]:
+        """Quadrature spaces, reference rules, measures and weight Function of a degree."""
+        if degree is None or degree == self.quadrature_degree:
+            return {
+                "spaces": self._quadrature_spaces,
+                "points": self._reference_points,
+                "weights": self._reference_weights,
+                "dx": self._dx,
+                "weight": self._weight,
+            }
+        if degree not in self._rules:
+            mesh = self.mesh
+            cell = mesh.basix_cell()
+            res: dict[str, Any] = {"spaces": {}, "points": {}, "weights": {}, "dx": {}}
+            for part, deg in ((_INSIDE, degree), (_CUT, 2 * degree)):
+                element = basix.ufl.quadrature_element(
+                    cell, value_shape=(), scheme="default", degree=deg
+                )
+                res["spaces"][part] = fem.functionspace(mesh, element)
+                pts, wts = basix.make_quadrature(
+                    getattr(basix.CellType, mesh.topology.cell_type.name), deg
+                )
+                res["points"][part], res["weights"][part] = pts, wts
+                res["dx"][part] = ufl.Measure(
+                    "dx",
+                    domain=mesh,
+                    metadata={"quadrature_degree": deg, "quadrature_rule": "default"},
+                )
+            for key in ("points", "weights", "dx"):
+                res[key][_FIXED] = res[key][_INSIDE]
+            res["weight"] = fem.Function(res["spaces"][_CUT], name=f"fitted_weight_{degree}")
+            self._rules[degree] = res
+        return self._rules[degree]
+
+    def _spaces_of(self, degree: int) -> dict[int, fem.FunctionSpace]:
+        return self._resources(degree)["spaces"]
+
+    def _kind_degree(self, kind: str) -> int | None:
+        """The measure's own spatial degree, None where it is the space's."""
+        degree = _parse_kind(kind)[1]
+        return None if degree == self.quadrature_degree else degree
+
+    def _setup_kind(self, state: dict[str, Any], kind: str) -> None:
+        """Cells, time points and weight fits of a measure on the current slab."""
+        shared = state["shared"]
+        slab = state["slab"]
+        phi = self.mapping.levelset
+        base = _parse_kind(kind)[0]
+        rule = self._rule_of(kind)
+        degree, moment = rule["degree"], rule["moment"]
+        own = self._kind_degree(kind)
+        cut, inside, deformed, band = (shared[k] for k in ("cut", "inside", "deformed", "band"))
+        if base in ("Q", "interface"):
+            tau_cut, _ = gauss_legendre(rule["cut"])
+            state["cells"][(kind, _CUT)] = cut
+            state["times"][(kind, _CUT)] = (tau_cut, np.ones_like(tau_cut))
+        if base == "Q":
+            tau_in, w_in = gauss_legendre(rule["inside"])
+            tau_fixed, w_fixed = gauss_legendre(rule["fixed"])
+            state["cells"][(kind, _INSIDE)] = inside[deformed[inside]]
+            state["cells"][(kind, _FIXED)] = inside[~deformed[inside]]
+            state["times"][(kind, _INSIDE)] = (tau_in, w_in * slab.dt)
+            state["times"][(kind, _FIXED)] = (tau_fixed, w_fixed * slab.dt)
+            # moments straight from the subdivision (compiled)
+            state["fits"][(kind, _CUT)] = functools.partial(
+                self._cut_cell_weights, cut, tau_cut, own, moment
+            )
+        elif base == "interface":
+            state["fits"][(kind, _CUT)] = lambda: self._fitted_weights(
+                interface_rule(phi, cut, degree=degree, time_points=moment), cut, tau_cut, own
+            )
+        else:
+            tau = 0.0 if base == "start" else 1.0
             values = phi.vertex_values_at([tau])[0][band]
             full = np.all(values < 0.0, axis=1)
             partial = np.any(values < 0.0, axis=1) & ~full
@@ -666,13 +839,11 @@ class SpaceTimeFunctionSpace:
                 state["times"][(kind, part)] = (np.array([tau]), np.ones(1))
             state["fits"][(kind, _CUT)] = functools.partial(
                 lambda tau, cells: self._fitted_weights(
-                    spatial_rule_at(phi, tau, degree=degree, cells=cells)[0], cells, None
+                    spatial_rule_at(phi, tau, degree=degree, cells=cells)[0], cells, None, own
                 ),
                 tau,
                 band[partial],
             )
-        self._state = state
-        return self
 
     def _weights(self, kind: str, part: int) -> npt.NDArray[np.float64] | None:
         """Fitted weight factors of a measure part (computed on first use per slab)."""
@@ -689,8 +860,11 @@ class SpaceTimeFunctionSpace:
         rule: CellRule,
         cells: npt.NDArray[np.int32],
         tau: npt.NDArray[np.float64] | None,
+        degree: int | None = None,
     ) -> npt.NDArray[np.float64]:
         r"""Weight factors on the fixed rule, fitted to the moments of ``rule``.
+
+        ``degree``: the spatial degree :math:`p` (None: :attr:`quadrature_degree`).
 
         :math:`\sum_{j,q} W_{jq}\,\hat w_q |\det J_T|\,\hat x_q^\alpha P_\beta(\tau_j)` equals
         the rule's :math:`\sum w\,\hat x^\alpha P_\beta(\tau)` for :math:`|\alpha| \le p`,
@@ -703,8 +877,8 @@ class SpaceTimeFunctionSpace:
         nt = 1 if tau is None else tau.size
         n = cells.size
         if n == 0:
-            return np.zeros((nt, 0, self._reference_points[_CUT].shape[0]))
-        alphas = self._moment_exponents()
+            return np.zeros((nt, 0, self._resources(degree)["points"][_CUT].shape[0]))
+        alphas = self._moment_exponents(degree)
         det = np.abs(np.linalg.det(self.space.jacobians[cells]))
         # the rule comes in blocks of points sharing one time; skip the padding blocks
         ppt = rule.points_per_time or 1
@@ -720,19 +894,23 @@ class SpaceTimeFunctionSpace:
         if tau is None:
             moments = np.zeros((n, alphas.shape[0], 1))
             moments[filled, :, 0] = np.add.reduceat(spatial, starts, axis=0)
-            return self._weights_from_moments(moments / det[:, None, None], None)
+            return self._weights_from_moments(moments / det[:, None, None], None, degree)
         block_tau = rule.tau.reshape(n * num_blocks, ppt)[keep, 0]
         time_b = np.polynomial.legendre.legvander(2 * block_tau - 1, nt - 1)  # (K, N_b)
         moments = np.zeros((n, alphas.shape[0], nt))
         moments[filled] = np.add.reduceat(spatial[:, :, None] * time_b[:, None, :], starts, axis=0)
-        return self._weights_from_moments(moments / det[:, None, None], tau)
+        return self._weights_from_moments(moments / det[:, None, None], tau, degree)
 
-    def _moment_exponents(self) -> npt.NDArray[np.int64]:
+    def _moment_exponents(self, degree: int | None = None) -> npt.NDArray[np.int64]:
         r"""The multi-indices :math:`|\alpha| \le q` of the fitted moments, ``(N_a, tdim)``."""
-        return np.array(derivative_multi_indices(self.space.tdim, self.quadrature_degree))
+        q = self.quadrature_degree if degree is None else degree
+        return np.array(derivative_multi_indices(self.space.tdim, q))
 
     def _weights_from_moments(
-        self, moments: npt.NDArray[np.float64], tau: npt.NDArray[np.float64] | None
+        self,
+        moments: npt.NDArray[np.float64],
+        tau: npt.NDArray[np.float64] | None,
+        degree: int | None = None,
     ) -> npt.NDArray[np.float64]:
         r"""The least-norm weight factors of :meth:`_fitted_weights` from the moments.
 
@@ -740,9 +918,10 @@ class SpaceTimeFunctionSpace:
         reference measure (:math:`N_b = 1` and ``tau is None`` for a spatial rule). Returns
         ``(n_t, n, n_q)``.
         """
-        points = self._reference_points[_CUT]
-        ref_w = self._reference_weights[_CUT]
-        fixed_p = _monomials(points, self._moment_exponents()) * ref_w[:, None]
+        resources = self._resources(degree)
+        points = resources["points"][_CUT]
+        ref_w = resources["weights"][_CUT]
+        fixed_p = _monomials(points, self._moment_exponents(degree)) * ref_w[:, None]
         left = np.linalg.pinv(fixed_p.T)  # (n_q, N_a)
         if tau is None:
             return np.einsum("sa,ca->cs", left, moments[:, :, 0])[None]
@@ -751,20 +930,24 @@ class SpaceTimeFunctionSpace:
         return np.einsum("sa,cab,bt->tcs", left, moments, right, optimize=True)
 
     def _cut_cell_weights(
-        self, cells: npt.NDArray[np.int32], tau: npt.NDArray[np.float64]
+        self,
+        cells: npt.NDArray[np.int32],
+        tau: npt.NDArray[np.float64],
+        degree: int | None = None,
+        moment_points: int | None = None,
     ) -> npt.NDArray[np.float64]:
         """The fitted factors of the space-time cut part from compiled moments (no points)."""
         if cells.size == 0:
-            return np.zeros((tau.size, 0, self._reference_points[_CUT].shape[0]))
+            return np.zeros((tau.size, 0, self._resources(degree)["points"][_CUT].shape[0]))
         moments = cut_cell_moments(
             self.mapping.levelset,
             cells,
-            self._moment_exponents(),
+            self._moment_exponents(degree),
             tau.size,
-            degree=self.quadrature_degree,
-            time_points=self.moment_time_points,
+            degree=self.quadrature_degree if degree is None else degree,
+            time_points=self.moment_time_points if moment_points is None else moment_points,
         )
-        return self._weights_from_moments(moments, tau)
+        return self._weights_from_moments(moments, tau, degree)
 
     def _statistics(self, state: dict[str, Any]) -> dict[str, float]:
         """Signs and sizes of the fitted weight factors of this rank (then reduced)."""
@@ -853,7 +1036,7 @@ class SpaceTimeFunctionSpace:
         if key not in state["points"]:
             mspace = self.mapping.space
             cells = state["cells"][key]
-            ref = self._reference_points[part]
+            ref = self._resources(self._kind_degree(kind))["points"][part]
             x = mspace.push_forward(cells, ref)
             tab = mspace.element.tabulate(0, ref)[0, :, :, 0]  # (q, ndofs)
             dofs = mspace.cell_dofs[cells]
@@ -884,7 +1067,7 @@ class SpaceTimeFunctionSpace:
         state = self._require_state()
         cells = self.cells_of(kind, part)
         table = self.time_table(kind, part)
-        ref = self._reference_points[part]
+        ref = self._resources(self._kind_degree(kind))["points"][part]
         samples = state["samples"]
         out: list[npt.NDArray[np.float64] | None] = []
         todo = []
@@ -934,7 +1117,8 @@ class SpaceTimeFunctionSpace:
         state = self._require_state()
         key = (kind, part)
         if key not in state["dofs"]:
-            space = self._quadrature_spaces[_CUT if part == _CUT else _INSIDE]
+            spaces = self._resources(self._kind_degree(kind))["spaces"]
+            space = spaces[_CUT if part == _CUT else _INSIDE]
             state["dofs"][key] = space.dofmap.list[state["cells"][key]].ravel()
         return state["dofs"][key]
 
@@ -969,13 +1153,14 @@ class SpaceTimeFunctionSpace:
             return
         dofs = self._quadrature_dofs(kind, part)
         weights = self._weights(kind, part)
+        own = self._kind_degree(kind)
         if weights is not None:
-            self._weight.x.array[dofs] = weights[j].ravel()
+            self._resources(own)["weight"].x.array[dofs] = weights[j].ravel()
         callables = self._callables if callables is None else callables
         if samples is None:
             samples = self.sample(kind, part, callables)
         for c, values in zip(callables, samples, strict=True):
-            c.functions[_CUT if part == _CUT else _INSIDE].x.array[dofs] = values[j].ravel()
+            c.function(own, part, self._spaces_of).x.array[dofs] = values[j].ravel()
 
     def cells_of(self, kind: str, part: int) -> npt.NDArray[np.int32]:
         """Owned cells of a measure part of the current slab."""
@@ -989,15 +1174,29 @@ class SpaceTimeFunctionSpace:
         ``quadrature_degree`` replaces the degree of the plain rule on the inside parts (the
         cut part keeps its fitted rule, of degree ``2 * self.quadrature_degree``).
         """
+        base = _parse_kind(kind)[0]
+        own = self._kind_degree(kind)
+        if own is not None and quadrature_degree is not None:
+            raise ValueError(
+                "the measure has its own degree (st.dQ(degree=...)): do not also pass "
+                "quadrature_degree to the form"
+            )
+        if kind not in MEASURES and kind not in self._custom_kinds:
+            self._custom_kinds.append(kind)
+            if self._state is not None:
+                self._setup_kind(self._state, kind)
+        resources = self._resources(own)
         e = ufl.as_ufl(integrand)
         factor = self.jacobian * self._scale
-        if kind == "interface":
+        if base == "interface":
             factor = factor * self._nanson
         if part == _CUT:
-            factor = factor * self._weight
+            factor = factor * resources["weight"]
         e = e * factor
-        if part != _CUT:
-            e = ufl.replace(e, {c.placeholder: c.functions[_INSIDE] for c in self._callables})
+        if part != _CUT or own is not None:
+            e = ufl.replace(
+                e, {c.placeholder: c.function(own, part, self._spaces_of) for c in self._callables}
+            )
         if part == _FIXED:
             # Theta_h = id on these cells: ffcx gets the integrand without D (cheaper kernel)
             zero = ufl.as_vector([0.0] * self.gdim)
@@ -1005,7 +1204,7 @@ class SpaceTimeFunctionSpace:
         if part != _CUT and quadrature_degree is not None:
             metadata = {"quadrature_degree": int(quadrature_degree), "quadrature_rule": "default"}
             return e * ufl.Measure("dx", domain=self.mesh, metadata=metadata)(part)
-        return e * self._dx[part](part)
+        return e * resources["dx"][part](part)
 
     def time_factors(self, ufl_form: ufl.Form, rank: int) -> tuple[list[int], list[int]]:
         r"""The time factors of the trial and the test function that occur in a form.
@@ -1124,7 +1323,7 @@ class SpaceTimeFunctionSpace:
 
     def parts(self, kind: str) -> tuple[int, ...]:
         """The parts (inside, cut) a measure is split into."""
-        return (_CUT,) if kind == "interface" else (_FIXED, _INSIDE, _CUT)
+        return (_CUT,) if _parse_kind(kind)[0] == "interface" else (_FIXED, _INSIDE, _CUT)
 
     def active_cells(self) -> npt.NDArray[np.int32]:
         """Owned cells that carry unknowns in this slab (cut or inside at some time)."""
@@ -1304,7 +1503,7 @@ class CompiledSpaceTimeForm:
             if self.rank > 0:
                 ufl_form, pairs, columns = st.factorise(ufl_form, self.rank, trial, test)
             used = set(ufl_form.coefficients())
-            callables = [c for c in st._callables if any(f in used for f in c.functions.values())]
+            callables = [c for c in st._callables if any(f in used for f in c.all_functions())]
             if callables and part != _CUT and quadrature_degree not in (None, st.quadrature_degree):
                 raise ValueError(
                     "a form with a callable coefficient (st.coefficient, "
