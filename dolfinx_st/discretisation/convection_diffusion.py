@@ -26,7 +26,9 @@ layer of :mod:`dolfinx_st.integration.forms` these are the lines (see
         + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ + u * v * st.dOmega_start
     L = f * v * st.dQ + u_previous * v * st.dOmega_start
 
-**Transfer between slabs** (the upwind value :math:`u_h^{n-1,-}`): it is evaluated at each
+**Transfer between slabs** (the upwind value :math:`u_h^{n-1,-}`, the public
+:meth:`SpaceTimeFunctionSpace.previous
+<dolfinx_st.integration.forms.SpaceTimeFunctionSpace.previous>`): it is evaluated at each
 quadrature point :math:`y = \Theta_h^n(\hat x_q, t_{n-1})` of :math:`\Omega_h^n(t_{n-1})`
 through the inverse of the previous mapping :math:`\Theta_h^{n-1}(\cdot, t_{n-1})` on the
 same cell (Newton in reference coordinates, the cell's polynomial extension where
@@ -313,10 +315,12 @@ class SpaceTimeConvectionDiffusion:
         time_degree: Temporal order :math:`k_t`.
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s`, the order of
-            ngsxfem's space-time DG demo; the cut-cell rule has twice this degree).
+            ngsxfem's space-time DG demo; the cut cells' fitted rule is exact to this degree
+            in :math:`\hat x`, on the points of basix's rule of twice the degree).
         error_quadrature_degree: Spatial degree of the plain rule of :math:`e_T` on inside
             cells (default :math:`\max(q, 2k_s + 4)`; two less for :math:`e_{H^1}`; the cut
-            cells keep the fitted rule of degree :math:`2q`). :math:`(u - u_h)^2` is of degree
+            cells keep the fitted rule, exact to degree :math:`q` in :math:`\hat x` and
+            :math:`2k_t` in :math:`\tau`). :math:`(u - u_h)^2` is of degree
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.

@@ -1169,10 +1169,12 @@ class SpaceTimeFunctionSpace:
     def integral(
         self, kind: str, part: int, integrand: Any, *, quadrature_degree: int | None = None
     ) -> ufl.Form:
-        """The UFL form of one measure part: integrand, Jacobian, weights and measure.
+        r"""The UFL form of one measure part: integrand, Jacobian, weights and measure.
 
-        ``quadrature_degree`` replaces the degree of the plain rule on the inside parts (the
-        cut part keeps its fitted rule, of degree ``2 * self.quadrature_degree``).
+        ``quadrature_degree`` replaces the degree of the plain rule on the inside parts; the
+        cut part keeps its fitted rule, exact to degree ``self.quadrature_degree`` in
+        :math:`\hat x` (its points are those of basix's rule of twice that degree). A measure
+        with its own rule (``st.dQ(degree=...)``) sets both.
         """
         base = _parse_kind(kind)[0]
         own = self._kind_degree(kind)
@@ -1471,12 +1473,16 @@ class CompiledSpaceTimeForm:
         form_compiler_options=None,
         quadrature_degree: int | None = None,
     ):
-        """JIT-compile one ufcx form per measure part.
+        r"""JIT-compile one ufcx form per measure part.
 
         ``quadrature_degree`` sets the spatial degree of the plain rule on the inside parts
-        (e.g. a higher one for an error functional); the cut part keeps the fitted rule of
-        degree ``2 * st.quadrature_degree``. Callables sampled by ``st.coefficient`` live on
-        the space's own rule, so a form with one of them cannot take another degree.
+        (e.g. a higher one for an error functional); the cut part keeps the fitted rule, exact
+        to degree ``st.quadrature_degree`` in :math:`\hat x` and ``st.cut_time_points - 1``
+        in :math:`\tau` (not ``2 * st.quadrature_degree``: that is the degree of the basix
+        rule whose points carry the fitted weights). To raise the cut part's degree too,
+        give the measure its own rule: ``st.dQ(degree=..., time_degree=...)``. Callables
+        sampled by ``st.coefficient`` live on the space's own rule, so a form with one of
+        them cannot take another degree here (they can on a measure with its own rule).
         """
         check_quadrature_degree("quadrature_degree", quadrature_degree)
         self.space = st
