@@ -400,6 +400,17 @@ class SpaceTimeFunction:
         psi, _ = _time_basis(self.space.time_degree, np.array([tau]))
         return self.coefficients.x.array.reshape(-1, self.space.num_time_dofs) @ psi[:, 0]
 
+    def eval(self, x: npt.ArrayLike, t: float) -> npt.NDArray[np.float64]:
+        r""":math:`u_h(y, t)` at physical points ``x`` (shape ``(3, n)``) of this rank (collective).
+
+        Through the inverse of :math:`\Theta_h(\cdot, t)`, found on every rank's cells;
+        NaN where no cell holds the point. See
+        :func:`~dolfinx_st.integration.transfer.evaluate_space_time_function`.
+        """
+        from dolfinx_st.integration.transfer import evaluate_space_time_function
+
+        return evaluate_space_time_function(self, x, t)
+
     def at(self, t: float) -> fem.Function:
         r""":math:`\hat u(\cdot, t)` as a scalar P^{k_s} Function on the background mesh.
 

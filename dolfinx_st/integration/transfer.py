@@ -245,3 +245,91 @@ class SlabTransfer:
         tab_u = uspace.element.tabulate(0, xi)[0, :, :, 0]  # (N, nd_u)
         values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])
         return values.reshape(n, q)
+
+
+def evaluate_space_time_function(
+    u: SpaceTimeFunction, x: npt.ArrayLike, t: float
+) -> npt.NDArray[np.float64]:
+    r"""Values :math:`u_h(y, t)` at physical points :math:`y` of :math:`\Omega_h(t)` (collective).
+
+    :math:`u_h(y, t) = \hat u(\hat x, \tau)` with :math:`\Theta_h(\hat x, t) = y`: the
+    candidate cells of :math:`y` come from a bounding-box tree of the background mesh
+    padded by :math:`\max|D(t)|`, the preimage :math:`\hat x` from Newton on each candidate
+    (:func:`~dolfinx_st._kernels.invert_deformed_maps`), accepted where it lies in the
+    reference cell (to 1e-10), among the owned active cells of the slab (:math:`u_h` and
+    its extension: the active band). Points found on no rank's cells get NaN.
+
+    Args:
+        u: A function of the current slab.
+        x: Points of this rank, shape ``(3, n)`` or ``(gdim, n)`` (dolfinx's convention).
+        t: Time in the current slab :math:`[t_{n-1}, t_n]`.
+
+    Returns:
+        Shape ``(n,)``: the values at this rank's points.
+    """
+    import dolfinx.geometry
+
+    space = u.space
+    mapping = space.mapping
+    slab = mapping.current_slab()
+    comm = space.mesh.comm
+    if not (slab.t_start - 1e-12 * slab.dt <= t <= slab.t_end + 1e-12 * slab.dt):
+        raise ValueError(
+            f"t = {t} is outside the current slab [{slab.t_start}, {slab.t_end}]: evaluate "
+            "u_h in the slab it was solved on"
+        )
+    points = np.atleast_2d(np.asarray(x, dtype=np.float64))
+    gspace = mapping.space
+    gdim = gspace.gdim
+    if points.shape[0] not in (gdim, 3):
+        raise ValueError(f"points must have shape (3, n) or ({gdim}, n), got {points.shape}")
+    mine = np.ascontiguousarray(points[:gdim].T)  # (n, gdim)
+    # every rank looks for every point on its own cells (post-processing: few points)
+    counts = comm.allgather(mine.shape[0])
+    everyone = np.concatenate(comm.allgather(mine)) if sum(counts) else np.zeros((0, gdim))
+    tau = float(slab.to_reference(t))
+    deformation = mapping.deformation_values_at([tau])[0]  # (num_dofs, gdim)
+    pad = float(comm.allreduce(float(np.max(np.abs(deformation), initial=0.0)), op=MPI.MAX))
+    mesh = space.mesh
+    tdim = mesh.topology.dim
+    tree = dolfinx.geometry.bb_tree(
+        mesh, tdim, padding=1.01 * pad + 1e-12, entities=space.active_cells().astype(np.int32)
+    )
+    padded = np.zeros((everyone.shape[0], 3))
+    padded[:, :gdim] = everyone
+    candidates = dolfinx.geometry.compute_collisions_points(tree, padded)
+    offsets = np.asarray(candidates.offsets)
+    cells = np.asarray(candidates.array, dtype=np.int32)
+    point_of = np.repeat(np.arange(everyone.shape[0]), np.diff(offsets))
+    values = np.full(everyone.shape[0], np.nan)
+    if cells.size:
+        centroid = np.full((cells.size, 1, tdim), 1.0 / (tdim + 1))
+        target = everyone[point_of][:, None, :] - gspace.cell_vertices[cells, 0][:, None]
+        xi, done, _, _ = invert_deformed_maps(
+            gspace.element,
+            gspace.jacobians[cells],
+            deformation[gspace.cell_dofs[cells]],
+            target,
+            centroid,
+            gspace.cell_diameters[cells],
+            tolerance=1e-13,
+            max_iterations=30,
+        )
+        xi = xi[:, 0]
+        inside = done[:, 0] & np.all(xi >= -1e-10, axis=1) & (xi.sum(axis=1) <= 1.0 + 1e-10)
+        if np.any(inside):
+            uspace = space.space
+            tab = np.asarray(uspace.element.tabulate(0, xi[inside]))[0, :, :, 0]
+            top = u.values_at(tau)
+            found = np.einsum("mk,mk->m", tab, top[uspace.cell_dofs[cells[inside]]])
+            # a point on a shared facet: any of its cells (u_h is continuous in space)
+            values[point_of[inside]] = found
+    flags = (~np.isnan(values)).astype(np.int32)
+    owner = np.zeros_like(flags)
+    comm.Allreduce(flags * (comm.rank + 1), owner, op=MPI.MAX)
+    result = np.where(owner == comm.rank + 1, np.nan_to_num(values), 0.0)
+    total = np.zeros_like(result)
+    comm.Allreduce(result, total, op=MPI.SUM)
+    total[owner == 0] = np.nan
+    start = int(np.sum(counts[: comm.rank]))
+    return total[start : start + mine.shape[0]]

@@ -96,7 +96,7 @@ def _nitsche_heat(k, blending, level, exact, *, lam=20.0, t_end=0.5):
         failures.append(previous.global_failures())
         e2, n2 = assemble_scalar(st, error), assemble_scalar(st, norm)
         relative.append(np.sqrt(abs(e2) / n2))
-    return relative, mismatch, failures
+    return relative, mismatch, failures, uh
 
 
 @pytest.mark.parametrize(
@@ -108,7 +108,7 @@ def test_nitsche_reproduces_a_solution_in_the_space(k, blending, exact):
     1e-14 at k = 2; with the old interface time rule 2k_t + 1: 2e-8 and 9e-12)."""
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a transfer failure would fail
-        relative, mismatch, failures = _nitsche_heat(k, blending, 2, exact)
+        relative, mismatch, failures, _ = _nitsche_heat(k, blending, 2, exact)
     assert max(relative) <= 1e-9
     assert sum(failures) == 0
     if blending == "smooth" or k == 1:  # q_s = 1: Theta_h = id
@@ -159,3 +159,26 @@ def test_transfer_bad_use_raises():
     mapping.update(_phi, TimeSlab(0.5, 0.75, 1))
     with pytest.raises(ValueError, match="consecutive"):
         st.update()
+
+
+def test_space_time_function_at_physical_points():
+    r"""``uh.eval(x, t)`` through the inverse of :math:`\Theta_h(\cdot, t)` (FE blending,
+    k = 2): where u_h = u (the consistency case) it gives u(x, t) at points of Omega_h(t)
+    to 1e-10, at three times of the last slab; NaN outside the active band; the points
+    of each rank are its own (2 ranks: different points per rank)."""
+    *_, uh = _nitsche_heat(2, "fe", 2, _quadratic_in_t)
+    slab = uh.space.mapping.current_slab()
+    rng = np.random.default_rng(7 + MPI.COMM_WORLD.rank)
+    for tau in (0.0, 0.4, 1.0):
+        t = slab.t_start + tau * slab.dt
+        radius = 0.55 * np.sqrt(rng.uniform(size=20))
+        angle = rng.uniform(0.0, 2.0 * np.pi, size=20)
+        x = np.zeros((3, 21))
+        x[0, :20] = 0.3 * t + radius * np.cos(angle)
+        x[1, :20] = 0.1 * t + radius * np.sin(angle)
+        x[:2, 20] = (0.99, -0.99)  # a corner of the box, far from the disc
+        values = uh.eval(x, t)
+        assert np.max(np.abs(values[:20] - _quadratic_in_t(x[:, :20], t))) <= 1e-10
+        assert np.isnan(values[20])
+    with pytest.raises(ValueError, match="outside the current slab"):
+        uh.eval(x, slab.t_end + 0.1)
