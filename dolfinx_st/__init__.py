@@ -43,6 +43,7 @@ from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.evaluation import domain_triangles
 from dolfinx_st.integration.forms import (
     SpaceTimeForm,
     SpaceTimeFunction,
@@ -80,6 +81,7 @@ __all__ = [
     "check_environment",
     "classify_cells",
     "create_box_mesh",
+    "domain_triangles",
     "eoc",
     "geometry_error",
     "geometry_study",

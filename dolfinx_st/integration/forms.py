@@ -405,9 +405,9 @@ class SpaceTimeFunction:
 
         Through the inverse of :math:`\Theta_h(\cdot, t)`, found on every rank's cells;
         NaN where no cell holds the point. See
-        :func:`~dolfinx_st.integration.transfer.evaluate_space_time_function`.
+        :func:`~dolfinx_st.integration.evaluation.evaluate_space_time_function`.
         """
-        from dolfinx_st.integration.transfer import evaluate_space_time_function
+        from dolfinx_st.integration.evaluation import evaluate_space_time_function
 
         return evaluate_space_time_function(self, x, t)
 

@@ -182,3 +182,29 @@ def test_space_time_function_at_physical_points():
         assert np.isnan(values[20])
     with pytest.raises(ValueError, match="outside the current slab"):
         uh.eval(x, slab.t_end + 0.1)
+
+
+def test_domain_triangles_cover_the_domain_and_carry_u_h():
+    r"""``domain_triangles``: u_h at the corners is u (the consistency case, FE blending,
+    k = 2) to 1e-10; the summed areas approach |Omega_h(t)| under refinement of the pieces
+    (a planar approximation of the curved cells: error O(h^2 4^-r))."""
+    from dolfinx_st import domain_triangles
+    from dolfinx_st.integration.measures import domain_measure_at
+
+    *_, uh = _nitsche_heat(2, "fe", 2, _quadratic_in_t)
+    mapping = uh.space.mapping
+    slab = mapping.current_slab()
+    t = slab.t_start + 0.3 * slab.dt
+    exact_area = domain_measure_at(mapping, 0.3)
+    errors = []
+    for refine in (0, 1, 2):
+        points, values = domain_triangles(uh, t, refine=refine)
+        x = np.zeros((3, points.shape[0] * 3))
+        x[:2] = points.reshape(-1, 2).T
+        assert np.max(np.abs(values.ravel() - _quadratic_in_t(x, t)), initial=0.0) <= 1e-10
+        e1, e2 = points[:, 1] - points[:, 0], points[:, 2] - points[:, 0]
+        area = 0.5 * np.sum(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]))
+        errors.append(abs(MPI.COMM_WORLD.allreduce(area) - exact_area) / exact_area)
+    # measured 2.2e-3, 5.4e-4, 1.4e-4: the factor 4 of each refinement
+    assert errors[2] <= 1e-3
+    assert errors[0] > 3.0 * errors[1] > 9.0 * errors[2]
