@@ -78,7 +78,7 @@ from mpi4py import MPI
 
 import numpy as np
 
-from dolfinx_st import FEBlending, SpaceTimeMapping, time_slabs
+from dolfinx_st import FEBlending, SpaceTimeMapping, domain_triangles, time_slabs
 from dolfinx_st.app.solve import case_mesh, convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
     SpaceTimeConvectionDiffusion,
@@ -132,15 +132,9 @@ snapshots = []  # (t, points (m, 3, 2), values (m, 3)) on rank 0
 
 
 def snapshot(t):
-    """Vertex points and u_h values of the active cells on Ω_h(t) (gathered on rank 0)."""
-    moved = mapping.deformed_mesh(t)
-    u_t = solver.solution.at(t)
-    cells = solver.space.active_cells()
-    cells = cells[cells < mesh.topology.index_map(2).size_local]
-    nodes = np.asarray(moved.geometry.dofmaps[0])[cells, :3]  # the vertices come first
-    dofs = np.asarray(u_t.function_space.dofmap.list)[cells, :3]
-    points = moved.geometry.x[nodes][..., :2]
-    values = u_t.x.array[dofs]
+    """Triangles of Ω_h(t) only and u_h at their corners (gathered on rank 0)."""
+    # the cut cells clipped at phi_h = 0 by the cut subdivision, mapped by Theta_h(., t)
+    points, values = domain_triangles(solver.solution, t, refine=1)
     gathered = comm.gather((points, values), root=0)
     if comm.rank == 0:
         snapshots.append(
@@ -168,10 +162,13 @@ if comm.rank == 0:
     )
 # -
 
-# ## $u_h$ on the deformed mesh at three times
+# ## $u_h$ on $\Omega_h(t)$ at three times
 #
-# `tripcolor` of the $P^2$ solution at the vertices of the curved mesh
-# $\Theta_h(\cdot, t)$ (active cells), with the exact interface $r = R$.
+# `tripcolor` of the $P^2$ solution on $\Omega_h(t)$ only (`domain_triangles`: the cells
+# inside, and the cut cells clipped at $\phi^{lin}(\cdot, t) = 0$ by the cut subdivision,
+# each piece refined once and mapped by $\Theta_h(\cdot, t)$), not on the extension over
+# the active band, with the exact interface $r = R$ dashed. The VTX output carries
+# $\phi_h$ (`phi_h`), so ParaView can clip at $\phi_h = 0$ the same way.
 
 # +
 if comm.rank == 0:
@@ -188,7 +185,7 @@ if comm.rank == 0:
         xy = points.reshape(-1, 2)
         tri = Triangulation(xy[:, 0], xy[:, 1], np.arange(xy.shape[0]).reshape(-1, 3))
         image = ax.tripcolor(tri, values.ravel(), shading="gouraud", vmin=vmin, vmax=vmax)
-        ax.triplot(tri, lw=0.2, color="k", alpha=0.3)
+        ax.triplot(tri, lw=0.1, color="k", alpha=0.2)
         rho = np.sin(2 * np.pi * t) / np.pi
         ax.plot(0.5 * np.cos(theta), rho + 0.5 * np.sin(theta), "w--", lw=1)
         ax.set_title(f"$u_h$ at t = {t:g}")
