@@ -50,6 +50,7 @@ from dolfinx_st.integration.forms import (
     SpaceTimeFunctionSpace,
     assemble_scalar,
 )
+from dolfinx_st.integration.norms import SquaredNorm
 from dolfinx_st.integration.transfer import SlabTransfer
 from dolfinx_st.io import MovingDomainWriter
 
@@ -74,6 +75,7 @@ __all__ = [
     "SpaceTimeLevelSet",
     "SpaceTimeLinearProblem",
     "SpaceTimeMapping",
+    "SquaredNorm",
     "TimeSlab",
     "__version__",
     "assemble_scalar",

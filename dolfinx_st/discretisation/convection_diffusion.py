@@ -63,6 +63,7 @@ from dolfinx_st.integration.forms import (
     assemble_scalar,
     check_quadrature_degree,
 )
+from dolfinx_st.integration.norms import SquaredNorm
 
 __all__ = [
     "ITERATIVE_PETSC_OPTIONS",
@@ -324,6 +325,15 @@ class SpaceTimeConvectionDiffusion:
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.
+        error_functionals: ``"fitted"`` (default): :math:`e_T^2` and :math:`e_{H^1}^2` on
+            the fitted rule of the forms' degree on the cut cells (partly negative weights:
+            a slab's value can be negative); ``"nonnegative"``: by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` (positive rules inside, the
+            :math:`L^2` projection of the error on each cut part, integrated exactly:
+            nonnegative on every slab, the cut parts on the error degree and, for
+            :math:`e_{H^1}`, :math:`2k_t + 4` in time). circle_updown k = 2 level 2
+            against a rule of degree 12/14: e_H1 3e-5 relative off (fitted: 3e-4), e_T 2e-7
+            (fitted: 9e-7); it costs 1.8 s against 0.04 s per run of four slabs.
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems (default MUMPS LU with
@@ -346,6 +356,7 @@ class SpaceTimeConvectionDiffusion:
         gamma: float = 0.05,
         quadrature_degree: int | None = None,
         error_quadrature_degree: int | None = None,
+        error_functionals: str = "fitted",
         time_points: int | None = None,
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
@@ -434,9 +445,10 @@ class SpaceTimeConvectionDiffusion:
         uh = self.problem.u.value
         check_quadrature_degree("error_quadrature_degree", error_quadrature_degree)
         self.error_quadrature_degree: int | None = None
-        self._functionals: dict[str, CompiledSpaceTimeForm] = {
+        self._functionals: dict[str, Any] = {
             "mass_end": CompiledSpaceTimeForm(st, uh * st.dOmega_end)
         }
+        self._nonnegative: dict[str, SquaredNorm] = {}
         if exact is not None:
             grad_error = st.grad(uh) - apply_derivatives(ufl.diff(exact, X))
             e = apply_derivatives(uh - exact)
@@ -452,6 +464,24 @@ class SpaceTimeConvectionDiffusion:
                 ufl.inner(grad_error, grad_error) * st.dQ,
                 quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
+            # the same errors, nonnegative on every slab (positive rules inside, projected
+            # values on the cut cells' fitted rule of the error degree: integration/norms.py)
+            self._nonnegative = {
+                "error_end": SquaredNorm(st, e, st.dOmega_end(degree=self.error_quadrature_degree)),
+                "gradient_error": SquaredNorm(
+                    st,
+                    grad_error,
+                    st.dQ(
+                        degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
+                        time_degree=2 * time_degree + 4,
+                    ),
+                ),
+            }
+        if error_functionals not in ("nonnegative", "fitted"):
+            raise ValueError(
+                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
+            )
+        self.error_functionals = error_functionals
         self._last_end: float | None = None
 
     @property
@@ -497,6 +527,8 @@ class SpaceTimeConvectionDiffusion:
         self._last_end = float(slab.t_end)
         tic = time.perf_counter()
         values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
+        if self.error_functionals == "nonnegative":
+            values.update({key: norm.assemble() for key, norm in self._nonnegative.items()})
         seconds["errors"] = time.perf_counter() - tic
         failures = self.transfer.global_failures()
         return SlabResult(

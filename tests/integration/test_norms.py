@@ -1,0 +1,117 @@
+r"""``SquaredNorm``: :math:`\int |w|^2` nonnegative on every part, exact on its polynomials.
+
+On the planar front of ``test_exactness.py`` (:math:`\Theta_h = \mathrm{id}`, closed-form
+integrals):
+
+- exact (1e-12) for :math:`w` in :math:`P^p(\hat x)\otimes P^r(\tau)` on ``dQ``,
+  ``dOmega_end`` and ``dGamma``;
+- for :math:`w = e^{\lambda(x - 0.3 - 0.2t)}`, growing outside the domain, the fitted rule
+  gives a negative :math:`\int\!\!\int w^2` at :math:`\lambda = 20` (measured -2.2e-2 where
+  the value is 1.25e-2); the squared norm stays nonnegative on every part; at
+  :math:`\lambda = 5` it is within 1e-4 of the value;
+- the DG solver's ``error_functionals="nonnegative"`` gives the fitted errors (at
+  circle_updown k = 2 levels 3 and 4 both are within 1e-8 of a rule of degree 12-14, the
+  fitted ones 6e-7 (e_T) and 3e-5 (e_H1) off; 20.4 s against 1.5 s for the 16 slabs of
+  level 4).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+from mpi4py import MPI
+
+import numpy as np
+import pytest
+import ufl
+from test_exactness import T0, T1, _edge, _exact, _front, _time_integral
+
+from dolfinx_st import (
+    SpaceTimeFunctionSpace,
+    SpaceTimeMapping,
+    TimeSlab,
+    assemble_scalar,
+    create_box_mesh,
+    time_slabs,
+)
+from dolfinx_st.integration.norms import SquaredNorm
+
+
+@pytest.fixture(scope="module")
+def space():
+    mesh = create_box_mesh(MPI.COMM_WORLD, (0.0, 0.0), (1.0, 1.0), 0.25, kind="structured")
+    mapping = SpaceTimeMapping(mesh, 1, 1, outside_box="ignore")
+    st = SpaceTimeFunctionSpace(mapping, 2, 2)
+    mapping.update(_front, TimeSlab(T0, T1, 1))
+    st.update()
+    return st
+
+
+@pytest.mark.parametrize("kind", ["Q", "end", "interface"])
+def test_squared_norm_is_exact_on_its_polynomials(space, kind):
+    st = space
+    x = st.x
+    measure = {"Q": st.dQ, "end": st.dOmega_end, "interface": st.dGamma}[kind]
+    norm = SquaredNorm(st, x[0] * x[1] ** 2 * st.t**2, measure)
+    assert norm.degrees == ((3, 2) if kind == "Q" else (3, 0) if kind == "end" else (3, 3))
+    t_factor = T1**4 if kind == "end" else 1.0  # dOmega_end: t = T1
+    a, b = 2, 4
+    if kind == "interface":  # x = 0.3 + 0.2 t on the front: x^2 t^4 as a function of t
+        exact = _time_integral(lambda t: _edge(t) ** 2 * t**4) / (b + 1)
+    else:
+        exact = _exact(kind, a, b, 4) * t_factor
+    assert norm.assemble() == pytest.approx(exact, rel=1e-12)
+
+
+def _steep(st, lam):
+    x = st.x
+    return ufl.exp(lam * (x[0] - 0.3 - 0.2 * st.t)) * (1.0 + 0.0 * x[1])
+
+
+def test_squared_norm_stays_nonnegative_where_the_fitted_rule_does_not(space):
+    st = SpaceTimeFunctionSpace(space.mapping, 1, 1)  # the rule of degree 4
+    st.update()
+    w = _steep(st, 20.0)
+    assert assemble_scalar(st, w * w * st.dQ) < 0.0  # the fitted rule's failure
+    for measure in (st.dQ, st.dOmega_end, st.dOmega_start, st.dGamma):
+        parts = SquaredNorm(st, w, measure).parts()
+        assert parts["inside"] >= 0.0
+        assert parts["cut"] >= 0.0
+
+
+def test_squared_norm_of_a_smooth_function(space):
+    st = space
+    exact = _time_integral(lambda t: (1.0 - np.exp(-10.0 * _edge(t))) / 10.0)
+    assert SquaredNorm(st, _steep(st, 5.0), st.dQ).assemble() == pytest.approx(exact, rel=1e-4)
+
+
+def test_dg_nonnegative_error_functionals():
+    r"""circle_updown k = 2 level 1: the nonnegative e_T^2, e_H1^2 equal the fitted ones to
+    1e-3 and 1e-2 (level 1 is coarse; the cut cells carry much of the error)."""
+    from dolfinx_st.app.solve import case_mesh
+    from dolfinx_st.discretisation.convection_diffusion import (
+        SpaceTimeConvectionDiffusion,
+        load_dg_case,
+    )
+
+    case = load_dg_case("circle_updown")
+    mesh = case_mesh(case, MPI.COMM_WORLD, 1)
+    results = {}
+    for route in ("fitted", "nonnegative"):
+        mapping = SpaceTimeMapping(mesh, 2, 2, distance_limiter=0.5)
+        solver = SpaceTimeConvectionDiffusion(mapping, case, 2, 2, error_functionals=route)
+        h1 = 0.0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            for slab in time_slabs(case.t_end, case.num_slabs(1), 2):
+                r = solver.step(slab)
+                assert r.error_end_squared >= 0.0 and r.gradient_error_squared >= 0.0
+                h1 += r.gradient_error_squared
+        results[route] = (r.error_end_squared, h1)
+    # e_T: 0.0521779 (nonnegative), 0.0521753 (fitted), 0.0521786 on a rule of degree 14
+    assert results["nonnegative"][0] == pytest.approx(results["fitted"][0], rel=1e-3)
+    assert results["nonnegative"][1] == pytest.approx(results["fitted"][1], rel=1e-2)
+    with pytest.raises(ValueError, match="error_functionals"):
+        SpaceTimeConvectionDiffusion(
+            SpaceTimeMapping(mesh, 2, 2), case, 2, 2, error_functionals="positive"
+        )
