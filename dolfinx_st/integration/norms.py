@@ -175,9 +175,11 @@ class SquaredNorm:
         phi = np.einsum("sa,tb->tsab", self._space_basis, time_basis).reshape(
             tau.size, nq, -1
         )  # (t, s, N)
-        mu = weights * measure[None]  # (t, c, s)
-        gram = np.einsum("tcs,tsa,tsb->cab", mu, phi, phi, optimize=True)
-        rhs = np.einsum("tcs,tsa,itcs->cia", mu, phi, v, optimize=True)
+        mu = (weights * measure[None]).transpose(1, 0, 2).reshape(cells.size, -1)  # (c, m)
+        phi = phi.reshape(-1, phi.shape[-1])  # (m, N), m = (t, s)
+        gram = np.matmul(phi.T[None] * mu[:, None, :], phi)  # (c, N, N)
+        weighted = v.transpose(2, 0, 1, 3).reshape(cells.size, v.shape[0], -1) * mu[:, None]
+        rhs = np.matmul(weighted, phi)  # (c, comp, N)
         lam, vecs = np.linalg.eigh(gram)
         # the full cell's Gram matrix is |det J_T| |I_n| I: drop directions of the cut part
         # below CUTOFF of it (functions that live outside the cut part)
