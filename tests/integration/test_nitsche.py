@@ -54,8 +54,11 @@ def _quadratic_in_t(x, t):
     return 1.0 + x[0] - 2.0 * x[1] + 3.0 * t - 2.0 * t * t
 
 
-def _nitsche_heat(k, blending, level, exact, *, lam=20.0, t_end=0.5):
-    """Solve the Nitsche heat problem; per slab ||u - u_h||/||u|| on Omega_h(t_n)."""
+def _nitsche_heat(k, blending, level, exact, *, lam=20.0, t_end=0.5, robin=None):
+    """Solve the Nitsche heat problem; per slab ||u - u_h||/||u|| on Omega_h(t_n).
+
+    ``robin=beta``: the Robin condition d_n u + beta u = r instead (natural, no Nitsche).
+    """
     h = 0.4 * 2.0**-level
     mesh = create_box_mesh(MPI.COMM_WORLD, (-1.0, -1.0), (1.0, 1.0), h, kind="structured")
     mapping = SpaceTimeMapping(mesh, k, k, blending=blending, outside_box="ignore")
@@ -72,16 +75,15 @@ def _nitsche_heat(k, blending, level, exact, *, lam=20.0, t_end=0.5):
         return ufl.dot(st.grad(w), st.n)
 
     penalty = lam * k**2 / st.h
-    a = (
-        (st.dt(u) * v + ufl.inner(st.grad(u), st.grad(v))) * st.dQ
-        + u * v * st.dOmega_start
-        + (-dn(u) * v - dn(v) * u + penalty * u * v) * st.dGamma
-    )
-    L = (
-        f * v * st.dQ
-        + previous.value * v * st.dOmega_start
-        + (-dn(v) * g + penalty * g * v) * st.dGamma
-    )
+    a = (st.dt(u) * v + ufl.inner(st.grad(u), st.grad(v))) * st.dQ + u * v * st.dOmega_start
+    L = f * v * st.dQ + previous.value * v * st.dOmega_start
+    if robin is None:
+        a = a + (-dn(u) * v - dn(v) * u + penalty * u * v) * st.dGamma
+        L = L + (-dn(v) * g + penalty * g * v) * st.dGamma
+    else:
+        r = apply_derivatives(ufl.dot(ufl.diff(u_exact, X), st.n) + robin * u_exact)
+        a = a + robin * u * v * st.dGamma
+        L = L + r * v * st.dGamma
     problem = SpaceTimeLinearProblem(
         a, L, st, u=uh, penalty=PatchGhostPenalty(st, 0.05, h_power=1.0)
     )
@@ -208,3 +210,14 @@ def test_domain_triangles_cover_the_domain_and_carry_u_h():
     # measured 2.2e-3, 5.4e-4, 1.4e-4: the factor 4 of each refinement
     assert errors[2] <= 1e-3
     assert errors[0] > 3.0 * errors[1] > 9.0 * errors[2]
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_robin_condition_reproduces_a_solution_in_the_space(k):
+    r"""The natural Robin condition :math:`\partial_n u + \beta u = r` (:math:`\beta = 2`,
+    ``beta * u * v * st.dGamma`` in a, ``r * v * st.dGamma`` in L) on the moving boundary,
+    FE blending: the solution in V_h^n is reproduced to 1e-9 relative (measured 2.9e-11 at
+    k = 1, 3.4e-14 at k = 2)."""
+    exact = _linear if k == 1 else _quadratic_in_t
+    relative, *_ = _nitsche_heat(k, "fe", 2, exact, robin=2.0)
+    assert max(relative) <= 1e-9
