@@ -464,8 +464,15 @@ class SpaceTimeConvectionDiffusion:
                 ufl.inner(grad_error, grad_error) * st.dQ,
                 quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
-            # the same errors, nonnegative on every slab (positive rules inside, projected
-            # values on the cut cells' fitted rule of the error degree: integration/norms.py)
+        if error_functionals not in ("nonnegative", "fitted"):
+            raise ValueError(
+                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
+            )
+        self.error_functionals = error_functionals
+        if exact is not None and error_functionals == "nonnegative":
+            # the same errors, nonnegative on every slab (positive rules inside, the L2
+            # projection on each cut part integrated exactly: integration/norms.py)
+            assert self.error_quadrature_degree is not None
             self._nonnegative = {
                 "error_end": SquaredNorm(st, e, st.dOmega_end(degree=self.error_quadrature_degree)),
                 "gradient_error": SquaredNorm(
@@ -477,11 +484,6 @@ class SpaceTimeConvectionDiffusion:
                     ),
                 ),
             }
-        if error_functionals not in ("nonnegative", "fitted"):
-            raise ValueError(
-                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
-            )
-        self.error_functionals = error_functionals
         self._last_end: float | None = None
 
     @property
