@@ -70,7 +70,7 @@ def test_demo_mpi(demo: Path, tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.skip_in_parallel
 def test_nitsche_demo_rates_full(tmp_path: Path) -> None:
-    """k = 1, 2, 3 over levels 1-4, FE and smooth blending (about 10 minutes on 2 ranks)."""
+    """k = 1, 2, 3 over levels 1-4, FE and smooth blending (5 min 16 s on 2 ranks here)."""
     demo = DEMO_DIR / "demo_nitsche_moving_boundary.py"
     _run(
         [_mpiexec(), "-n", "2", sys.executable, str(demo)],
