@@ -42,6 +42,7 @@ from dolfinx_st.integration.forms import (
     SpaceTimeFunctionSpace,
     assemble_scalar,
 )
+from dolfinx_st.integration.norms import SquaredNorm
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
 
@@ -144,6 +145,13 @@ class SpaceTimeL2Projection:
         penalty_degree: Spatial degree of the penalty's patch rule (default: the library's).
         error_degree: Spatial degree of the error integrals (default ``quadrature_degree``;
             the paper measured with :math:`2k`).
+        error_functionals: ``"fitted"`` (default): the errors on the fitted rule (partly
+            negative weights on the cut cells); ``"nonnegative"``: by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab
+            (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time). Kite, FE
+            blending: the errors change by at most 9e-4 relative (k = 2, levels 1–3) and
+            5e-5 (k = 4, levels 1–2); the errors stage takes 1.9 s instead of 0.3 s at
+            k = 2 level 3.
         solver: ``"mumps"`` (default), ``"asm"`` or ``"cg"`` (:func:`solver_options`);
             ignored where ``petsc_options`` are given.
         solver_rtol: Relative tolerance of ``"asm"`` and ``"cg"``.
@@ -170,6 +178,7 @@ class SpaceTimeL2Projection:
         penalty_time_points: int | None = None,
         penalty_degree: int | None = None,
         error_degree: int | None = None,
+        error_functionals: str = "fitted",
         solver: Literal["mumps", "asm", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",
@@ -239,10 +248,22 @@ class SpaceTimeL2Projection:
         self.error_space = es
         uh = ufl.dot(es.time_basis_values, self.problem.u.coefficients)
         fe = es.coefficient(self._evaluate_target)
-        self._errors = {
-            "Q": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dQ),
-            "end": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dOmega_end),
-        }
+        if error_functionals not in ("fitted", "nonnegative"):
+            raise ValueError(
+                f"error_functionals must be 'fitted' or 'nonnegative', got {error_functionals!r}"
+            )
+        self.error_functionals = error_functionals
+        self._errors: dict[str, Any] = {}
+        if error_functionals == "nonnegative":
+            self._errors = {
+                "Q": SquaredNorm(es, uh - fe, es.dQ(time_degree=2 * es.time_degree + 4)),
+                "end": SquaredNorm(es, uh - fe, es.dOmega_end),
+            }
+        else:
+            self._errors = {
+                "Q": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dQ),
+                "end": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dOmega_end),
+            }
 
     def _evaluate_target(self, x: npt.NDArray[np.float64], t: Any) -> npt.ArrayLike:
         assert self._target is not None
@@ -289,8 +310,11 @@ class SpaceTimeL2Projection:
         self.problem.solve()
         seconds = {"quadrature": quadrature, **self.problem.seconds}
         tic = time.perf_counter()
-        err_q = assemble_scalar(self.error_space, self._errors["Q"])
-        err_t = assemble_scalar(self.error_space, self._errors["end"])
+        if self.error_functionals == "nonnegative":
+            err_q, err_t = self._errors["Q"].assemble(), self._errors["end"].assemble()
+        else:
+            err_q = assemble_scalar(self.error_space, self._errors["Q"])
+            err_t = assemble_scalar(self.error_space, self._errors["end"])
         seconds["errors"] = time.perf_counter() - tic
         return ProjectionResult(
             error_squared=err_q,

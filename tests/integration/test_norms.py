@@ -115,3 +115,28 @@ def test_dg_nonnegative_error_functionals():
         SpaceTimeConvectionDiffusion(
             SpaceTimeMapping(mesh, 2, 2), case, 2, 2, error_functionals="positive"
         )
+
+
+def test_projection_nonnegative_error_functionals():
+    r"""Kite, k = 2, level 1, FE blending: ``error_functionals="nonnegative"`` gives the
+    fitted L2(Q_h) and L2(Omega_h(T)) errors to 4e-3 in the squares (measured 9.8e-4 and
+    1.8e-3; the paper's table is kept to 1 %), nonnegative on every slab."""
+    from dolfinx_st import load_case
+    from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+
+    case = load_case("kite")
+    mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, case.mesh_size(1))
+    totals = {}
+    for route in ("fitted", "nonnegative"):
+        mapping = SpaceTimeMapping(mesh, 2, 2)
+        projection = SpaceTimeL2Projection(mapping, 2, 2, error_functionals=route)
+        err_q = 0.0
+        for slab in time_slabs(case.t_end, case.num_slabs(1), 2):
+            mapping.update(case.levelset, slab)
+            r = projection.solve(case.solution)
+            assert r.error_squared >= 0.0 and r.final_error_squared >= 0.0
+            err_q += r.error_squared
+        totals[route] = (err_q, r.final_error_squared)
+    for fitted, nonnegative in zip(totals["fitted"], totals["nonnegative"], strict=True):
+        assert nonnegative == pytest.approx(fitted, rel=4e-3)
+        assert nonnegative != fitted
