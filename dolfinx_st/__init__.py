@@ -50,12 +50,15 @@ from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.evaluation import domain_triangles
 from dolfinx_st.integration.forms import (
     SpaceTimeForm,
     SpaceTimeFunction,
     SpaceTimeFunctionSpace,
     assemble_scalar,
 )
+from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.transfer import SlabTransfer
 from dolfinx_st.io import MovingDomainWriter
 
 __all__ = [
@@ -69,6 +72,7 @@ __all__ = [
     "PatchGhostPenalty",
     "ProjectionResult",
     "SlabGeometry",
+    "SlabTransfer",
     "SmoothBlending",
     "SpaceTimeConvectionDiffusion",
     "SpaceTimeForm",
@@ -79,6 +83,7 @@ __all__ = [
     "SpaceTimeLinearProblem",
     "SpaceTimeMapping",
     "SpaceTimeNonlinearProblem",
+    "SquaredNorm",
     "TimeSlab",
     "__version__",
     "assemble_scalar",
@@ -87,6 +92,7 @@ __all__ = [
     "classify_cells",
     "create_box_mesh",
     "derivative",
+    "domain_triangles",
     "eoc",
     "geometry_error",
     "geometry_study",

@@ -26,7 +26,9 @@ layer of :mod:`dolfinx_st.integration.forms` these are the lines (see
         + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ + u * v * st.dOmega_start
     L = f * v * st.dQ + u_previous * v * st.dOmega_start
 
-**Transfer between slabs** (the upwind value :math:`u_h^{n-1,-}`): it is evaluated at each
+**Transfer between slabs** (the upwind value :math:`u_h^{n-1,-}`, the public
+:meth:`SpaceTimeFunctionSpace.previous
+<dolfinx_st.integration.forms.SpaceTimeFunctionSpace.previous>`): it is evaluated at each
 quadrature point :math:`y = \Theta_h^n(\hat x_q, t_{n-1})` of :math:`\Omega_h^n(t_{n-1})`
 through the inverse of the previous mapping :math:`\Theta_h^{n-1}(\cdot, t_{n-1})` on the
 same cell (Newton in reference coordinates, the cell's polynomial extension where
@@ -53,7 +55,6 @@ import numpy.typing as npt
 import ufl
 from ufl.algorithms.apply_derivatives import apply_derivatives
 
-from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.discretisation.solvers import SolverChoice
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
@@ -63,6 +64,7 @@ from dolfinx_st.integration.forms import (
     assemble_scalar,
     check_quadrature_degree,
 )
+from dolfinx_st.integration.norms import SquaredNorm
 
 __all__ = [
     "ITERATIVE_PETSC_OPTIONS",
@@ -329,13 +331,24 @@ class SpaceTimeConvectionDiffusion:
         time_degree: Temporal order :math:`k_t`.
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
         quadrature_degree: Spatial degree of the rules (default :math:`2k_s`, the order of
-            ngsxfem's space-time DG demo; the cut-cell rule has twice this degree).
+            ngsxfem's space-time DG demo; the cut cells' fitted rule is exact to this degree
+            in :math:`\hat x`, on the points of basix's rule of twice the degree).
         error_quadrature_degree: Spatial degree of the plain rule of :math:`e_T` on inside
             cells (default :math:`\max(q, 2k_s + 4)`; two less for :math:`e_{H^1}`; the cut
-            cells keep the fitted rule of degree :math:`2q`). :math:`(u - u_h)^2` is of degree
+            cells keep the fitted rule, exact to degree :math:`q` in :math:`\hat x` and
+            :math:`2k_t` in :math:`\tau`). :math:`(u - u_h)^2` is of degree
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.
+        error_functionals: ``"fitted"`` (default): :math:`e_T^2` and :math:`e_{H^1}^2` on
+            the fitted rule of the forms' degree on the cut cells (partly negative weights:
+            a slab's value can be negative); ``"nonnegative"``: by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` (positive rules inside, the
+            :math:`L^2` projection of the error on each cut part, integrated exactly:
+            nonnegative on every slab, the cut parts on the error degree and, for
+            :math:`e_{H^1}`, :math:`2k_t + 4` in time). circle_updown k = 2 level 2
+            against a rule of degree 12/14: e_H1 3e-5 relative off (fitted: 3e-4), e_T 2e-7
+            (fitted: 9e-7); it costs 1.8 s against 0.04 s per run of four slabs.
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems; they override
@@ -363,6 +376,7 @@ class SpaceTimeConvectionDiffusion:
         gamma: float = 0.05,
         quadrature_degree: int | None = None,
         error_quadrature_degree: int | None = None,
+        error_functionals: str = "fitted",
         time_points: int | None = None,
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
@@ -405,7 +419,22 @@ class SpaceTimeConvectionDiffusion:
 
         # the method, as a user writes it
         u, v = st.trial_function(), st.test_function()
-        u_previous = st.quadrature_coefficient(self._previous_values)
+        uh_function = st.function("u")
+        if case.initial is not None:
+            initial = case.initial
+
+            def u0(x):
+                return initial(x, NUMPY)
+        else:
+            solution = case.solution
+            assert solution is not None
+
+            def u0(x):
+                return solution(x, 0.0, NUMPY)
+
+        # u_h^{n-1,-} at t_{n-1} (u_0 on the first slab), the public transfer
+        self.transfer = st.previous(uh_function, u0)
+        u_previous = self.transfer.value
         a = (
             (st.dt(u) + ufl.dot(w, st.grad(u)) + div_w * u) * v * st.dQ
             + alpha * ufl.inner(st.grad(u), st.grad(v)) * st.dQ
@@ -421,13 +450,15 @@ class SpaceTimeConvectionDiffusion:
             petsc_options=petsc_options,
             petsc_options_prefix=petsc_options_prefix,
             solver=solver,
+            u=uh_function,
         )
         uh = self.problem.u.value
         check_quadrature_degree("error_quadrature_degree", error_quadrature_degree)
         self.error_quadrature_degree: int | None = None
-        self._functionals: dict[str, CompiledSpaceTimeForm] = {
+        self._functionals: dict[str, Any] = {
             "mass_end": CompiledSpaceTimeForm(st, uh * st.dOmega_end)
         }
+        self._nonnegative: dict[str, SquaredNorm] = {}
         if exact is not None:
             grad_error = st.grad(uh) - apply_derivatives(ufl.diff(exact, X))
             e = apply_derivatives(uh - exact)
@@ -443,74 +474,32 @@ class SpaceTimeConvectionDiffusion:
                 ufl.inner(grad_error, grad_error) * st.dQ,
                 quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
-        self._previous: dict[str, Any] | None = None
-        self._previous_ready = False
+        if error_functionals not in ("nonnegative", "fitted"):
+            raise ValueError(
+                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
+            )
+        self.error_functionals = error_functionals
+        if exact is not None and error_functionals == "nonnegative":
+            # the same errors, nonnegative on every slab (positive rules inside, the L2
+            # projection on each cut part integrated exactly: integration/norms.py)
+            assert self.error_quadrature_degree is not None
+            self._nonnegative = {
+                "error_end": SquaredNorm(st, e, st.dOmega_end(degree=self.error_quadrature_degree)),
+                "gradient_error": SquaredNorm(
+                    st,
+                    grad_error,
+                    st.dQ(
+                        degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
+                        time_degree=2 * time_degree + 4,
+                    ),
+                ),
+            }
         self._last_end: float | None = None
-        self.transfer_failures = 0
-        self._transfer_seconds = 0.0
 
     @property
     def solution(self):
         """:math:`u_h` on the current slab (a SpaceTimeFunction)."""
         return self.problem.u
-
-    def _previous_values(self, cells, reference_points, physical_points, t):
-        """:math:`u_h^{n-1,-}` (or :math:`u_0`) at the start quadrature points ``(n, q)``."""
-        tic = time.perf_counter()
-        try:
-            return self._upwind_values(cells, reference_points, physical_points, t)
-        finally:
-            self._transfer_seconds += time.perf_counter() - tic
-
-    def _upwind_values(self, cells, reference_points, physical_points, t):
-        """The work of :meth:`_previous_values` (timed there as the transfer)."""
-        if self._previous is None:
-            x = np.zeros((3, physical_points.shape[0] * physical_points.shape[1]))
-            x[: physical_points.shape[2]] = physical_points.reshape(-1, physical_points.shape[2]).T
-            case = self.case
-            if case.initial is not None:
-                values = case.initial(x, NUMPY)
-            else:
-                assert case.solution is not None
-                values = case.solution(x, t, NUMPY)
-            values = np.asarray(values, dtype=np.float64) + 0.0 * x[0]
-            if not np.all(np.isfinite(values)):
-                raise ValueError("the initial value u0 returned NaN or inf")
-            return values.reshape(physical_points.shape[:2])
-        prev = self._previous
-        n, q = physical_points.shape[:2]
-        if n == 0:
-            return np.zeros((0, q))
-        gspace = self.mapping.space
-        tdim = gspace.tdim
-        cell_dofs = gspace.cell_dofs[cells]
-        dofs_d = prev["deformation"][cell_dofs]  # (n, nd, gdim)
-        xi = np.tile(reference_points, (n, 1, 1))  # (n, q, tdim)
-        # where the two maps coincide on the cell (smooth blending everywhere, FE blending
-        # away from the interface) the preimage is the reference point itself
-        moved = np.flatnonzero(np.any(dofs_d != prev["current"][cell_dofs], axis=(1, 2)))
-        if moved.size:
-            target = physical_points[moved] - gspace.cell_vertices[cells[moved], 0][:, None]
-            x, _, residual_over_h, _ = invert_deformed_maps(
-                gspace.element,
-                gspace.jacobians[cells[moved]],
-                dofs_d[moved],
-                target,
-                xi[moved],
-                gspace.cell_diameters[cells[moved]],
-                tolerance=1e-13,
-                max_iterations=20,
-            )
-            # 1e-13 h is the target; 1e-10 h where rounding stalls Newton above it
-            ok = residual_over_h <= 1e-10
-            self.transfer_failures += int(np.count_nonzero(~ok))
-            xi[moved] = np.where(ok[..., None], x, xi[moved])
-        xi = xi.reshape(n * q, tdim)
-        cell_of = np.repeat(cells, q)
-        uspace = self.space.space
-        tab_u = uspace.element.tabulate(0, xi)[0, :, :, 0]  # (N, nd_u)
-        values = np.einsum("mk,mk->m", tab_u, prev["top"][uspace.cell_dofs[cell_of]])
-        return values.reshape(n, q)
 
     def step(self, slab) -> SlabResult:
         """Update the mapping to ``slab``, assemble, solve and measure (collective)."""
@@ -530,41 +519,30 @@ class SpaceTimeConvectionDiffusion:
                 f"slab [{slab.t_start}, {slab.t_end}] does not start where the last one ended "
                 f"(t = {self._last_end}): step through consecutive slabs"
             )
-        if self._previous_ready:
-            gdim = mapping.space.gdim
-            self._previous = {
-                "deformation": mapping.deformation_values_at([1.0])[0].reshape(-1, gdim),
-                "top": self.problem.u.values_at(1.0).copy(),
-            }
         tic = time.perf_counter()
         mapping.update(self.case.phi, slab)
         seconds["mapping"] = time.perf_counter() - tic
         tic = time.perf_counter()
-        self.space.update()
+        self.space.update()  # the transfer takes u_h(t_{n-1}^-) of the last slab here
         seconds["quadrature"] = time.perf_counter() - tic
-        self.transfer_failures = 0
-        if self._previous is not None:
-            current = mapping.deformation_values_at([0.0])[0].reshape(-1, mapping.space.gdim)
-            self._previous["current"] = current
-            local = float(np.max(np.abs(current - self._previous["deformation"]), initial=0.0))
-            mismatch = float(comm.allreduce(local, op=MPI.MAX))
+        mismatch = self.transfer.slab_end_mismatch()
         if comm.allreduce(self.space.active_cells().size, op=MPI.SUM) == 0:
             raise ValueError(
                 f"the domain is empty on the slab [{slab.t_start}, {slab.t_end}]: phi > 0 at "
                 "every vertex; check the level set and the box"
             )
-        self._transfer_seconds = 0.0
         self.problem.solve()
         seconds.update(self.problem.seconds)
         # the transfer of u_h^{n-1,-} (u_0 on the first slab) runs inside the assembly
-        seconds["transfer"] = self._transfer_seconds
-        seconds["assembly"] = seconds.get("assembly", 0.0) - self._transfer_seconds
-        self._previous_ready = True
+        seconds["transfer"] = self.transfer.seconds
+        seconds["assembly"] = seconds.get("assembly", 0.0) - self.transfer.seconds
         self._last_end = float(slab.t_end)
         tic = time.perf_counter()
         values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
+        if self.error_functionals == "nonnegative":
+            values.update({key: norm.assemble() for key, norm in self._nonnegative.items()})
         seconds["errors"] = time.perf_counter() - tic
-        failures = int(comm.allreduce(self.transfer_failures, op=MPI.SUM))
+        failures = self.transfer.global_failures()
         return SlabResult(
             error_end_squared=values.get("error_end", 0.0),
             gradient_error_squared=values.get("gradient_error", 0.0),
