@@ -20,16 +20,10 @@ import dolfinx.mesh
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["check_simplex_affine", "create_box_mesh", "mesh_size"]
+# check_simplex_affine lives in the core (dolfinx_st.geometry.space); importable from here
+from dolfinx_st.geometry.space import check_simplex_affine
 
-_SIMPLEX_FOR = {
-    dolfinx.mesh.CellType.quadrilateral: "triangle",
-    dolfinx.mesh.CellType.hexahedron: "tetrahedron",
-    dolfinx.mesh.CellType.interval: "triangle",
-    dolfinx.mesh.CellType.prism: "tetrahedron",
-    dolfinx.mesh.CellType.pyramid: "tetrahedron",
-}
-_SIMPLICES = (dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.tetrahedron)
+__all__ = ["check_simplex_affine", "create_box_mesh", "mesh_size"]
 
 # Fixed gmsh seed so that the unstructured meshes are reproducible.
 _GMSH_RANDOM_SEED = 1
@@ -257,33 +251,3 @@ def mesh_size(mesh: dolfinx.mesh.Mesh) -> float:
         lengths = np.linalg.norm(xc[:, i, :] - xc[:, j, :], axis=2)
         local = float(lengths.max())
     return float(mesh.comm.allreduce(local, op=MPI.MAX))
-
-
-def check_simplex_affine(mesh: dolfinx.mesh.Mesh) -> None:
-    r"""Check that ``mesh`` is simplicial with an affine (degree-1) geometry.
-
-    dolfinx_st builds its P1 reference geometry and the mapping :math:`\Theta_h` on
-    triangles / tetrahedra with straight (affine) cells. Both properties are global,
-    so every rank reaches the same outcome without communication.
-
-    Args:
-        mesh: The background mesh.
-
-    Raises:
-        ValueError: If the cell type is not triangle / tetrahedron, or the coordinate
-            element degree is not 1.
-    """
-    cell_type = mesh.topology.cell_type
-    if cell_type not in _SIMPLICES:
-        simplex = _SIMPLEX_FOR.get(cell_type, "triangle")
-        raise ValueError(
-            "dolfinx_st needs a simplicial mesh (triangles or tetrahedra); got "
-            f"{cell_type.name}. Create the mesh with cell_type=CellType.{simplex}."
-        )
-    degree = mesh.geometry.cmaps[0].degree
-    if degree != 1:
-        raise ValueError(
-            "dolfinx_st needs an affine mesh (coordinate element degree 1); got degree "
-            f"{degree}. Create a P1 mesh (e.g. with dolfinx_st.app.meshes.create_box_mesh); "
-            "the higher-order geometry is built by the space-time mapping."
-        )

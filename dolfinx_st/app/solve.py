@@ -41,7 +41,7 @@ from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.app.studies import (
     LevelCallback,
-    _add_level,
+    add_level,
     blending_parameters,
     resolve_limiter,
     run_level,
@@ -246,7 +246,7 @@ def convection_diffusion_study(
                 "n_slabs": case.num_slabs(int(level)),
             },
         )
-        _add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
+        add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
     return info
 
 

@@ -46,6 +46,7 @@ from dolfinx_st.integration.measures import (
 
 __all__ = [
     "StudyError",
+    "add_level",
     "collective",
     "failed_levels",
     "geometry_study",
@@ -171,7 +172,7 @@ def _check_previous(previous: dict[str, Any] | None, info: dict[str, Any]) -> li
     return [dict(r) for r in previous["levels"]]
 
 
-def _add_level(
+def add_level(
     info: dict[str, Any],
     row: dict[str, Any],
     error_keys: Sequence[tuple[str, str]],
@@ -285,7 +286,7 @@ def geometry_study(
             f"geometry study, level {level}",
             _failure_row(case, int(level)),
         )
-        _add_level(info, row, [("geometry_error", "eoc")], on_level)
+        add_level(info, row, [("geometry_error", "eoc")], on_level)
     return info
 
 
@@ -492,7 +493,7 @@ def projection_study(
             f"projection study, level {level}",
             _failure_row(case, int(level)),
         )
-        _add_level(info, row, [("err_T", "eoc_T"), ("err_Q", "eoc_Q")], on_level)
+        add_level(info, row, [("err_T", "eoc_T"), ("err_Q", "eoc_Q")], on_level)
     return info
 
 

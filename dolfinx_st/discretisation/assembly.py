@@ -113,19 +113,6 @@ class PatchGhostPenalty:
         """Owned facets of the penalty (local indices)."""
         return self._band_facets()[0]
 
-    def blocks(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64]] | None:
-        r"""Patch dofs and space-time patch matrices (collective).
-
-        Returns:
-            ``(dofs, matrices)``: local spatial dofs ``(n, 2 nd)`` of each patch and its
-            matrix ``(n, 2 nd, 2 nd, nt, nt)``, or None where no rank has a facet.
-        """
-        factored = self.factored_blocks()
-        if factored is None:
-            return None
-        dofs, spatial, time_factors = factored
-        return dofs, np.tensordot(spatial, time_factors, axes=1)
-
     def factored_blocks(
         self,
     ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], npt.NDArray[np.float64]] | None:

@@ -11,9 +11,7 @@ import numpy as np
 import numpy.typing as npt
 from dolfinx import fem
 
-from dolfinx_st.app.meshes import check_simplex_affine
-
-__all__ = ["BackgroundSpace", "derivative_multi_indices"]
+__all__ = ["BackgroundSpace", "check_simplex_affine", "derivative_multi_indices"]
 
 
 def derivative_multi_indices(tdim: int, max_order: int) -> list[tuple[int, ...]]:
@@ -38,6 +36,46 @@ def derivative_multi_indices(tdim: int, max_order: int) -> list[tuple[int, ...]]
         for alpha in candidates:
             indices[basix.index(*alpha)] = alpha
     return indices
+
+
+_SIMPLEX_FOR = {
+    dolfinx.mesh.CellType.quadrilateral: "triangle",
+    dolfinx.mesh.CellType.hexahedron: "tetrahedron",
+    dolfinx.mesh.CellType.interval: "triangle",
+    dolfinx.mesh.CellType.prism: "tetrahedron",
+    dolfinx.mesh.CellType.pyramid: "tetrahedron",
+}
+_SIMPLICES = (dolfinx.mesh.CellType.triangle, dolfinx.mesh.CellType.tetrahedron)
+
+
+def check_simplex_affine(mesh: dolfinx.mesh.Mesh) -> None:
+    r"""Check that ``mesh`` is simplicial with an affine (degree-1) geometry.
+
+    dolfinx_st builds its P1 reference geometry and the mapping :math:`\Theta_h` on
+    triangles / tetrahedra with straight (affine) cells. Both properties are global,
+    so every rank reaches the same outcome without communication.
+
+    Args:
+        mesh: The background mesh.
+
+    Raises:
+        ValueError: If the cell type is not triangle / tetrahedron, or the coordinate
+            element degree is not 1.
+    """
+    cell_type = mesh.topology.cell_type
+    if cell_type not in _SIMPLICES:
+        simplex = _SIMPLEX_FOR.get(cell_type, "triangle")
+        raise ValueError(
+            "dolfinx_st needs a simplicial mesh (triangles or tetrahedra); got "
+            f"{cell_type.name}. Create the mesh with cell_type=CellType.{simplex}."
+        )
+    degree = mesh.geometry.cmaps[0].degree
+    if degree != 1:
+        raise ValueError(
+            "dolfinx_st needs an affine mesh (coordinate element degree 1); got degree "
+            f"{degree}. Create a P1 mesh (e.g. with dolfinx_st.create_box_mesh); "
+            "the higher-order geometry is built by the space-time mapping."
+        )
 
 
 class BackgroundSpace:
