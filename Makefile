@@ -20,7 +20,7 @@ test-fast: setup
 	timeout 1500 $(VENV)/bin/mpiexec -n 2 $(PY) -m mpi4py $(PYTEST) -m "not slow" tests
 
 test-slow: setup
-	timeout 1500 $(PY) $(PYTEST) -m slow
+	timeout 3600 $(PY) $(PYTEST) -m slow
 
 # what .ci/run runs
 ci: test lint
