@@ -18,10 +18,12 @@ paper symbol                           where
 """
 
 # mpi4py must be imported before dolfinx/petsc4py (it loads libmpi for the wheel stack);
-# check_environment does so and names the install command if the stack is missing.
-from dolfinx_st._version import __version__, check_environment  # isort: skip
+# check_environment does so and names the install command if the stack is missing;
+# check_jit_toolchain names the package of a missing C compiler or Python headers.
+from dolfinx_st._version import __version__, check_environment, check_jit_toolchain  # isort: skip
 
 check_environment()
+check_jit_toolchain()
 
 from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
@@ -76,6 +78,7 @@ __all__ = [
     "assemble_scalar",
     "available_cases",
     "check_environment",
+    "check_jit_toolchain",
     "classify_cells",
     "create_box_mesh",
     "eoc",

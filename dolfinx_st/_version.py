@@ -8,10 +8,21 @@ and the import check can use it before dolfinx is known to work.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+import os
+import shutil
+import sys
+import sysconfig
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from types import ModuleType
 
-__all__ = ["DOLFINX_VERSION_RANGE", "INSTALL_HINT", "__version__", "check_environment"]
+__all__ = [
+    "DOLFINX_VERSION_RANGE",
+    "INSTALL_HINT",
+    "__version__",
+    "check_environment",
+    "check_jit_toolchain",
+]
 
 __version__ = "0.1.0"
 
@@ -67,3 +78,55 @@ def check_environment(
     if not low <= _release(version) < high:
         raise ImportError(f"dolfinx_st found dolfinx {version}.\n{INSTALL_HINT}")
     return version
+
+
+def check_jit_toolchain(
+    which: Callable[[str], str | None] = shutil.which,
+    environ: Mapping[str, str] = os.environ,
+    config: Mapping[str, str | None] | None = None,
+) -> None:
+    """Check that the ffcx JIT of dolfinx can compile: a C compiler and the Python headers.
+
+    dolfinx compiles the C code of every form through cffi and setuptools, with the compiler
+    ``$CC`` (else ``sysconfig``'s ``CC``, e.g. ``x86_64-linux-gnu-gcc`` on Debian) and the
+    headers ``Python.h`` and ``pyconfig.h`` of the running Python. Without them the first form
+    fails deep in cffi; this check names the package to install instead. It only looks for
+    the files (no compilation) and is skipped with ``DOLFINX_ST_SKIP_TOOLCHAIN_CHECK=1``.
+
+    Args:
+        which: Finds an executable on ``PATH`` (a parameter for testing).
+        environ: The environment (a parameter for testing).
+        config: ``CC``, ``include`` and ``platinclude`` (a parameter for testing; default:
+            :mod:`sysconfig` of the running Python).
+
+    Raises:
+        ImportError: No compiler or no headers; the one-line message names the Debian/Ubuntu
+            and Fedora package.
+    """
+    if environ.get("DOLFINX_ST_SKIP_TOOLCHAIN_CHECK") == "1":
+        return
+    if config is None:
+        paths = sysconfig.get_paths()
+        config = {
+            "CC": sysconfig.get_config_var("CC"),
+            "include": paths["include"],
+            "platinclude": paths["platinclude"],
+        }
+    command = (environ.get("CC") or config.get("CC") or "cc").split()
+    compiler = command[0] if command else "cc"
+    if which(compiler) is None:
+        raise ImportError(
+            f"dolfinx_st: no C compiler '{compiler}' on PATH, and the ffcx JIT of dolfinx "
+            "compiles C: install gcc (Debian/Ubuntu: apt-get install gcc; Fedora: dnf install "
+            "gcc) or set CC"
+        )
+    version = f"{sys.version_info[0]}.{sys.version_info[1]}"
+    for header, key in (("Python.h", "include"), ("pyconfig.h", "platinclude")):
+        folders = {config.get(key), config.get("include")} - {None}
+        if not any((Path(str(folder)) / header).is_file() for folder in folders):
+            raise ImportError(
+                f"dolfinx_st: no {header} in {sorted(map(str, folders))}, and the ffcx JIT of "
+                "dolfinx compiles against the Python headers: install them (Debian/Ubuntu: "
+                f"apt-get install python3-dev or python{version}-dev; Fedora: dnf install "
+                "python3-devel)"
+            )

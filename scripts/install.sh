@@ -1,8 +1,12 @@
 #!/usr/bin/env bash
 # Install dolfinx_st and its environment.
 # Usage: scripts/install.sh [VENV_DIR]        (default: .venv)
-# With DOLFINX_ST_SYSTEM_DOLFINX=1 (Docker image) the system python3 that already has
-# dolfinx is used, and VENV_DIR is ignored.
+# With DOLFINX_ST_SYSTEM_DOLFINX=1 (official Docker image) the system python3 that already
+# has dolfinx is used, and VENV_DIR is ignored. With DOLFINX_ST_OFFLINE=1 (wheel-route image)
+# pip uses no index and no build isolation: every dependency must already be in VENV_DIR.
+# System requirements: Python >= 3.12 with venv, a C compiler and the Python headers (the
+# ffcx JIT compiles C through cffi); on Debian/Ubuntu: apt-get install python3-venv
+# python3-dev gcc (see README.md, "Install").
 set -euo pipefail
 
 VENV="${1:-.venv}"
@@ -16,11 +20,30 @@ cd "$ROOT"
 step() { echo "[install] $*"; }
 die() { echo "[install] error: $*" >&2; exit 1; }
 
+PIPX=()
+[[ "${DOLFINX_ST_OFFLINE:-0}" == 1 ]] && PIPX=(--no-index --no-build-isolation)
+
+# the ffcx JIT builds each form with the compiler and headers of the Python that runs it
+# (setuptools: $CC, else sysconfig's CC); check both before installing anything
+check_build_tools() {
+    local py="$1" cc inc platinc
+    cc="${CC:-$("$py" -c 'import sysconfig; print(sysconfig.get_config_var("CC") or "cc")')}"
+    cc="${cc%% *}"
+    command -v "$cc" >/dev/null 2>&1 \
+        || die "no C compiler '$cc' (the ffcx JIT of dolfinx compiles C): install gcc (Debian/Ubuntu: apt-get install gcc; Fedora: dnf install gcc)"
+    inc="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
+    platinc="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["platinclude"])')"
+    printf '#include <Python.h>\n' | "$cc" -fsyntax-only -I"$inc" -I"$platinc" -x c - >/dev/null 2>&1 \
+        || die "'$cc' cannot compile '#include <Python.h>' (looked in $inc): install the Python headers (Debian/Ubuntu: apt-get install python3-dev, or python3.X-dev for the Python $("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])'); Fedora: dnf install python3-devel)"
+    step "C compiler $cc and Python.h: ok"
+}
+
 if [[ "${DOLFINX_ST_SYSTEM_DOLFINX:-0}" == 1 ]]; then
     export PIP_BREAK_SYSTEM_PACKAGES=1
     step "system mode: $(python3 --version)"
     python3 -c "from mpi4py import MPI; import dolfinx" \
         || die "DOLFINX_ST_SYSTEM_DOLFINX=1 but python3 cannot import dolfinx"
+    check_build_tools python3
     step "pip install setuptools>=77"
     python3 -m pip install -q "setuptools>=77"
     step "pip install --no-build-isolation -e .[test,demo]"
@@ -70,13 +93,14 @@ else
     step "reuse venv $VENV ($("$VENV/bin/python" --version 2>&1))"
 fi
 is_py312 "$VENV/bin/python" || die "$VENV uses Python < 3.12; remove it and rerun"
+check_build_tools "$VENV/bin/python"
 
-step "pip install --upgrade pip"
-"$VENV/bin/python" -m pip install -q --upgrade pip
-step "pip install dolfinx-solver-real"
-"$VENV/bin/python" -m pip install -q dolfinx-solver-real
-step "pip install -e .[test,demo,lint]"
-"$VENV/bin/python" -m pip install -q -e ".[test,demo,lint]"
+step "pip install --upgrade pip ${PIPX[*]}"
+"$VENV/bin/python" -m pip install -q "${PIPX[@]}" --upgrade pip
+step "pip install dolfinx-solver-real ${PIPX[*]}"
+"$VENV/bin/python" -m pip install -q "${PIPX[@]}" dolfinx-solver-real
+step "pip install -e .[test,demo,lint] ${PIPX[*]}"
+"$VENV/bin/python" -m pip install -q "${PIPX[@]}" -e ".[test,demo,lint]"
 
 "$VENV/bin/python" -c "from mpi4py import MPI; import dolfinx, dolfinx_st" \
     || die "import check failed in $VENV"

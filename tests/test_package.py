@@ -87,3 +87,39 @@ def test_licence_is_mit() -> None:
 def test_dockerignore_keeps_venv_and_git_out() -> None:
     entries = set((ROOT / ".dockerignore").read_text().split())
     assert {".venv", ".git", "results", ".bench", "*.bp", "out_*"} <= entries
+
+
+def _toolchain(tmp_path: pathlib.Path, headers: tuple[str, ...]) -> dict[str, str | None]:
+    for header in headers:
+        (tmp_path / header).write_text("/* stand-in */\n")
+    return {"CC": "x86_64-linux-gnu-gcc -pthread", "include": str(tmp_path), "platinclude": None}
+
+
+def test_jit_toolchain_missing_compiler_names_gcc(tmp_path: pathlib.Path) -> None:
+    config = _toolchain(tmp_path, ("Python.h", "pyconfig.h"))
+    with pytest.raises(ImportError, match="apt-get install gcc") as info:
+        _version.check_jit_toolchain(lambda name: None, {}, config)
+    assert "'x86_64-linux-gnu-gcc'" in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("present", [(), ("Python.h",), ("pyconfig.h",)])
+def test_jit_toolchain_missing_headers_names_python3_dev(
+    tmp_path: pathlib.Path, present: tuple[str, ...]
+) -> None:
+    config = _toolchain(tmp_path, present)
+    with pytest.raises(ImportError, match="apt-get install python3-dev") as info:
+        _version.check_jit_toolchain(lambda name: f"/usr/bin/{name}", {}, config)
+    assert "\n" not in str(info.value)
+
+
+def test_jit_toolchain_honours_cc_and_skip(tmp_path: pathlib.Path) -> None:
+    config = _toolchain(tmp_path, ("Python.h", "pyconfig.h"))
+    found = {"clang": "/usr/bin/clang"}
+    _version.check_jit_toolchain(found.get, {"CC": "clang"}, config)
+    with pytest.raises(ImportError, match="'x86_64-linux-gnu-gcc'"):
+        _version.check_jit_toolchain(found.get, {}, config)
+    _version.check_jit_toolchain(found.get, {"DOLFINX_ST_SKIP_TOOLCHAIN_CHECK": "1"}, config)
+
+
+def test_real_toolchain_passes() -> None:
+    _version.check_jit_toolchain()
