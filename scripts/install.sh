@@ -34,7 +34,7 @@ check_build_tools() {
     inc="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')"
     platinc="$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["platinclude"])')"
     printf '#include <Python.h>\n' | "$cc" -fsyntax-only -I"$inc" -I"$platinc" -x c - >/dev/null 2>&1 \
-        || die "'$cc' cannot compile '#include <Python.h>' (looked in $inc): install the Python headers (Debian/Ubuntu: apt-get install python3-dev, or python3.X-dev for the Python $("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])'); Fedora: dnf install python3-devel)"
+        || die "'$cc' cannot compile '#include <Python.h>' (looked in $inc): install the Python headers (Debian/Ubuntu: apt-get install python3-dev or python$("$py" -c 'import sys; print("%d.%d" % sys.version_info[:2])')-dev; Fedora: dnf install python3-devel)"
     step "C compiler $cc and Python.h: ok"
 }
 

@@ -9,6 +9,9 @@ import tomllib
 import types
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
+from packaging.version import Version
 
 import dolfinx_st
 from dolfinx_st import _version
@@ -123,3 +126,37 @@ def test_jit_toolchain_honours_cc_and_skip(tmp_path: pathlib.Path) -> None:
 
 def test_real_toolchain_passes() -> None:
     _version.check_jit_toolchain()
+
+
+def _floors(requirements: list[str]) -> dict[str, Version]:
+    floors = {}
+    for text in requirements:
+        req = Requirement(text)
+        for spec in req.specifier:
+            if spec.operator == ">=":
+                floors[canonicalize_name(req.name)] = Version(spec.version)
+    return floors
+
+
+def test_floors_not_below_what_the_dolfinx_wheel_needs() -> None:
+    # a floor below the wheel stack's own lower bound is never installable with it, so
+    # `make test-floors` could not test it
+    try:
+        needs = _floors(importlib.metadata.requires("dolfinx-solver-real") or [])
+    except importlib.metadata.PackageNotFoundError:
+        pytest.skip("dolfinx-solver-real is not installed (conda or system dolfinx)")
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    ours = _floors(project["dependencies"])
+    shared = set(ours) & set(needs)
+    assert {"numpy", "fenics-ufl", "fenics-basix"} <= shared
+    assert all(ours[name] >= needs[name] for name in shared), (ours, needs)
+
+
+def test_docker_wheel_route_runs_mpi_without_ptrace() -> None:
+    text = (ROOT / "docker" / "Dockerfile").read_text()
+    final_stage = text.rsplit("\nFROM ", 1)[1]
+    assert "MPIR_CVAR_CH4_CMA_ENABLE=0" in final_stage
+    assert "ARG BASE=dolfinx_st-base:trixie" in text and "--no-index" in text
+    # the wheelhouse is in the build context, and only in a stage of its own
+    assert not {"docker", "docker/wheelhouse"} & set((ROOT / ".dockerignore").read_text().split())
+    assert "docker/wheelhouse" not in final_stage
