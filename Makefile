@@ -56,8 +56,10 @@ DOCKER_OUT ?= docker-out
 docker-image:
 	docker/local-base.sh $(DOCKER_BASE)
 	docker/wheelhouse.sh
-	DOCKER_BUILDKIT=0 $(DOCKER) build -q --network host --build-arg BASE=$(DOCKER_BASE) \
-	    -f docker/Dockerfile -t $(DOCKER_IMAGE) .
+	@git diff --quiet HEAD 2>/dev/null || echo "[docker-image] note: uncommitted changes go into the image"
+	start=$$(date +%s); DOCKER_BUILDKIT=0 $(DOCKER) build -q --network host \
+	    --build-arg BASE=$(DOCKER_BASE) -f docker/Dockerfile -t $(DOCKER_IMAGE) . \
+	    && echo "[docker-image] $(DOCKER_IMAGE) built in $$(( $$(date +%s) - start )) s"
 
 docker-test: docker-image
 	DOCKER=$(DOCKER) docker/test.sh $(DOCKER_IMAGE) $(DOCKER_OUT)
