@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 STATE="${DOLFINX_ST_DOCKER_STATE:-/var/lib/dolfinx_st-docker}"
-RUNDIR="/run/dolfinx_st-docker"
+RUNDIR="${DOLFINX_ST_DOCKER_RUN:-/run/dolfinx_st-docker}"
 say() { echo "[ci-docker] $*"; }
 fail() { echo "[ci-docker] FAILED: $*" >&2; exit 1; }
 start=$SECONDS
@@ -43,7 +43,7 @@ for _ in $(seq 60); do
     kill -0 "$DOCKERD" 2>/dev/null || break
     sleep 1
 done
-docker info >/dev/null 2>&1 \
+kill -0 "$DOCKERD" 2>/dev/null && docker info >/dev/null 2>&1 \
     || fail "the Docker engine cannot start here (dockerd --bridge=none --iptables=false): $(grep -m1 -iE 'level=(fatal|error)' "$STATE/dockerd.log" | cut -c1-200)"
 say "engine $(docker version --format '{{.Server.Version}}') up, data in $STATE"
 
