@@ -4,7 +4,7 @@
 #
 # Usage: docker/local-base.sh [IMAGE]     (default: $DOLFINX_ST_BASE or dolfinx_st-base:trixie)
 # Environment: DEBIAN_SUITE (default trixie: its python3 is 3.13; the project needs >= 3.12),
-#              DEBIAN_MIRROR (default: the first Debian URI of /etc/apt, else deb.debian.org).
+#              DEBIAN_MIRROR (default: the first Debian URI of the host's /etc/apt).
 # An existing image with the same recipe label that starts (`true` under --network none) is
 # reused. Needs root, debootstrap and a running Docker engine. Nothing of the host (apt or
 # pip configuration, certificates) goes into the image: debootstrap writes its own
@@ -21,9 +21,10 @@ host_mirror() {
     uri="$(grep -hs -E '^(URIs:|deb )' /etc/apt/sources.list.d/*.sources /etc/apt/sources.list.d/*.list \
         /etc/apt/sources.list 2>/dev/null \
         | grep -oE 'https?://[^ ]*/debian/?( |$)' | head -n1 | tr -d ' ')" || true
-    echo "${uri:-http://deb.debian.org/debian}"
+    echo "$uri"
 }
 MIRROR="${DEBIAN_MIRROR:-$(host_mirror)}"
+[[ -n "$MIRROR" ]] || die "no Debian mirror in the host's /etc/apt; set DEBIAN_MIRROR=URL"
 RECIPE="$(printf '%s\n' "$SUITE" "$MIRROR" minbase | sha256sum | cut -c1-16)"
 
 command -v docker >/dev/null || die "no docker client; apt-get install docker.io"
