@@ -63,7 +63,7 @@ from dolfinx_st import (
     eoc,
     time_slabs,
 )
-from dolfinx_st.integration.forms import CompiledSpaceTimeForm
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm
 
 comm = MPI.COMM_WORLD
 num_levels = int(os.environ.get("DOLFINX_ST_DEMO_LEVELS", "3"))

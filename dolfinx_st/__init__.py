@@ -52,14 +52,11 @@ from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st.integration.compiled import assemble_scalar
 from dolfinx_st.integration.evaluation import domain_triangles
-from dolfinx_st.integration.forms import (
-    SpaceTimeForm,
-    SpaceTimeFunction,
-    SpaceTimeFunctionSpace,
-    assemble_scalar,
-)
+from dolfinx_st.integration.forms import SpaceTimeForm
 from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 from dolfinx_st.integration.transfer import SlabTransfer
 from dolfinx_st.io import MovingDomainWriter
 

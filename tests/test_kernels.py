@@ -8,7 +8,7 @@ import pytest
 
 from dolfinx_st._kernels import cut_cell_moments, invert_deformed_maps, take_time_blocks
 from dolfinx_st.geometry.space import derivative_multi_indices
-from dolfinx_st.integration.forms import _weighted_moments
+from dolfinx_st.integration.fitted_weights import weighted_moments
 from dolfinx_st.integration.rules import negative_part_simplices, simplex_rule
 
 CELLS = {2: basix.CellType.triangle, 3: basix.CellType.tetrahedron}
@@ -78,7 +78,7 @@ def test_cut_moments_equal_the_subdivision_rule(tdim: int) -> None:
     mapped = simplices[:, :, None, 0] + np.matmul(points, edges)  # (nm, K, nq, tdim)
     w = (volumes / weights.sum())[:, :, None] * weights * time_weights.reshape(-1, 1, 1)
     k = simplices.shape[1]
-    spatial = _weighted_moments(
+    spatial = weighted_moments(
         mapped.reshape(n * m, k * points.shape[0], tdim), w.reshape(n * m, -1), alphas
     ).reshape(n, m, -1)
     legendre = np.polynomial.legendre.legvander(2 * tau - 1, num_time - 1)  # (n, m, N_b)

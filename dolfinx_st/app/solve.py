@@ -56,7 +56,7 @@ from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
-from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
 
 __all__ = [
     "MeshFactory",

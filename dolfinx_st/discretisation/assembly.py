@@ -41,15 +41,10 @@ from dolfinx_st.discretisation.solvers import (
     solver_petsc_options,
 )
 from dolfinx_st.geometry.slab import gauss_legendre
-from dolfinx_st.integration.forms import (
-    CompiledSpaceTimeForm,
-    FormFactory,
-    SpaceTimeForm,
-    SpaceTimeFunction,
-    SpaceTimeFunctionSpace,
-    _time_basis,
-    compile_forms,
-)
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, FormFactory, compile_forms
+from dolfinx_st.integration.forms import SpaceTimeForm
+from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
+from dolfinx_st.integration.time_factorisation import time_basis
 
 __all__ = ["PatchGhostPenalty", "SpaceTimeLinearProblem"]
 
@@ -139,7 +134,7 @@ class PatchGhostPenalty:
             return None
         g, gw = gauss_legendre(self.time_points)
         gw = gw * slab.dt
-        psi, _ = _time_basis(st.time_degree, g)
+        psi, _ = time_basis(st.time_degree, g)
         element = st.space.element
         options: dict[str, Any] = {}
         if self.penalty_degree is not None:
@@ -344,7 +339,7 @@ class SpaceTimeLinearProblem:
             ufl.avg(u_), ufl.avg(v_)
         ) * ufl.dS(2)
         # the matrix of the factorised parts: blocks (test, trial) of the time factors
-        factors = space.factor_space(max(self._a.factor_size, 1))
+        factors = space.factorisation.factor_space(max(self._a.factor_size, 1))
         w_, z_ = ufl.TrialFunction(factors), ufl.TestFunction(factors)
         w_, z_ = (f if f.ufl_shape == () else f[0] for f in (w_, z_))
         factor_pattern = zero * w_ * z_ * ufl.dx(1) + zero * ufl.avg(w_) * ufl.avg(z_) * ufl.dS(2)
@@ -410,7 +405,8 @@ class SpaceTimeLinearProblem:
     def _assemble_forms(self, A: dolfinx.la.MatrixCSR, b: Any) -> None:
         r"""Assemble a and L into the block matrix ``A`` and the block vector ``b``.
 
-        Time-factorised parts (:meth:`SpaceTimeFunctionSpace.factorise`) are assembled once
+        Time-factorised parts (:meth:`TimeFactorisation.split
+        <dolfinx_st.integration.time_factorisation.TimeFactorisation.split>`) are assembled once
         per time point as spatial matrices whose blocks are the pairs of time factors, into
         a CSR matrix of the same pattern, and after each assembly the time blocks get
         :math:`\sum_{pq} (g^q_j \otimes f^p_j)\, S_{j,pq}` (one compiled pass,
@@ -432,7 +428,8 @@ class SpaceTimeLinearProblem:
         cache = self._slab_cache() if self._reuse else {}
         positions: dict[str, npt.NDArray] = cache.setdefault("positions", {})
         current = None
-        for p, form, j in self._a.evaluations():
+        for evaluation in self._a.evaluations():
+            p, form = evaluation.part, evaluation.form
             if p.pairs is None:  # not time-factorised
                 fem.assemble_matrix(A, form)
                 continue
@@ -454,18 +451,18 @@ class SpaceTimeLinearProblem:
                 entries = (
                     np.arange(blocks.shape[0])
                     if p.steady
-                    else self._cell_entries(A, st.cells_of(p.kind, p.part), positions)
+                    else self._cell_entries(A, st.cells_of(p.measure, p.part), positions)
                 )
                 columns = np.asarray(p.columns, dtype=np.int64)
             fem.assemble_matrix(factored, form)
-            weights = [st.time_block_weights(p.kind, p.part, q, j, 2).ravel() for q in p.pairs]
+            weights = [evaluation.block_weights(q, 2).ravel() for q in p.pairs]
             take_time_blocks(
                 factored.data, self._a.factor_size**2, entries, columns, weights, blocks
             )
 
     def _slab_cache(self) -> dict[str, Any]:
         """A dict kept while the space stays on one slab (emptied by ``space.update()``)."""
-        state = self.space._require_state()
+        state = self.space.quadrature
         if self._cache_state is not state:
             self._cache_state = state
             self._cache = {}
@@ -480,18 +477,19 @@ class SpaceTimeLinearProblem:
         factor_values = vector.reshape(local.shape[0], -1)  # a view: (dofs, test factors)
         rows: slice | npt.NDArray = slice(None)
         current = None
-        for p, form, j in self._L.evaluations():
+        for evaluation in self._L.evaluations():
+            p, form = evaluation.part, evaluation.form
             if p.pairs is None:
                 fem.assemble_vector(b.array, form)
                 continue
             if p is not current:
                 current = p
-                cells = st.cells_of(p.kind, p.part)
+                cells = st.cells_of(p.measure, p.part)
                 rows = slice(None) if p.steady else np.unique(st.space.cell_dofs[cells])
             factor_values[rows] = 0.0
             fem.assemble_vector(vector, form)
             local[rows] += factor_values[rows][:, p.columns] @ np.asarray(
-                [st.time_block_weights(p.kind, p.part, pair, j, 1) for pair in p.pairs]
+                [evaluation.block_weights(pair, 1) for pair in p.pairs]
             )
 
     def _cell_entries(

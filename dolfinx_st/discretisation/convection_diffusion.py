@@ -58,13 +58,13 @@ from ufl.algorithms.apply_derivatives import apply_derivatives
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.discretisation.solvers import SolverChoice
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.integration.forms import (
+from dolfinx_st.integration.compiled import (
     CompiledSpaceTimeForm,
-    SpaceTimeFunctionSpace,
     assemble_scalar,
     check_quadrature_degree,
 )
 from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
 __all__ = [
     "ITERATIVE_PETSC_OPTIONS",

@@ -47,7 +47,8 @@ from ufl.corealg.map_dag import map_expr_dag
 from ufl.corealg.multifunction import MultiFunction
 
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
-from dolfinx_st.integration.forms import SpaceTimeForm, SpaceTimeFunction, SpaceTimeFunctionSpace
+from dolfinx_st.integration.forms import SpaceTimeForm
+from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["DEFAULT_PETSC_OPTIONS", "SpaceTimeNonlinearProblem", "derivative"]
 
@@ -142,8 +143,8 @@ class _Linearisation:
         if direction is None:
             trial = ufl.TrialFunction(st.V)
             targets = (
-                ufl.dot(st._trial_basis, trial),
-                ufl.dot(st._trial_basis_derivative, trial),
+                ufl.dot(st.trial_basis.value, trial),
+                ufl.dot(st.trial_basis.derivative, trial),
             )
         else:
             targets = _value_nodes(direction)
@@ -206,8 +207,8 @@ def _blocked_trial(e: Any, st: SpaceTimeFunctionSpace) -> Any:
     return ufl.replace(
         e,
         {
-            st._trial_basis: st.time_basis_values,
-            st._trial_basis_derivative: st.time_basis_derivatives,
+            st.trial_basis.value: st.time_basis_values,
+            st.trial_basis.derivative: st.time_basis_derivatives,
         },
     )
 
@@ -472,7 +473,7 @@ class SpaceTimeNonlinearProblem:
     def _setup_slab(self) -> None:
         """Once per slab: sparsity, active set, (A + P), b, the Jacobian and the SNES."""
         st = self.space
-        state = st._require_state()
+        state = st.quadrature
         if self._state is state:
             return
         self._destroy_slab_objects()

@@ -37,13 +37,9 @@ from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.discretisation.solvers import direct_options, iterative_options
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
-from dolfinx_st.integration.forms import (
-    CompiledSpaceTimeForm,
-    SpaceTimeFunction,
-    SpaceTimeFunctionSpace,
-    assemble_scalar,
-)
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
 from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
 

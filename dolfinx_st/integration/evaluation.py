@@ -21,7 +21,7 @@ from dolfinx_st._kernels import invert_deformed_maps
 from dolfinx_st.integration.rules import negative_part_simplices
 
 if TYPE_CHECKING:
-    from dolfinx_st.integration.forms import SpaceTimeFunction
+    from dolfinx_st.integration.space import SpaceTimeFunction
 
 __all__ = ["domain_triangles", "evaluate_space_time_function"]
 

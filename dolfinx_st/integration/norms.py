@@ -35,17 +35,10 @@ import numpy as np
 import ufl
 from dolfinx import fem
 
-from dolfinx_st.geometry.space import derivative_multi_indices
-from dolfinx_st.integration.forms import (
-    _CUT,
-    CompiledSpaceTimeForm,
-    FormFactory,
-    SpaceTimeFunctionSpace,
-    SpaceTimeMeasure,
-    _monomials,
-    _parse_kind,
-    compile_forms,
-)
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, FormFactory, compile_forms
+from dolfinx_st.integration.fitted_weights import moment_exponents, monomials
+from dolfinx_st.integration.forms import Part, SpaceTimeMeasure
+from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
 __all__ = ["SquaredNorm"]
 
@@ -70,7 +63,7 @@ class SquaredNorm:
         """Compile the inside functional and the cut part's point-value forms once."""
         st = space
         self.space = st
-        self.kind = measure.kind
+        self.measure = measure
         w = ufl.as_ufl(w)
         self.w = w
         """The integrand's root :math:`w` (UFL)."""
@@ -78,38 +71,39 @@ class SquaredNorm:
         if w.ufl_shape not in ((),) and len(w.ufl_shape) != 1:
             raise ValueError("SquaredNorm takes a scalar or a vector expression")
         self._inside: CompiledSpaceTimeForm | None = None
-        base = _parse_kind(self.kind)[0]
+        base = measure.base
         if base != "interface":
             self._inside = CompiledSpaceTimeForm(st, ufl.inner(w, w) * measure)
         # the cut part: w_i and 1 times the measure's factors at the fitted rule's points,
         # as linear forms in a test function of the quadrature space (one entry per point)
-        own = st._kind_degree(self.kind)
-        resources = st._resources(own)
-        psi = ufl.TestFunction(resources["spaces"][_CUT])
+        rules = st.rule_set(st.own_degree(measure))
+        psi = ufl.TestFunction(rules.spaces[Part.CUT])
         forms = []
         for e in [*components, ufl.as_ufl(1.0)]:
-            f = st.integral(self.kind, _CUT, e)
-            forms.append(ufl.replace(f, {resources["weight"]: psi}))
+            f = st.integral(measure, Part.CUT, e)
+            forms.append(ufl.replace(f, {rules.weight: psi}))
         compiled = compile_forms(st.mesh.comm, forms)
         self._factories = [FormFactory(c) for c in compiled]
         used = set().union(*(set(f.coefficients()) for f in forms))
-        self._callables = [c for c in st._callables if any(f in used for f in c.all_functions())]
-        self._space_cut = resources["spaces"][_CUT]
-        points = resources["points"][_CUT]
-        self._reference_weights = resources["weights"][_CUT]
-        rule = st._rule_of(self.kind)
-        p = rule["degree"] // 2
-        alphas = np.array(derivative_multi_indices(st.space.tdim, p))
+        self._coefficients = [
+            c for c in st.coefficients if any(f in used for f in c.all_functions())
+        ]
+        self._space_cut = rules.spaces[Part.CUT]
+        points = rules.points[Part.CUT]
+        self._reference_weights = rules.weights[Part.CUT]
+        rule = st.rule_of(measure)
+        p = rule.degree // 2
+        alphas = moment_exponents(st.space.tdim, p)
         # a basis orthonormal on the whole reference cell (its plain rule): G = I there
-        monomials = _monomials(points, alphas)
-        weights = resources["weights"][_CUT]
-        _, r = np.linalg.qr(np.sqrt(weights)[:, None] * monomials)
-        self._space_basis = np.linalg.solve(r.T, monomials.T).T  # (n_q, N_p)
-        self._time_points = 1 if base in ("start", "end") else rule["cut"]
+        values = monomials(points, alphas)
+        weights = rules.weights[Part.CUT]
+        _, r = np.linalg.qr(np.sqrt(weights)[:, None] * values)
+        self._space_basis = np.linalg.solve(r.T, values.T).T  # (n_q, N_p)
+        self._time_points = 1 if base in ("start", "end") else rule.cut
         self.degrees = (p, (self._time_points - 1) // 2)
         """The projection's degrees :math:`(p, r)` in :math:`\\hat x` and :math:`\\tau`."""
 
-    def _time_measure(self, kind: str) -> float:
+    def _time_measure(self) -> float:
         """The time weight that the fitted rule's weights carry (1 at one time point)."""
         if self._time_points == 1:
             return 1.0
@@ -120,12 +114,12 @@ class SquaredNorm:
         st = self.space
         inside = 0.0
         if self._inside is not None:
-            for p, form, j in self._inside.evaluations():
-                if p.part == _CUT:
+            for evaluation in self._inside.evaluations():
+                if evaluation.part.part == Part.CUT:
                     continue
-                value = float(np.real(fem.assemble_scalar(form)))
-                table = st.time_table(p.kind, p.part)
-                inside += value * table["scale"].sum() if j < 0 else value
+                inside += float(np.real(fem.assemble_scalar(evaluation.form))) * (
+                    evaluation.time_weight
+                )
         cut = self._cut_value()
         comm = st.mesh.comm
         total = comm.allreduce(np.array([inside, cut]), op=MPI.SUM)
@@ -138,20 +132,21 @@ class SquaredNorm:
 
     def _cut_value(self) -> float:
         st = self.space
-        kind = self.kind
-        cells = st.cells_of(kind, _CUT)
-        forms = [f(st.mesh, {_CUT: cells}) for f in self._factories]
-        samples = st.sample(kind, _CUT, self._callables)
+        quadrature = st.quadrature
+        pq = quadrature[self.measure, Part.CUT]
+        cells = pq.cells
+        forms = [f(st.mesh, {int(Part.CUT): cells}) for f in self._factories]
+        samples = quadrature.sample(pq, self._coefficients)
         if cells.size == 0:
             return 0.0
-        dofs = st._quadrature_dofs(kind, _CUT)
+        dofs = pq.quadrature_dofs
         nq = self._reference_weights.size
         size = self._space_cut.dofmap.index_map.size_local
         size += self._space_cut.dofmap.index_map.num_ghosts
-        times = st.time_points_of(kind, _CUT)
+        times = range(pq.table.t.size)
         values = np.zeros((len(forms), len(times), cells.size, nq))
         for j in times:
-            st.prepare(kind, _CUT, j, self._callables, samples)
+            quadrature.prepare(pq, j, self._coefficients, samples)
             for i, form in enumerate(forms):
                 vector = np.zeros(size)
                 fem.assemble_vector(vector, form)  # type: ignore[arg-type]
@@ -164,8 +159,8 @@ class SquaredNorm:
         with np.errstate(divide="ignore", invalid="ignore"):
             root = np.sqrt(np.maximum(ones / measure[None], 0.0))
             v = np.where(ones != 0.0, values[:-1] / ones, 0.0) * root  # (comp, n_t, n, n_q)
-        tau = st.time_table(kind, _CUT)["tau"]
-        weights = st._weights(kind, _CUT)
+        tau = pq.table.tau
+        weights = pq.weights
         assert weights is not None
         # the L2(cut part) projection onto P^p x P^r: Gram matrix G and right-hand sides b
         # by the fitted rule (exact for G), value b^T G^+ b = int (Pi v)^2 >= 0
@@ -183,7 +178,7 @@ class SquaredNorm:
         lam, vecs = np.linalg.eigh(gram)
         # the full cell's Gram matrix is |det J_T| |I_n| I: drop directions of the cut part
         # below CUTOFF of it (functions that live outside the cut part)
-        scale = np.abs(np.linalg.det(st.space.jacobians[cells])) * self._time_measure(kind)
+        scale = np.abs(np.linalg.det(st.space.jacobians[cells])) * self._time_measure()
         keep = lam > CUTOFF * scale[:, None]
         coords = np.einsum("cak,cia->cik", vecs, rhs)  # (c, comp, N): b in the eigenbasis
         inverse = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)  # (c, N)

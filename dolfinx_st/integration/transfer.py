@@ -22,7 +22,7 @@ function of the physical point, evaluated by the affine pull-back of :math:`y` o
 quadrature point's cell, the cell polynomial extended where :math:`y` leaves it).
 
 Build it with :meth:`SpaceTimeFunctionSpace.previous
-<dolfinx_st.integration.forms.SpaceTimeFunctionSpace.previous>`; its :attr:`SlabTransfer.value`
+<dolfinx_st.integration.space.SpaceTimeFunctionSpace.previous>`; its :attr:`SlabTransfer.value`
 goes into forms on ``st.dOmega_start``. The previous solution is taken when
 ``st.update()`` moves to the next slab.
 """
@@ -43,7 +43,7 @@ from dolfinx import fem
 from dolfinx_st._kernels import invert_deformed_maps
 
 if TYPE_CHECKING:
-    from dolfinx_st.integration.forms import SpaceTimeFunction, SpaceTimeFunctionSpace
+    from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["SlabTransfer"]
 
@@ -114,7 +114,7 @@ class SlabTransfer:
         self.value = space.quadrature_coefficient(self._evaluate, cache_key=self)
 
     # -- called by SpaceTimeFunctionSpace.update -------------------------------------
-    def _take(self, old_slab: Any, old_deformations: npt.NDArray[np.float64]) -> None:
+    def end_slab(self, old_slab: Any, old_deformations: npt.NDArray[np.float64]) -> None:
         r"""Keep :math:`\hat u(\cdot, 1)` and :math:`D^{n-1}(\cdot, 1)` of the slab just ended.
 
         ``old_deformations``: the dof values :math:`D_i` of the ended slab, shape
@@ -127,7 +127,7 @@ class SlabTransfer:
         }
         self._end_time = float(old_slab.t_end)
 
-    def _start(self, new_deformations: npt.NDArray[np.float64]) -> None:
+    def start_slab(self, new_deformations: npt.NDArray[np.float64]) -> None:
         r"""Take :math:`D^n(\cdot, 0)` of the new slab; check it starts where the last ended."""
         self.failures = 0
         self.max_residual_over_h = 0.0

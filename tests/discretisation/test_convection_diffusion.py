@@ -225,7 +225,7 @@ def test_error_functional_is_converged_in_its_quadrature():
     the forms' rule reads 4.4e-05 for 5.0e-05).
     """
     from dolfinx_st.app.solve import case_mesh
-    from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
+    from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
 
     comm = MPI.COMM_WORLD
     case = load_dg_case("circle_updown")
@@ -252,7 +252,8 @@ def test_error_functional_is_converged_in_its_quadrature():
 
 def test_error_degree_with_a_callable_raises():
     """A callable's samples live on the space's rule: another degree would misread them."""
-    from dolfinx_st.integration.forms import CompiledSpaceTimeForm, SpaceTimeFunctionSpace
+    from dolfinx_st.integration.compiled import CompiledSpaceTimeForm
+    from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
     mesh = create_box_mesh(MPI.COMM_WORLD, [0.0, 0.0], [1.0, 1.0], 0.25)
     mapping = SpaceTimeMapping(mesh, 1, 1, outside_box="ignore")

@@ -45,7 +45,7 @@ from dolfinx_st import (
     eoc,
     time_slabs,
 )
-from dolfinx_st.integration.forms import CompiledSpaceTimeForm
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm
 
 RADIUS, H0, DT0 = 0.5, 0.4, 0.25
 
@@ -349,7 +349,7 @@ def test_bad_arguments() -> None:
     with pytest.raises(TypeError, match="SpaceTimeFunction"):
         SpaceTimeNonlinearProblem(case.F, case.u.coefficients, st)  # type: ignore[arg-type]
     with pytest.raises(TypeError, match="SpaceTimeForm"):
-        derivative(case.F.integrands["Q"], case.u)  # type: ignore[arg-type]
+        derivative(case.F.integrands[st.dQ], case.u)  # type: ignore[arg-type]
 
 
 # --- 6. rates (slow) --------------------------------------------------------------------------

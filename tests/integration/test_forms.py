@@ -46,11 +46,8 @@ from dolfinx_st import (
 )
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
 from dolfinx_st.integration import measures
-from dolfinx_st.integration.forms import (
-    CompiledSpaceTimeForm,
-    SpaceTimeFunctionSpace,
-    assemble_scalar,
-)
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
+from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
 KITE = load_case("kite")
 LEVEL = 2
@@ -589,3 +586,32 @@ def test_nan_from_a_callable_raises_on_every_rank() -> None:
 
     with pytest.raises(ValueError, match="NaN"):
         assemble_scalar(st, st.coefficient(bad) * st.dQ)
+
+
+def test_old_homes_still_work_with_a_deprecation_warning() -> None:
+    # issue 21 split integration/forms.py: the old module path and the old (kind, part)
+    # methods of the space give the same objects and values, with a DeprecationWarning
+    import dolfinx_st.integration.compiled as compiled
+    import dolfinx_st.integration.forms as forms
+    import dolfinx_st.integration.space as space
+    from dolfinx_st.integration.forms import Part
+    from dolfinx_st.integration.time_factorisation import time_block_weights
+
+    with pytest.warns(DeprecationWarning, match="moved to dolfinx_st.integration.space"):
+        assert forms.SpaceTimeFunctionSpace is space.SpaceTimeFunctionSpace
+    with pytest.warns(DeprecationWarning, match="moved to dolfinx_st.integration.compiled"):
+        assert forms.assemble_scalar is compiled.assemble_scalar
+    with pytest.raises(AttributeError):
+        forms.no_such_name  # noqa: B018
+    mapping = unit_square_mapping(IdentityMapping, straight)
+    st = SpaceTimeFunctionSpace(mapping, 1, 1, quadrature_degree=3, cut_time_points=3).update()
+    table = st.quadrature[st.dQ, Part.CUT].table
+    with pytest.warns(DeprecationWarning, match=r"st.quadrature\[measure, part\].table"):
+        old = st.time_table("Q", 2)
+    assert np.array_equal(old["tau"], table.tau) and np.array_equal(old["psi"], table.psi)
+    with pytest.warns(DeprecationWarning, match="time_block_weights"):
+        steady = st.time_block_weights("Q", Part.FIXED, (0, 1), -1, 2)
+    expected = time_block_weights(st.quadrature[st.dQ, Part.FIXED].table, (0, 1), 2, None)
+    assert np.array_equal(steady, expected)
+    with pytest.warns(DeprecationWarning, match="SpaceTimeMeasure.parts"):
+        assert st.parts("interface") == (Part.CUT,)
