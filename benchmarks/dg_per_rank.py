@@ -21,8 +21,9 @@ from dg_circle_updown import MESH_DIR, load_mesh
 
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation import convection_diffusion
+from dolfinx_st.integration.forms import Part
 
-CUT = 2  # the cut part of a measure (dolfinx_st.integration.forms)
+CUT = Part.CUT  # the cut part of a measure
 
 
 def main() -> None:

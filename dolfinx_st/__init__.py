@@ -52,9 +52,9 @@ from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.reference_geometry import classify_cells, interface_pieces
 from dolfinx_st.geometry.slab import TimeSlab, time_slabs
 from dolfinx_st.geometry.space import BackgroundSpace
-from dolfinx_st.integration.compiled import assemble_scalar
+from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
 from dolfinx_st.integration.evaluation import domain_triangles
-from dolfinx_st.integration.forms import SpaceTimeForm
+from dolfinx_st.integration.forms import Part, SpaceTimeForm, SpaceTimeMeasure
 from dolfinx_st.integration.norms import SquaredNorm
 from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 from dolfinx_st.integration.transfer import SlabTransfer
@@ -63,11 +63,13 @@ from dolfinx_st.io import MovingDomainWriter
 __all__ = [
     "BackgroundSpace",
     "Case",
+    "CompiledSpaceTimeForm",
     "ConvectionDiffusionCase",
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
     "MovingDomainWriter",
+    "Part",
     "PatchGhostPenalty",
     "ProjectionResult",
     "SlabGeometry",
@@ -81,6 +83,7 @@ __all__ = [
     "SpaceTimeLevelSet",
     "SpaceTimeLinearProblem",
     "SpaceTimeMapping",
+    "SpaceTimeMeasure",
     "SpaceTimeNonlinearProblem",
     "SquaredNorm",
     "TimeSlab",

@@ -41,3 +41,65 @@ def test_the_check_sees_an_app_import(tmp_path) -> None:
     source = tmp_path / "bad.py"
     source.write_text("from dolfinx_st.app.meshes import create_box_mesh\nimport numpy\n")
     assert _imported_modules(source) == [(1, "dolfinx_st.app.meshes"), (2, "numpy")]
+
+
+# private names of other libraries that are their documented way in (dolfinx's C++ objects)
+FOREIGN_PRIVATE = {"_cpp_object", "_Environ"}
+
+
+def _private_reads(path: Path) -> list[str]:
+    """``line: what`` for every private attribute read off another object, and every private
+    name imported from another module of the package (``self._x`` and dunders are fine;
+    functions of the package's private modules such as ``_kernels`` are fine)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Attribute):
+            name = node.attr
+            owner = node.value
+            if not name.startswith("_") or name.startswith("__") or name in FOREIGN_PRIVATE:
+                continue
+            if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
+                continue
+            found.append(f"{node.lineno}: {ast.unparse(node)}")
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("dolfinx_st"):
+            found += [
+                f"{node.lineno}: from {node.module} import {a.name}"
+                for a in node.names
+                if a.name.startswith("_") and not a.name.startswith("__")
+            ]
+    return found
+
+
+@pytest.mark.skip_in_parallel
+def test_no_private_reads_across_modules() -> None:
+    offenders = [
+        f"{path.relative_to(PACKAGE)}:{entry}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for entry in _private_reads(path)
+    ]
+    assert not offenders, offenders
+
+
+@pytest.mark.skip_in_parallel
+def test_the_check_sees_a_private_read(tmp_path) -> None:
+    """Negative control: reads of another object's private state are found, own ones not."""
+    source = tmp_path / "bad.py"
+    source.write_text(
+        "from dolfinx_st.integration.forms import _CUT\n"
+        "def f(st, self):\n"
+        "    return st._state, self._own, st.__class__, st.x._cpp_object\n"
+    )
+    assert _private_reads(source) == [
+        "1: from dolfinx_st.integration.forms import _CUT",
+        "3: st._state",
+    ]
+
+
+@pytest.mark.skip_in_parallel
+def test_no_module_over_600_lines() -> None:
+    long = {
+        str(path.relative_to(PACKAGE)): n
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if (n := len(path.read_text().splitlines())) > 600
+    }
+    assert not long, long

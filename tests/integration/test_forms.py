@@ -602,7 +602,7 @@ def test_old_homes_still_work_with_a_deprecation_warning() -> None:
     with pytest.warns(DeprecationWarning, match="moved to dolfinx_st.integration.compiled"):
         assert forms.assemble_scalar is compiled.assemble_scalar
     with pytest.raises(AttributeError):
-        forms.no_such_name  # noqa: B018
+        _ = forms.no_such_name
     mapping = unit_square_mapping(IdentityMapping, straight)
     st = SpaceTimeFunctionSpace(mapping, 1, 1, quadrature_degree=3, cut_time_points=3).update()
     table = st.quadrature[st.dQ, Part.CUT].table
