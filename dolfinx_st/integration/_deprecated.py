@@ -78,3 +78,16 @@ class DeprecatedSlabMethods:
         _moved("time_block_weights", "dolfinx_st.integration.time_factorisation.time_block_weights")
         table = self._part(kind, part).table
         return time_block_weights(table, pair, rank, None if j < 0 else j)
+
+    def integral(self, kind: Any, part: int, integrand: Any, *, quadrature_degree=None) -> Any:
+        """Deprecated: ``dolfinx_st.integration.compiled.part_integral(st, ...)``."""
+        from dolfinx_st.integration.compiled import part_integral
+
+        _moved("integral", "dolfinx_st.integration.compiled.part_integral(st, ...)")
+        return part_integral(
+            self,  # type: ignore[arg-type]
+            kind,
+            Part(part),
+            integrand,
+            quadrature_degree=quadrature_degree,
+        )

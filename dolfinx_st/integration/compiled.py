@@ -26,7 +26,7 @@ import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
-from dolfinx_st.integration.forms import Part, SpaceTimeForm, SpaceTimeMeasure
+from dolfinx_st.integration.forms import Part, SpaceTimeForm, SpaceTimeMeasure, as_measure
 from dolfinx_st.integration.slab_quadrature import PartQuadrature, QuadratureCoefficient
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 from dolfinx_st.integration.time_factorisation import FactorisedForm, time_block_weights
@@ -39,6 +39,7 @@ __all__ = [
     "assemble_scalar",
     "check_quadrature_degree",
     "compile_forms",
+    "part_integral",
 ]
 
 
@@ -147,6 +148,49 @@ class FormFactory:
         return fem.Form(cpp, self.compiled.ufcx_form, self.compiled.code)
 
 
+def part_integral(
+    st: SpaceTimeFunctionSpace,
+    measure: SpaceTimeMeasure | str,
+    part: Part,
+    integrand: Any,
+    *,
+    quadrature_degree: int | None = None,
+) -> ufl.Form:
+    r"""The UFL form of one measure part: integrand, Jacobian, weights and measure.
+
+    ``quadrature_degree`` replaces the degree of the plain rule on the inside parts; the
+    cut part keeps its fitted rule, exact to degree ``st.quadrature_degree`` in
+    :math:`\hat x` (its points are those of basix's rule of twice that degree). A measure
+    with its own rule (``st.dQ(degree=...)``) sets both.
+    """
+    measure = as_measure(measure)
+    part = Part(part)
+    own = st.own_degree(measure)
+    if own is not None and quadrature_degree is not None:
+        raise ValueError(
+            "the measure has its own degree (st.dQ(degree=...)): do not also pass "
+            "quadrature_degree to the form"
+        )
+    st.register(measure)
+    rules = st.rule_set(own)
+    factor = st.jacobian * st.constants.time_weight
+    if measure.base == "interface":
+        factor = factor * st.nanson
+    if part == Part.CUT:
+        factor = factor * rules.weight
+    e = ufl.as_ufl(integrand) * factor
+    if part != Part.CUT or own is not None:
+        e = ufl.replace(e, {c.placeholder: c.function(own, part) for c in st.coefficients})
+    if part == Part.FIXED:
+        # Theta_h = id on these cells: ffcx gets the integrand without D (cheaper kernel)
+        zero = ufl.as_vector([0.0] * st.gdim)
+        e = ufl.replace(e, {d: zero for d in st.deformations})
+    if part != Part.CUT and quadrature_degree is not None:
+        metadata = {"quadrature_degree": int(quadrature_degree), "quadrature_rule": "default"}
+        return e * ufl.Measure("dx", domain=st.mesh, metadata=metadata)(int(part))
+    return e * rules.dx[part](int(part))
+
+
 @dataclass
 class CompiledPart:
     """One measure part of a :class:`CompiledSpaceTimeForm`.
@@ -243,7 +287,11 @@ class CompiledSpaceTimeForm:
         self.rank = form.rank
         self.parts: list[CompiledPart] = []
         integrals = [
-            (measure, part, st.integral(measure, part, e, quadrature_degree=quadrature_degree))
+            (
+                measure,
+                part,
+                part_integral(st, measure, part, e, quadrature_degree=quadrature_degree),
+            )
             for measure, e in form.integrands.items()
             for part in measure.parts
         ]

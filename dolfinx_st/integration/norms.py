@@ -35,7 +35,12 @@ import numpy as np
 import ufl
 from dolfinx import fem
 
-from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, FormFactory, compile_forms
+from dolfinx_st.integration.compiled import (
+    CompiledSpaceTimeForm,
+    FormFactory,
+    compile_forms,
+    part_integral,
+)
 from dolfinx_st.integration.fitted_weights import moment_exponents, monomials
 from dolfinx_st.integration.forms import Part, SpaceTimeMeasure
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
@@ -80,7 +85,7 @@ class SquaredNorm:
         psi = ufl.TestFunction(rules.spaces[Part.CUT])
         forms = []
         for e in [*components, ufl.as_ufl(1.0)]:
-            f = st.integral(measure, Part.CUT, e)
+            f = part_integral(st, measure, Part.CUT, e)
             forms.append(ufl.replace(f, {rules.weight: psi}))
         compiled = compile_forms(st.mesh.comm, forms)
         self._factories = [FormFactory(c) for c in compiled]

@@ -55,6 +55,7 @@ Constant or coefficient is assembled once, with the time weights summed into its
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -135,6 +136,57 @@ def _constant_pair(mesh: Any, size: int) -> TimeBasisConstants:
     return TimeBasisConstants(
         fem.Constant(mesh, np.zeros(size)), fem.Constant(mesh, np.zeros(size))
     )
+
+
+@dataclass(frozen=True)
+class MappedSymbols:
+    r"""The UFL symbols of :math:`\Theta_h` at the current time point of a slab.
+
+    Attributes:
+        deformation: :math:`D(t) = \Theta_h(\cdot, t) - \mathrm{id}` (vector).
+        deformation_velocity: :math:`\partial_t\Theta_h` (vector).
+        deformation_gradient: :math:`\nabla\Theta_h = I + \hat\nabla D` (matrix).
+        inverse_gradient: :math:`(\nabla\Theta_h)^{-1}`.
+        jacobian: :math:`|\det\nabla\Theta_h|`.
+        x: The physical point :math:`\Theta_h(\hat x, t)` (vector).
+        n: Unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0`, i.e. the outward
+            normal of :math:`\Omega_h(t) = \{\phi < 0\}`:
+            :math:`(\nabla\Theta_h)^{-T}\nabla\phi^{lin}`, normalised (shape ``(gdim,)``).
+        nanson: :math:`|(\nabla\Theta_h)^{-T}\nabla\phi^{lin}| / |\nabla\phi^{lin}|`, the
+            area factor of :math:`\Gamma_h` against :math:`\Gamma^{lin}`.
+    """
+
+    deformation: Any
+    deformation_velocity: Any
+    deformation_gradient: Any
+    inverse_gradient: Any
+    jacobian: Any
+    x: Any
+    n: Any
+    nanson: Any
+
+    @classmethod
+    def make(
+        cls, mesh: Any, geometry: TimeBasisConstants, deformations: list, phi_lin: list
+    ) -> MappedSymbols:
+        r"""From the basis :math:`\ell_i` (Constants) and the :math:`D_i`, :math:`\phi^{lin}_i`."""
+        D = sum(c * d for c, d in zip(geometry.value, deformations, strict=True))
+        D_t = sum(c * d for c, d in zip(geometry.derivative, deformations, strict=True))
+        gradient = ufl.Identity(mesh.geometry.dim) + ufl.grad(D)
+        inverse = ufl.inv(gradient)
+        phi = sum(c * f for c, f in zip(geometry.value, phi_lin, strict=True))
+        grad_lin = ufl.grad(phi)
+        mapped = ufl.dot(ufl.transpose(inverse), grad_lin)
+        return cls(
+            deformation=D,
+            deformation_velocity=D_t,
+            deformation_gradient=gradient,
+            inverse_gradient=inverse,
+            jacobian=abs(ufl.det(gradient)),
+            x=ufl.SpatialCoordinate(mesh) + D,
+            n=mapped / ufl.sqrt(ufl.dot(mapped, mapped)),
+            nanson=ufl.sqrt(ufl.dot(mapped, mapped)) / ufl.sqrt(ufl.dot(grad_lin, grad_lin)),
+        )
 
 
 def _setting(name: str) -> property:
@@ -256,7 +308,20 @@ class SpaceTimeFunctionSpace(DeprecatedSlabMethods):
         r"""The nodal :math:`D_i` of :math:`\Theta_h` on the current slab (Functions)."""
         p1 = mapping.space.linear_space
         self._phi_lin = [fem.Function(p1, name=f"phi_lin_{i}") for i in range(qt + 1)]
-        self._set_geometry_symbols()
+        symbols = MappedSymbols.make(
+            mesh, self.constants.geometry, self.deformations, self._phi_lin
+        )
+        self.symbols = symbols
+        """The UFL symbols of :math:`\\Theta_h` (:class:`MappedSymbols`)."""
+        self.deformation, self.deformation_velocity = (
+            symbols.deformation,
+            symbols.deformation_velocity,
+        )
+        self.deformation_gradient, self.jacobian = symbols.deformation_gradient, symbols.jacobian
+        self.x, self.n, self.nanson = symbols.x, symbols.n, symbols.nanson
+        r"""``st.n``: the unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0` (outward of
+        :math:`\Omega_h(t)`); :math:`\partial_n u` = ``ufl.dot(st.grad(u), st.n)``."""
+        self._inverse_gradient = symbols.inverse_gradient
 
         self.dQ = SpaceTimeMeasure("Q")
         self.dOmega_start = SpaceTimeMeasure("start")
@@ -278,32 +343,6 @@ class SpaceTimeFunctionSpace(DeprecatedSlabMethods):
     moment_time_points = _setting("moment_time_points")
     interface_time_points = _setting("interface_time_points")
     interface_moment_time_points = _setting("interface_moment_time_points")
-
-    def _set_geometry_symbols(self) -> None:
-        r"""The UFL symbols of :math:`\Theta_h` at the current time point."""
-        geometry = self.constants.geometry
-        D = sum(c * d for c, d in zip(geometry.value, self.deformations, strict=True))
-        D_t = sum(c * d for c, d in zip(geometry.derivative, self.deformations, strict=True))
-        self.deformation = D
-        r""":math:`D(t) = \Theta_h(\cdot, t) - \mathrm{id}` at the current time point (UFL)."""
-        self.deformation_velocity = D_t
-        r""":math:`\partial_t\Theta_h` at the current time point (UFL vector)."""
-        self.deformation_gradient = ufl.Identity(self.gdim) + ufl.grad(D)
-        self._inverse_gradient = ufl.inv(self.deformation_gradient)
-        self.jacobian = abs(ufl.det(self.deformation_gradient))
-        self.x = ufl.SpatialCoordinate(self.mesh) + D
-        r"""The physical point :math:`\Theta_h(\hat x, t)` (UFL vector)."""
-        phi_lin = sum(c * f for c, f in zip(geometry.value, self._phi_lin, strict=True))
-        grad_lin = ufl.grad(phi_lin)
-        mapped = ufl.dot(ufl.transpose(self._inverse_gradient), grad_lin)
-        self.n = mapped / ufl.sqrt(ufl.dot(mapped, mapped))
-        r"""Unit normal of :math:`\Gamma_h(t)` towards :math:`\phi > 0`, i.e. the outward
-        normal of :math:`\Omega_h(t) = \{\phi < 0\}`:
-        :math:`(\nabla\Theta_h)^{-T}\nabla\phi^{lin}`, normalised (UFL vector, shape
-        ``(gdim,)``); :math:`\partial_n u` = ``ufl.dot(st.grad(u), st.n)``."""
-        self.nanson = ufl.sqrt(ufl.dot(mapped, mapped)) / ufl.sqrt(ufl.dot(grad_lin, grad_lin))
-        r"""The Nanson factor :math:`|(\nabla\Theta_h)^{-T}\nabla\phi^{lin}| / |\nabla\phi^{lin}|`
-        of :math:`\Gamma_h` against :math:`\Gamma^{lin}` (UFL)."""
 
     # -- arguments and operators --------------------------------------------------------
     def trial_function(self) -> ufl.core.expr.Expr:
@@ -460,50 +499,12 @@ class SpaceTimeFunctionSpace(DeprecatedSlabMethods):
             self._rule_sets[degree] = RuleSet.make(self.mesh, degree, f"fitted_weight_{degree}")
         return self._rule_sets[degree]
 
-    def integral(
-        self,
-        measure: SpaceTimeMeasure | str,
-        part: Part,
-        integrand: Any,
-        *,
-        quadrature_degree: int | None = None,
-    ) -> ufl.Form:
-        r"""The UFL form of one measure part: integrand, Jacobian, weights and measure.
-
-        ``quadrature_degree`` replaces the degree of the plain rule on the inside parts; the
-        cut part keeps its fitted rule, exact to degree ``self.quadrature_degree`` in
-        :math:`\hat x` (its points are those of basix's rule of twice that degree). A measure
-        with its own rule (``st.dQ(degree=...)``) sets both.
-        """
-        measure = as_measure(measure)
-        part = Part(part)
-        own = self.own_degree(measure)
-        if own is not None and quadrature_degree is not None:
-            raise ValueError(
-                "the measure has its own degree (st.dQ(degree=...)): do not also pass "
-                "quadrature_degree to the form"
-            )
+    def register(self, measure: SpaceTimeMeasure) -> None:
+        """Set up a measure with its own rule on every slab (done by the forms that use it)."""
         if measure not in self._measures:
             self._measures.append(measure)
             if self._quadrature is not None:
                 self._quadrature.add(measure)
-        rules = self.rule_set(own)
-        factor = self.jacobian * self.constants.time_weight
-        if measure.base == "interface":
-            factor = factor * self.nanson
-        if part == Part.CUT:
-            factor = factor * rules.weight
-        e = ufl.as_ufl(integrand) * factor
-        if part != Part.CUT or own is not None:
-            e = ufl.replace(e, {c.placeholder: c.function(own, part) for c in self.coefficients})
-        if part == Part.FIXED:
-            # Theta_h = id on these cells: ffcx gets the integrand without D (cheaper kernel)
-            zero = ufl.as_vector([0.0] * self.gdim)
-            e = ufl.replace(e, {d: zero for d in self.deformations})
-        if part != Part.CUT and quadrature_degree is not None:
-            metadata = {"quadrature_degree": int(quadrature_degree), "quadrature_rule": "default"}
-            return e * ufl.Measure("dx", domain=self.mesh, metadata=metadata)(int(part))
-        return e * rules.dx[part](int(part))
 
     def cells_of(self, measure: SpaceTimeMeasure | str, part: Part) -> npt.NDArray[np.int32]:
         """Owned cells of a measure part of the current slab."""
