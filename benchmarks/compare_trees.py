@@ -1,0 +1,92 @@
+"""Wall time of whole ``dolfinx-st`` processes: this tree against another commit, side by side.
+
+For a refactoring that must not change speed (issue 21: "the DG and projection benchmarks
+within 5 % of the code before the redesign, in the same run"). The other commit is checked
+out as a git worktree under ``build/compare-trees/``; both run with this venv's Python, the
+package imported from their own tree (``PYTHONPATH``), with no thread variables set (as a
+user runs it). The runs alternate (base, new, base, new, ...), so that a change in the
+machine's speed hits both; the table gives the median wall time of each and the ratio
+new / base, and the results (every run) go to ``--json``.
+
+    .venv/bin/python benchmarks/compare_trees.py --base a9e5b7f --repeat 3
+
+Run it alone: another job on the 2 cores shifts the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = {
+    "dg circle_updown k=2 L4": ["solve", "--case", "circle_updown", "--k", "2", "--levels", "4"],
+    "dg circle_updown k=3 L3": ["solve", "--case", "circle_updown", "--k", "3", "--levels", "3"],
+    "projection kite k=2 L4": ["project", "--case", "kite", "--k", "2", "--levels", "4"],
+    "projection kite k=4 L3": ["project", "--case", "kite", "--k", "4", "--levels", "3"],
+}
+
+
+def checkout(ref: str) -> Path:
+    """A worktree of ``ref`` under build/ (made once, reused while it is at ``ref``)."""
+    target = ROOT / "build" / "compare-trees" / ref
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(target), ref],
+            check=True,
+            capture_output=True,
+        )
+    return target
+
+
+def run(tree: Path, args: list[str], out: Path) -> float:
+    """Seconds of one whole CLI process from ``tree`` (its JSON written to ``out``)."""
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["PYTHONPATH"] = str(tree)
+    code = "import sys; from dolfinx_st.app.cli import main; sys.exit(main(sys.argv[1:]))"
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-c", code, *args, "--quiet", "--json", str(out)],
+        cwd=tree,
+        env=env,
+        check=True,
+        capture_output=True,
+    )
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--base", required=True, help="the commit to compare against")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--only", nargs="+", choices=list(RUNS), help="a subset of the runs")
+    parser.add_argument("--json", default="build/compare-trees/results.json")
+    args = parser.parse_args()
+    trees = {"base": checkout(args.base), "new": ROOT}
+    scratch = ROOT / "build" / "compare-trees" / "out"
+    scratch.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict[str, list[float]]] = {}
+    for name in args.only or RUNS:
+        times: dict[str, list[float]] = {"base": [], "new": []}
+        # one warm-up each (JIT caches), not counted
+        for side, tree in trees.items():
+            run(tree, RUNS[name], scratch / f"{side}.json")
+        for _ in range(args.repeat):
+            for side, tree in trees.items():
+                times[side].append(run(tree, RUNS[name], scratch / f"{side}.json"))
+        results[name] = times
+        base, new = (statistics.median(times[s]) for s in ("base", "new"))
+        print(f"{name:28s} base {base:7.2f} s  new {new:7.2f} s  new/base {new / base:5.3f}")
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps({"base": args.base, "runs": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
