@@ -36,7 +36,8 @@ def _pullback(args: argparse.Namespace) -> None:
     from dolfinx_st import load_case
     from dolfinx_st.app.meshes import create_box_mesh
     from dolfinx_st.app.studies import make_blending
-    from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+    from dolfinx_st.discretisation.ghost_penalty import band_facets
+    from dolfinx_st.discretisation.patch_matrices import patch_penalty_matrices
     from dolfinx_st.geometry.mapping import SpaceTimeMapping
     from dolfinx_st.geometry.slab import time_slabs
 

@@ -34,13 +34,15 @@ check_jit_toolchain()
 from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.studies import geometry_study, projection_study
-from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
 from dolfinx_st.discretisation.convection_diffusion import (
     ConvectionDiffusionCase,
     SpaceTimeConvectionDiffusion,
     load_dg_case,
 )
-from dolfinx_st.discretisation.nonlinear import SpaceTimeNonlinearProblem, derivative
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
+from dolfinx_st.discretisation.linearisation import derivative
+from dolfinx_st.discretisation.nonlinear import SpaceTimeNonlinearProblem
 from dolfinx_st.discretisation.projection import ProjectionResult, SpaceTimeL2Projection
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending, smooth_blending_function

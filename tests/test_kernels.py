@@ -6,7 +6,8 @@ import basix
 import numpy as np
 import pytest
 
-from dolfinx_st._kernels import cut_cell_moments, invert_deformed_maps, take_time_blocks
+from dolfinx_st._inverse_map import invert_deformed_maps
+from dolfinx_st._kernels import cut_cell_moments, take_time_blocks
 from dolfinx_st.geometry.space import derivative_multi_indices
 from dolfinx_st.integration.forms import _weighted_moments
 from dolfinx_st.integration.rules import negative_part_simplices, simplex_rule

@@ -3,7 +3,8 @@ r"""Space-time linear systems on the active dofs of a slab, like dolfinx's ``Lin
 :class:`SpaceTimeLinearProblem` assembles a bilinear and a linear
 :class:`~dolfinx_st.integration.forms.SpaceTimeForm` with dolfinx (ffcx kernels, one
 assembly per time point into one PETSc matrix of block size :math:`k_t + 1`), adds the
-library's deformed-patch ghost penalty :class:`PatchGhostPenalty`
+library's deformed-patch ghost penalty
+:class:`~dolfinx_st.discretisation.ghost_penalty.PatchGhostPenalty`
 
 .. math::
     J(u, v) = \gamma\,(1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_{F \in \mathcal{F}^n}
@@ -21,9 +22,8 @@ from __future__ import annotations
 import itertools
 import time
 import warnings
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from mpi4py import MPI
 from petsc4py import PETSc
 
 import dolfinx
@@ -33,230 +33,44 @@ import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
+from dolfinx_st._deprecation import moved_names
 from dolfinx_st._kernels import take_time_blocks
-from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
+from dolfinx_st.discretisation.ghost_penalty import (
+    _add_patch_blocks,
+    _dof_block_positions,
+    _petsc_csr,
+)
 from dolfinx_st.discretisation.solvers import (
     SolverChoice,
     choose_solver,
     solver_petsc_options,
 )
-from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
     FormFactory,
     SpaceTimeForm,
     SpaceTimeFunction,
     SpaceTimeFunctionSpace,
-    _time_basis,
     compile_forms,
 )
 
-__all__ = ["PatchGhostPenalty", "SpaceTimeLinearProblem"]
+if TYPE_CHECKING:
+    from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
+
+__all__ = ["SpaceTimeLinearProblem"]
+
+__getattr__ = moved_names(
+    __name__,
+    {
+        "PatchGhostPenalty": "dolfinx_st.discretisation.ghost_penalty",
+        "_block_positions": "dolfinx_st.discretisation.ghost_penalty",
+        "band_facets": "dolfinx_st.discretisation.ghost_penalty",
+        "patch_penalty_matrices": "dolfinx_st.discretisation.patch_matrices",
+        "gauss_legendre": "dolfinx_st.geometry.slab",
+    },
+)
 
 _counter = itertools.count()
-
-
-class PatchGhostPenalty:
-    r"""The direct (facet-patch) ghost penalty :math:`J` on the deformed patches.
-
-    Args:
-        space: The space-time space of the unknowns.
-        gamma: :math:`\gamma` (paper: 0.05).
-        h_power: :math:`p` of :math:`h_F^{-2p}` (0 for the L² projection, 1 for the
-            convection–diffusion problem).
-        dt_over_h_factor: Multiply by :math:`1 + \Delta t/h_F`.
-        time_points: Gauss points in time (default :math:`k_t + 1`: exact for
-            :math:`\psi_j\psi_l` on a fixed patch; each costs one patch assembly).
-        deformed: Integrate on the deformed patch (default) or on the background patch.
-        penalty_degree: Spatial degree of the patch rule (default: the library's rule).
-    """
-
-    def __init__(
-        self,
-        space: SpaceTimeFunctionSpace,
-        gamma: float = 0.05,
-        *,
-        h_power: float = 0.0,
-        dt_over_h_factor: bool = True,
-        time_points: int | None = None,
-        deformed: bool = True,
-        penalty_degree: int | None = None,
-    ):
-        """Store the parameters; :meth:`blocks` computes the patch matrices per slab."""
-        if not gamma > 0:
-            raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
-        self.space = space
-        self.gamma = float(gamma)
-        self.h_power = float(h_power)
-        self.dt_over_h_factor = dt_over_h_factor
-        self.time_points = int(time_points or space.time_degree + 1)
-        self.deformed = deformed
-        self.penalty_degree = penalty_degree
-        self.affine_points = 0
-        self.max_residual = 0.0
-        self._band: tuple[Any, npt.NDArray[np.int32], npt.NDArray[np.int32]] | None = None
-
-    def _band_facets(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
-        """Owned penalty facets and their cell pairs, found once per slab."""
-        mapping = self.space.mapping
-        geometry = mapping.geometry
-        if self._band is None or self._band[0] is not geometry:
-            band = mapping.cut_cells | mapping.inside_cells
-            self._band = (geometry, *band_facets(mapping.mesh, mapping.cut_cells, band))
-        return self._band[1], self._band[2]
-
-    def facet_pairs(self) -> npt.NDArray[np.int32]:
-        """Cell pairs ``(n, 2)`` of the penalty facets owned by this rank."""
-        return self._band_facets()[1]
-
-    def facets(self) -> npt.NDArray[np.int32]:
-        """Owned facets of the penalty (local indices)."""
-        return self._band_facets()[0]
-
-    def factored_blocks(
-        self,
-    ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], npt.NDArray[np.float64]] | None:
-        r"""The patch matrices as a sum over the penalty's time points (collective).
-
-        :math:`A_F = \sum_q S_{F,q} \otimes T_q` with the spatial matrix :math:`S_{F,q}` of
-        the patch deformed to :math:`t_q` (scaled by :math:`\gamma_J (1 + \Delta t/h)
-        h^{-2p}`) and :math:`T_q = \omega_q \Delta t\, \psi(\tau_q)\psi(\tau_q)^T`; the
-        undeformed patch has one term, :math:`T = \sum_q T_q`.
-
-        Returns:
-            ``(dofs, spatial, time_factors)``: dofs ``(n, 2 nd)``, :math:`S` of shape
-            ``(n, 2 nd, 2 nd, Q)`` and :math:`T` of shape ``(Q, nt, nt)``; None where no rank
-            has a facet.
-        """
-        st = self.space
-        mapping = st.mapping
-        slab = mapping.current_slab()
-        pairs = self.facet_pairs()
-        comm = mapping.mesh.comm
-        self.affine_points = 0
-        self.max_residual = 0.0
-        if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
-            return None
-        g, gw = gauss_legendre(self.time_points)
-        gw = gw * slab.dt
-        psi, _ = _time_basis(st.time_degree, g)
-        element = st.space.element
-        options: dict[str, Any] = {}
-        if self.penalty_degree is not None:
-            options["penalty_degree"] = self.penalty_degree
-        affine = 0
-        max_residual = 0.0
-        time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
-        moving = False
-        if self.deformed:
-            deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
-            # D = 0 on every rank (q_s = 1, IdentityMapping): the deformed patch is the affine one
-            moving = bool(comm.allreduce(int(np.any(deformation != 0.0)), op=MPI.MAX))
-        if moving:
-            geometry_basis = slab.basis(g)
-            spatial = np.empty((pairs.shape[0], 2 * element.dim, 2 * element.dim, g.size))
-            for q in range(g.size):
-                d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
-                m = patch_penalty_matrices(
-                    element,
-                    mapping.space,
-                    pairs,
-                    deformation_values=d_q,
-                    on_newton_failure="affine_quiet",
-                    **options,
-                )
-                # the counts of the result are global (collective call)
-                affine += int(getattr(m, "failed_points", 0))
-                max_residual = max(max_residual, float(getattr(m, "max_residual_over_h", 0.0)))
-                spatial[..., q] = m
-        else:
-            m = np.asarray(patch_penalty_matrices(element, mapping.space, pairs, **options))
-            spatial = m[..., None]
-            time_factors = time_factors.sum(axis=0, keepdims=True)
-        h = np.max(mapping.space.cell_diameters[pairs], axis=1)
-        scale = self.gamma * h ** (-2.0 * self.h_power)
-        if self.dt_over_h_factor:
-            scale = scale * (1.0 + slab.dt / h)
-        spatial *= scale[:, None, None, None]
-        dofs = np.concatenate(
-            [st.space.cell_dofs[pairs[:, 0]], st.space.cell_dofs[pairs[:, 1]]], axis=1
-        )
-        self.affine_points = affine
-        self.max_residual = max_residual
-        if self.affine_points:
-            warnings.warn(
-                f"ghost penalty: the deformed-patch pull-back did not converge at "
-                f"{self.affine_points} quadrature points (largest residual "
-                f"{self.max_residual:.2e} h); the affine pull-back was used there",
-                stacklevel=2,
-            )
-        return dofs, spatial, time_factors
-
-
-def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> tuple:
-    """CSR arrays in PETSc's index type, the values flat and contiguous."""
-    return (
-        indptr.astype(PETSc.IntType),
-        indices.astype(PETSc.IntType),
-        np.ascontiguousarray(data, dtype=PETSc.ScalarType).ravel(),
-    )
-
-
-def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
-    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``."""
-    indptr = A.indptr
-    num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
-    row_of = np.repeat(np.arange(indptr.size - 1, dtype=np.int64), np.diff(indptr))
-    keys = row_of * num_cols + A.indices
-    wanted = rows.astype(np.int64) * num_cols + cols
-    position = np.searchsorted(keys, wanted)
-    if np.any(position >= keys.size) or np.any(keys[np.minimum(position, keys.size - 1)] != wanted):
-        raise RuntimeError("ghost-penalty block outside the sparsity pattern")
-    return position
-
-
-def _dof_block_positions(A: dolfinx.la.MatrixCSR, dofs: npt.NDArray) -> npt.NDArray:
-    """Positions in ``A`` of the blocks coupling each row of local dofs ``(n, L)`` with itself.
-
-    Returns shape ``(n, L * L)``, row-major over the pairs ``(dofs[i, a], dofs[i, b])``; the
-    columns are translated to ``A``'s column numbering (its ghosts may differ from the rows').
-    """
-    n, L = dofs.shape
-    local_cols = A.index_map(1).global_to_local(
-        A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
-    )
-    rows = np.repeat(dofs, L, axis=1).ravel()
-    cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
-    return _block_positions(A, rows, cols).reshape(n, L * L)
-
-
-def _add_patch_blocks(
-    A: dolfinx.la.MatrixCSR,
-    dofs: npt.NDArray,
-    spatial: npt.NDArray,
-    time_factors: npt.NDArray,
-) -> None:
-    r"""Add :math:`\sum_q S_{F,q} \otimes T_q` (see ``factored_blocks``) into ``A``.
-
-    The spatial entries are summed into the blocks of ``A`` per time point (one
-    ``bincount`` of the ``n (2 nd)^2`` entries each), and only then multiplied by the time
-    factors: the ``(n, 2 nd, 2 nd, nt, nt)`` matrices are never formed (126 MB per slab of
-    the kite at k = 4, level 3).
-    """
-    nq = time_factors.shape[0]
-    nt2 = time_factors.shape[1] * time_factors.shape[2]
-    position = _dof_block_positions(A, dofs).ravel()
-    blocks = A.data.reshape(-1, nt2)
-    touched = np.flatnonzero(np.bincount(position, minlength=blocks.shape[0]))
-    flat = spatial.reshape(-1, nq)
-    summed = np.stack(
-        [
-            np.bincount(position, weights=flat[:, q], minlength=blocks.shape[0])[touched]
-            for q in range(nq)
-        ],
-        axis=1,
-    )
-    blocks[touched] += summed @ time_factors.reshape(nq, nt2)
 
 
 def _matrix_type(matrix_type: str, options: dict[str, Any]) -> str:

@@ -55,7 +55,8 @@ import numpy.typing as npt
 import ufl
 from ufl.algorithms.apply_derivatives import apply_derivatives
 
-from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.discretisation.solvers import SolverChoice
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (

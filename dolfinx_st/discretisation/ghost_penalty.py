@@ -1,131 +1,259 @@
-r"""Direct (facet-patch) ghost penalty :math:`J` of the stabilised L² projection.
+r"""The deformed-patch ghost penalty :math:`J` of the slab systems, and its band of facets.
 
-The paper's projection (section "Interpolation Quality", table ``num_res2``) solves
-:math:`(u_h, v_h)_{Q_h^n} + J(u_h, v_h) = (u, v_h)_{Q_h^n}`; this module builds the spatial
-part of :math:`J`.
-
-For an interior facet :math:`F` with neighbouring cells :math:`T_1, T_2` and the patch
-:math:`\omega_F = T_1 \cup T_2`, the spatial part of the direct ghost penalty is
+:class:`PatchGhostPenalty` is the penalty
 
 .. math::
-    J_s(u, v) = \sum_F \int_{\omega_F} (\mathcal{E}_1 u - \mathcal{E}_2 u)
-    (\mathcal{E}_1 v - \mathcal{E}_2 v)\,dx,
+    J(u, v) = \gamma\,(1 + \Delta t/h_F)\,h_F^{-2p} \int_{I_n} \sum_{F \in \mathcal{F}^n}
+    \int_{\omega_F} (\mathcal{E}_1 u - \mathcal{E}_2 u)(\mathcal{E}_1 v - \mathcal{E}_2 v)
 
-where :math:`\mathcal{E}_j u` is the polynomial of :math:`u|_{T_j}` (degree :math:`k`)
-extended to all of :math:`\omega_F`. The integrals are evaluated per patch with a
-basix Gauss-type rule (positive weights) on each of :math:`T_1, T_2`; the extension is
-evaluated by pulling the points back with the other cell's (affine or deformed) element
-map, since basix tabulates the polynomial basis outside the reference cell too. On the
-deformed patch (the patch integral lives on :math:`\Theta_h(\omega_F)`) the points of
-one cell are mapped into the other through the deformed element maps :math:`F_j + D_j`.
-The factor :math:`\gamma` and the time integral are left to the caller.
-
-The pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton started at the affine
-pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuation from
-the affine map (:func:`_continued_pull_back`). Points where the neighbour's deformed map
-folds (no inverse connected to the affine one) keep the affine pull-back; they are
-counted in the result (:class:`PenaltyMatrices`) and warned about, never silent.
-
-Everything is vectorised over facets with NumPy; the local matrices are returned as a
-dense ``(n, 2 ndofs, 2 ndofs)`` array (:class:`PenaltyMatrices`), summed per dof pair by
-the caller (:mod:`dolfinx_st.discretisation.projection`).
+on the facets :math:`\mathcal{F}^n` of :func:`band_facets` (interior facets with a cut cell
+on one side), with the patch matrices of
+:func:`~dolfinx_st.discretisation.patch_matrices.patch_penalty_matrices`; it adds them to
+dolfinx's block CSR matrix of a slab (:func:`_add_patch_blocks`) without forming the
+space-time blocks.
 """
 
 from __future__ import annotations
 
 import warnings
 import weakref
-from typing import Literal, Protocol
+from typing import Any
 
 from mpi4py import MPI
+from petsc4py import PETSc
 
-import basix
 import dolfinx
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st._kernels import invert_deformed_maps
-from dolfinx_st._newton import batched_newton
-from dolfinx_st.geometry.space import BackgroundSpace
+from dolfinx_st._deprecation import moved_names
+from dolfinx_st.discretisation.patch_matrices import patch_penalty_matrices
+from dolfinx_st.geometry.slab import gauss_legendre
+from dolfinx_st.integration.forms import SpaceTimeFunctionSpace, _time_basis
 
-__all__ = [
-    "PatchNewtonError",
-    "PenaltyMatrices",
-    "band_facets",
-    "patch_penalty_matrices",
-]
+__all__ = ["PatchGhostPenalty", "band_facets"]
 
-# Bound on the number of float64 entries of the per-chunk point/basis arrays
-# (facets x points x 2 ndofs); 2**22 entries = 32 MiB per array.
-_CHUNK_ENTRIES = 2**22
-
-
-class _Element(Protocol):
-    """What is used of a basix element (``basix.create_element`` or ``V.element.basix_element``)."""
-
-    @property
-    def cell_type(self) -> basix.CellType: ...
-
-    @property
-    def degree(self) -> int: ...
-
-    @property
-    def dim(self) -> int: ...
-
-    def tabulate(self, n: int, x: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]: ...
+__getattr__ = moved_names(
+    __name__,
+    {
+        "PatchNewtonError": "dolfinx_st.discretisation.patch_matrices",
+        "PenaltyMatrices": "dolfinx_st.discretisation.patch_matrices",
+        "_CHUNK_ENTRIES": "dolfinx_st.discretisation.patch_matrices",
+        "_Element": "dolfinx_st.discretisation.patch_matrices",
+        "_affine_maps": "dolfinx_st.discretisation.patch_matrices",
+        "_positive_quadrature": "dolfinx_st.discretisation.patch_matrices",
+        "_patch_matrices_chunk": "dolfinx_st.discretisation.patch_matrices",
+        "_patch_matrix_reference": "dolfinx_st.discretisation.patch_matrices",
+        "_det_small": "dolfinx_st._inverse_map",
+        "_solve_small": "dolfinx_st._inverse_map",
+        "_values_and_gradients": "dolfinx_st._inverse_map",
+        "_continued_pull_back": "dolfinx_st._inverse_map",
+        "invert_deformed_maps": "dolfinx_st._inverse_map",
+    },
+)
 
 
-class PatchNewtonError(RuntimeError):
-    r"""Newton for the deformed pull-back :math:`(F_j + D_j)^{-1}(y)` did not converge.
+class PatchGhostPenalty:
+    r"""The direct (facet-patch) ghost penalty :math:`J` on the deformed patches.
 
-    Raised on every rank by :func:`patch_penalty_matrices` with a deformation.
-    ``total`` is the global number of failed points, ``max_residual`` the largest final
-    residual divided by the cell diameter.
+    Args:
+        space: The space-time space of the unknowns.
+        gamma: :math:`\gamma` (paper: 0.05).
+        h_power: :math:`p` of :math:`h_F^{-2p}` (0 for the L² projection, 1 for the
+            convection–diffusion problem).
+        dt_over_h_factor: Multiply by :math:`1 + \Delta t/h_F`.
+        time_points: Gauss points in time (default :math:`k_t + 1`: exact for
+            :math:`\psi_j\psi_l` on a fixed patch; each costs one patch assembly).
+        deformed: Integrate on the deformed patch (default) or on the background patch.
+        penalty_degree: Spatial degree of the patch rule (default: the library's rule).
     """
 
-    def __init__(self, total: int, max_residual: float):
-        """Build the message."""
-        self.total = total
-        self.max_residual = max_residual
-        super().__init__(
-            f"deformed patch pull-back: neither Newton nor the continuation from the affine "
-            f"map converged at {total} quadrature point(s) (residual / h of the affine "
-            f"pull-back there up to {max_residual:.3e}). The deformation is too large for "
-            "the patch (the neighbour's deformed element map folds over these points): "
-            "refine the mesh, or pass on_newton_failure='affine' to use the affine pull-back "
-            "there (counted and warned about)."
+    def __init__(
+        self,
+        space: SpaceTimeFunctionSpace,
+        gamma: float = 0.05,
+        *,
+        h_power: float = 0.0,
+        dt_over_h_factor: bool = True,
+        time_points: int | None = None,
+        deformed: bool = True,
+        penalty_degree: int | None = None,
+    ):
+        """Store the parameters; :meth:`blocks` computes the patch matrices per slab."""
+        if not gamma > 0:
+            raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
+        self.space = space
+        self.gamma = float(gamma)
+        self.h_power = float(h_power)
+        self.dt_over_h_factor = dt_over_h_factor
+        self.time_points = int(time_points or space.time_degree + 1)
+        self.deformed = deformed
+        self.penalty_degree = penalty_degree
+        self.affine_points = 0
+        self.max_residual = 0.0
+        self._band: tuple[Any, npt.NDArray[np.int32], npt.NDArray[np.int32]] | None = None
+
+    def _band_facets(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
+        """Owned penalty facets and their cell pairs, found once per slab."""
+        mapping = self.space.mapping
+        geometry = mapping.geometry
+        if self._band is None or self._band[0] is not geometry:
+            band = mapping.cut_cells | mapping.inside_cells
+            self._band = (geometry, *band_facets(mapping.mesh, mapping.cut_cells, band))
+        return self._band[1], self._band[2]
+
+    def facet_pairs(self) -> npt.NDArray[np.int32]:
+        """Cell pairs ``(n, 2)`` of the penalty facets owned by this rank."""
+        return self._band_facets()[1]
+
+    def facets(self) -> npt.NDArray[np.int32]:
+        """Owned facets of the penalty (local indices)."""
+        return self._band_facets()[0]
+
+    def factored_blocks(
+        self,
+    ) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.float64], npt.NDArray[np.float64]] | None:
+        r"""The patch matrices as a sum over the penalty's time points (collective).
+
+        :math:`A_F = \sum_q S_{F,q} \otimes T_q` with the spatial matrix :math:`S_{F,q}` of
+        the patch deformed to :math:`t_q` (scaled by :math:`\gamma_J (1 + \Delta t/h)
+        h^{-2p}`) and :math:`T_q = \omega_q \Delta t\, \psi(\tau_q)\psi(\tau_q)^T`; the
+        undeformed patch has one term, :math:`T = \sum_q T_q`.
+
+        Returns:
+            ``(dofs, spatial, time_factors)``: dofs ``(n, 2 nd)``, :math:`S` of shape
+            ``(n, 2 nd, 2 nd, Q)`` and :math:`T` of shape ``(Q, nt, nt)``; None where no rank
+            has a facet.
+        """
+        st = self.space
+        mapping = st.mapping
+        slab = mapping.current_slab()
+        pairs = self.facet_pairs()
+        comm = mapping.mesh.comm
+        self.affine_points = 0
+        self.max_residual = 0.0
+        if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
+            return None
+        g, gw = gauss_legendre(self.time_points)
+        gw = gw * slab.dt
+        psi, _ = _time_basis(st.time_degree, g)
+        element = st.space.element
+        options: dict[str, Any] = {}
+        if self.penalty_degree is not None:
+            options["penalty_degree"] = self.penalty_degree
+        affine = 0
+        max_residual = 0.0
+        time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
+        moving = False
+        if self.deformed:
+            deformation = np.stack([d.x.array.reshape(-1, st.gdim) for d in mapping.deformation])
+            # D = 0 on every rank (q_s = 1, IdentityMapping): the deformed patch is the affine one
+            moving = bool(comm.allreduce(int(np.any(deformation != 0.0)), op=MPI.MAX))
+        if moving:
+            geometry_basis = slab.basis(g)
+            spatial = np.empty((pairs.shape[0], 2 * element.dim, 2 * element.dim, g.size))
+            for q in range(g.size):
+                d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
+                m = patch_penalty_matrices(
+                    element,
+                    mapping.space,
+                    pairs,
+                    deformation_values=d_q,
+                    on_newton_failure="affine_quiet",
+                    **options,
+                )
+                # the counts of the result are global (collective call)
+                affine += int(getattr(m, "failed_points", 0))
+                max_residual = max(max_residual, float(getattr(m, "max_residual_over_h", 0.0)))
+                spatial[..., q] = m
+        else:
+            m = np.asarray(patch_penalty_matrices(element, mapping.space, pairs, **options))
+            spatial = m[..., None]
+            time_factors = time_factors.sum(axis=0, keepdims=True)
+        h = np.max(mapping.space.cell_diameters[pairs], axis=1)
+        scale = self.gamma * h ** (-2.0 * self.h_power)
+        if self.dt_over_h_factor:
+            scale = scale * (1.0 + slab.dt / h)
+        spatial *= scale[:, None, None, None]
+        dofs = np.concatenate(
+            [st.space.cell_dofs[pairs[:, 0]], st.space.cell_dofs[pairs[:, 1]]], axis=1
         )
+        self.affine_points = affine
+        self.max_residual = max_residual
+        if self.affine_points:
+            warnings.warn(
+                f"ghost penalty: the deformed-patch pull-back did not converge at "
+                f"{self.affine_points} quadrature points (largest residual "
+                f"{self.max_residual:.2e} h); the affine pull-back was used there",
+                stacklevel=2,
+            )
+        return dofs, spatial, time_factors
 
 
-class PenaltyMatrices(np.ndarray):
-    r"""The local matrices :math:`A_F` of :func:`patch_penalty_matrices`, with its report.
+def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> tuple:
+    """CSR arrays in PETSc's index type, the values flat and contiguous."""
+    return (
+        indptr.astype(PETSc.IntType),
+        indices.astype(PETSc.IntType),
+        np.ascontiguousarray(data, dtype=PETSc.ScalarType).ravel(),
+    )
 
-    A NumPy array of shape ``(n, 2 ndofs, 2 ndofs)``; arrays derived from it (views,
-    slices) carry the same attributes, which describe the whole call:
 
-    Attributes:
-        failed_points: Quadrature points (all ranks when collective) where no pull-back
-            :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` was found and the affine one
-            :math:`F_o^{-1}(F_j(\hat x_q))` was used.
-        max_residual_over_h: Largest :math:`|\Phi_o(\hat x^{(o)}_q) - \Phi_j(\hat x_q)| /
-            h_{T_o}` at those points (0 when there are none).
-        recovered_points: Points where Newton from the affine start failed and the
-            continuation found the pull-back.
-        folded_points: Points where the converged pull-back lies where
-            :math:`\det D\Phi_o` has the opposite sign of :math:`\det DF_o` (the neighbour's
-            deformed map is folded there; the value is kept, but it is reported).
+def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:
+    """Positions of blocks ``(rows[i], cols[i])`` (local row and column numbers) in ``A``."""
+    indptr = A.indptr
+    num_cols = A.index_map(1).size_local + A.index_map(1).num_ghosts
+    row_of = np.repeat(np.arange(indptr.size - 1, dtype=np.int64), np.diff(indptr))
+    keys = row_of * num_cols + A.indices
+    wanted = rows.astype(np.int64) * num_cols + cols
+    position = np.searchsorted(keys, wanted)
+    if np.any(position >= keys.size) or np.any(keys[np.minimum(position, keys.size - 1)] != wanted):
+        raise RuntimeError("ghost-penalty block outside the sparsity pattern")
+    return position
+
+
+def _dof_block_positions(A: dolfinx.la.MatrixCSR, dofs: npt.NDArray) -> npt.NDArray:
+    """Positions in ``A`` of the blocks coupling each row of local dofs ``(n, L)`` with itself.
+
+    Returns shape ``(n, L * L)``, row-major over the pairs ``(dofs[i, a], dofs[i, b])``; the
+    columns are translated to ``A``'s column numbering (its ghosts may differ from the rows').
     """
+    n, L = dofs.shape
+    local_cols = A.index_map(1).global_to_local(
+        A.index_map(0).local_to_global(dofs.ravel().astype(np.int32))
+    )
+    rows = np.repeat(dofs, L, axis=1).ravel()
+    cols = np.tile(local_cols.reshape(n, L), (1, L)).ravel()
+    return _block_positions(A, rows, cols).reshape(n, L * L)
 
-    failed_points: int
-    max_residual_over_h: float
-    recovered_points: int
-    folded_points: int
 
-    def __array_finalize__(self, obj: object) -> None:
-        """Carry the report over to views and slices."""
-        for name in ("failed_points", "recovered_points", "folded_points"):
-            setattr(self, name, getattr(obj, name, 0))
-        self.max_residual_over_h = getattr(obj, "max_residual_over_h", 0.0)
+def _add_patch_blocks(
+    A: dolfinx.la.MatrixCSR,
+    dofs: npt.NDArray,
+    spatial: npt.NDArray,
+    time_factors: npt.NDArray,
+) -> None:
+    r"""Add :math:`\sum_q S_{F,q} \otimes T_q` (see ``factored_blocks``) into ``A``.
+
+    The spatial entries are summed into the blocks of ``A`` per time point (one
+    ``bincount`` of the ``n (2 nd)^2`` entries each), and only then multiplied by the time
+    factors: the ``(n, 2 nd, 2 nd, nt, nt)`` matrices are never formed (126 MB per slab of
+    the kite at k = 4, level 3).
+    """
+    nq = time_factors.shape[0]
+    nt2 = time_factors.shape[1] * time_factors.shape[2]
+    position = _dof_block_positions(A, dofs).ravel()
+    blocks = A.data.reshape(-1, nt2)
+    touched = np.flatnonzero(np.bincount(position, minlength=blocks.shape[0]))
+    flat = spatial.reshape(-1, nq)
+    summed = np.stack(
+        [
+            np.bincount(position, weights=flat[:, q], minlength=blocks.shape[0])[touched]
+            for q in range(nq)
+        ],
+        axis=1,
+    )
+    blocks[touched] += summed @ time_factors.reshape(nq, nt2)
 
 
 def band_facets(
@@ -227,575 +355,3 @@ def _owned_interior_facets(
     result = (facets, c1, c2)
     _INTERIOR_FACETS[mesh] = result
     return result
-
-
-def _affine_maps(
-    vertices: npt.NDArray[np.float64],
-) -> tuple[
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-    npt.NDArray[np.float64],
-]:
-    """Origins, Jacobians, inverses and ``|det J|`` of the cells, shapes ``(..., gdim)`` etc."""
-    origin = vertices[..., 0, :]
-    jac = np.swapaxes(vertices[..., 1:, :] - vertices[..., :1, :], -1, -2)
-    return origin, jac, np.linalg.inv(jac), np.abs(np.linalg.det(jac))
-
-
-def _det_small(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Determinants of many 2x2 or 3x3 matrices, shape ``(..., d, d)``."""
-    if a.shape[-1] == 2:
-        return a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-    return (
-        a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
-        - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
-        + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0])
-    )
-
-
-def _solve_small(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Solve many 2x2 or 3x3 systems ``a x = b`` (Cramer); ``a (..., d, d)``, ``b (..., d)``."""
-    a = a.copy()
-    det = _det_small(a)
-    d = a.shape[-1]
-    x = np.empty(b.shape)
-    for i in range(d):
-        column = a[..., :, i].copy()
-        a[..., :, i] = b
-        x[..., i] = _det_small(a)
-        a[..., :, i] = column
-    return x / det[..., None]
-
-
-def _values_and_gradients(
-    geometry_element: _Element, x: npt.NDArray[np.float64], deformation: npt.NDArray[np.float64]
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    r"""Values :math:`D(X)` and gradients :math:`\nabla_X D(X)` at ``x (p, tdim)``.
-
-    ``deformation`` holds the dofs per point, ``(p, ngdofs, gdim)``.
-    """
-    tab = geometry_element.tabulate(1, x)[..., 0]  # (1 + tdim, p, ngdofs)
-    values = np.einsum("pn,png->pg", tab[0], deformation)
-    gradients = np.einsum("tpn,png->pgt", tab[1:], deformation)
-    return values, gradients
-
-
-def _continued_pull_back(
-    geometry_element: _Element,
-    jac: npt.NDArray[np.float64],
-    deformation: npt.NDArray[np.float64],
-    target: npt.NDArray[np.float64],
-    start: npt.NDArray[np.float64],
-    h: npt.NDArray[np.float64],
-    *,
-    tolerance: float,
-    max_steps: int = 40,
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.int8]]:
-    r"""Pull-back :math:`\Phi_o^{-1}(y)` by continuation from the affine map, per point.
-
-    With :math:`X_0 = F_o^{-1}(F_j(\hat x_q))` (the affine pull-back, relative to the
-    origin) and :math:`D_j = y - J X_0` (the deformation of the point in :math:`T_j`), the
-    homotopy
-
-    .. math:: H(X, s) = J (X - X_0) + s\,(D_o(X) - D_j) = 0,\qquad s: 0 \to 1,
-
-    joins the affine pull-back (:math:`s = 0`) to the deformed one (:math:`s = 1`): the
-    deformation is switched on gradually. Each step predicts along the tangent
-    :math:`dX/ds = -(J + s\nabla D_o)^{-1}(D_o(X) - D_j)` and corrects by Newton with line
-    search (:func:`~dolfinx_st._newton.batched_newton`); a step is accepted when the
-    corrector converges, :math:`\det(J + s\nabla D_o)` keeps the sign of :math:`\det J`
-    and the point moves less than half a reference cell; otherwise it is shortened. The
-    path ends at :math:`s = 1` with :math:`|H| \le` ``tolerance * h``, or fails where the
-    step shrinks below :math:`10^{-3}`: a fold if the last rejected step crossed
-    :math:`\det(J + s\nabla D_o) = 0` (the deformed map has no inverse connected to the
-    affine one there), else a stall.
-
-    Args:
-        geometry_element: Element of :math:`D` (degree :math:`q_s`).
-        jac: :math:`J = DF_o` per point, shape ``(p, gdim, tdim)``.
-        deformation: Dofs of :math:`D_o` per point, ``(p, ngdofs, gdim)``.
-        target: :math:`y - v_0`, ``(p, gdim)``.
-        start: :math:`X_0`, ``(p, tdim)``.
-        h: Length scale per point, ``(p,)``.
-        tolerance: Final residual tolerance relative to ``h``.
-        max_steps: Continuation steps before giving up.
-
-    Returns:
-        ``(X, state)``, shapes ``(p, tdim)`` and ``(p,)``; state 1 where the path reached
-        :math:`s = 1`, 2 at a fold, 3 where it stalled, 0 where ``max_steps`` ran out.
-    """
-    num = start.shape[0]
-    d_j = target - np.einsum("pgt,pt->pg", jac, start)
-    orientation = np.sign(_det_small(jac))
-    x = start.copy()
-    s = np.zeros(num)
-    ds = np.full(num, 0.25)
-    state = np.zeros(num, dtype=np.int8)  # 0 on the path, 1 arrived, 2 fold, 3 stalled
-    for _ in range(max_steps):
-        work = np.flatnonzero(state == 0)
-        if work.size == 0:
-            break
-        s_new = np.minimum(s[work] + ds[work], 1.0)
-        values, gradients = _values_and_gradients(geometry_element, x[work], deformation[work])
-        tangent = -_solve_small(jac[work] + s[work, None, None] * gradients, values - d_j[work])
-        guess = x[work] + (s_new - s[work])[:, None] * tangent
-
-        def homotopy(
-            y: npt.NDArray[np.float64],
-            active: npt.NDArray[np.intp],
-            work: npt.NDArray[np.intp] = work,
-            s_new: npt.NDArray[np.float64] = s_new,
-        ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-            points = work[active]
-            val, grad = _values_and_gradients(geometry_element, y, deformation[points])
-            residual = np.einsum("pgt,pt->pg", jac[points], y - start[points])
-            residual += s_new[active, None] * (val - d_j[points])
-            return residual, jac[points] + s_new[active, None, None] * grad
-
-        corrected = batched_newton(
-            homotopy, guess, max_iterations=6, step_tolerance=1e-9, line_search=2
-        )
-        y = corrected.solution
-        _, jac_new = homotopy(y, np.arange(work.size))
-        final = s_new == 1.0
-        crossed = _det_small(jac_new) * orientation[work] <= 0.0
-        accept = (
-            corrected.converged
-            & (corrected.residual_norm <= np.where(final, tolerance, 1e-8) * h[work])
-            & ~crossed
-            & (np.linalg.norm(y - x[work], axis=1) <= 0.5)
-        )
-        good, bad = work[accept], work[~accept]
-        x[good], s[good] = y[accept], s_new[accept]
-        state[good[final[accept]]] = 1
-        ds[good] = np.minimum(2.0 * ds[good], 0.5)
-        ds[bad] *= 0.25
-        ended = ds[bad] < 1e-3
-        state[bad[ended]] = np.where(crossed[~accept][ended], 2, 3)
-    return x, state
-
-
-def _positive_quadrature(
-    cell: basix.CellType, degree: int
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Return the basix default rule of the smallest degree >= ``degree`` with positive weights.
-
-    Some Xiao-Gimbutas tetrahedron rules (degrees 3, 7, 8) have a negative weight; a
-    positive rule makes every :math:`A_F` a sum of positive semi-definite terms.
-    """
-    for d in range(max(degree, 0), degree + 10):
-        points, weights = basix.make_quadrature(cell, d)
-        if np.all(np.asarray(weights) > 0):
-            return np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
-    raise ValueError(f"no positive basix quadrature rule of degree {degree}..{degree + 9}")
-
-
-def _patch_matrices_chunk(
-    element: _Element,
-    vertices: npt.NDArray[np.float64],
-    points: npt.NDArray[np.float64],
-    weights: npt.NDArray[np.float64],
-    geometry_element: _Element | None,
-    deformation: npt.NDArray[np.float64] | None,
-    *,
-    tolerance: float,
-    max_iterations: int,
-    reject_folded: bool = False,
-    override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
-    | None = None,
-) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
-    r"""Local matrices of :math:`J_s` for one chunk of patches.
-
-    Args:
-        element: Element of :math:`u` (P^k).
-        vertices: Shape ``(n, 2, tdim + 1, gdim)``.
-        points: Reference quadrature points, ``(nq, tdim)``.
-        weights: Reference quadrature weights, ``(nq,)``.
-        geometry_element: Element of the deformation, or ``None`` (undeformed).
-        deformation: Deformation dofs per cell, ``(n, 2, ngdofs, gdim)``, or ``None``.
-        tolerance: Newton tolerance relative to the cell diameter.
-        max_iterations: Newton step limit.
-        reject_folded: Treat converged points on a folded sheet as failed.
-        override: ``(sides, points, X)``: pull-back points that replace those of Newton
-            (``sides`` indexes the flattened ``(n, 2)`` pairs of patch and cell).
-
-    Returns:
-        ``(matrices, failures, num_folded)``: matrices of shape ``(n, 2 ndofs, 2 ndofs)``,
-        with the affine pull-back where Newton failed; ``failures`` the data of those
-        points for :func:`_continued_pull_back` (empty without a deformation);
-        ``num_folded`` the converged points where :math:`\Phi_o` is folded.
-    """
-    n = vertices.shape[0]
-    nq, tdim = points.shape
-    nd = element.dim
-    # Work relative to the first vertex of T_1: all coordinates are O(h).
-    local = vertices - vertices[:, :1, :1, :]
-    origin, jac, inv_jac, det = _affine_maps(local)  # (n,2,g), (n,2,g,t), (n,2,t,g), (n,2)
-    edges = local[:, :, :, None, :] - local[:, :, None, :, :]
-    h = np.sqrt(np.max(np.sum(edges**2, axis=-1), axis=(2, 3)))  # (n, 2)
-    basis_q = element.tabulate(0, points)[0, :, :, 0]  # (nq, nd)
-
-    # Physical points x = F_j(X_q) and weights on T_j.
-    x = origin[:, :, None, :] + points @ jac.swapaxes(-1, -2)  # (n, 2, nq, g)
-    w = np.broadcast_to(weights[None, None, :] * det[:, :, None], (n, 2, nq))
-    other = [1, 0]
-    # affine correspondence F_o^{-1}(F_j(X_q)): the Newton start on the deformed patch
-    # (D is continuous across F, so Phi_o^{-1}(Phi_j(X_q)) is close to it)
-    x_affine_other = (x - origin[:, other, None, :]) @ inv_jac[:, other].swapaxes(-1, -2)
-    if deformation is not None:
-        assert geometry_element is not None
-        gtab = geometry_element.tabulate(1, points)[..., 0]  # (tdim+1, nq, ngdofs)
-        x = x + gtab[0] @ deformation
-        grad = np.stack([gtab[1 + t] @ deformation for t in range(tdim)], axis=-1)
-        w = weights[None, None, :] * np.abs(_det_small(jac[:, :, None] + grad))
-
-    # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
-    rel = x - origin[:, other, None, :]
-    x_other = rel @ inv_jac[:, other].swapaxes(-1, -2)  # (n, 2, nq, t)
-    failures: dict[str, npt.NDArray] = {}
-    num_folded = 0
-    if deformation is not None:
-        assert geometry_element is not None
-        jac_o = jac[:, other].reshape(n * 2, *jac.shape[2:])
-        def_o = deformation[:, other].reshape(n * 2, *deformation.shape[2:])
-        rel_o = rel.reshape(n * 2, nq, -1)
-        h_o = h[:, other].reshape(n * 2)
-        x_new, converged, _, folded = invert_deformed_maps(
-            geometry_element,
-            jac_o,
-            def_o,
-            rel_o,
-            x_affine_other.reshape(n * 2, nq, tdim),
-            h_o,
-            tolerance=tolerance,
-            max_iterations=max_iterations,
-        )
-        failed = ~converged
-        if reject_folded:
-            failed |= folded  # a preimage on a folded sheet is no inverse: continue instead
-            folded[:] = False
-        num_folded = int(folded.sum())
-        # points where Newton failed keep the affine pull-back here; the caller continues
-        # them from the affine map (all chunks at once) and passes ``override`` back
-        sides, at = np.nonzero(failed)
-        x_new[sides, at] = x_other.reshape(n * 2, nq, tdim)[sides, at]
-        failures = {
-            "sides": sides,
-            "points": at,
-            "jac": jac_o[sides],
-            "deformation": def_o[sides],
-            "target": rel_o[sides, at],
-            "start": x_affine_other.reshape(n * 2, nq, tdim)[sides, at],
-            "affine": x_new[sides, at],
-            "h": h_o[sides],
-        }
-        if override is not None:
-            x_new[override[0], override[1]] = override[2]
-        x_other = x_new.reshape(n, 2, nq, tdim)
-    basis_other = element.tabulate(0, x_other.reshape(-1, tdim))[0, :, :, 0].reshape(n, 2, nq, nd)
-
-    # Difference vectors d = [N^{(1)}, -N^{(2)}] at the points of T_1 and of T_2.
-    diff = np.empty((n, 2, nq, 2 * nd))
-    diff[:, 0, :, :nd] = basis_q
-    diff[:, 0, :, nd:] = -basis_other[:, 0]
-    diff[:, 1, :, :nd] = basis_other[:, 1]
-    diff[:, 1, :, nd:] = -basis_q
-    diff = diff.reshape(n, 2 * nq, 2 * nd)
-    diff *= np.sqrt(w).reshape(n, 2 * nq, 1)
-    matrices = np.matmul(diff.transpose(0, 2, 1), diff)
-    matrices = 0.5 * (matrices + matrices.transpose(0, 2, 1))  # exactly symmetric
-    return matrices, failures, num_folded
-
-
-def patch_penalty_matrices(
-    element: _Element,
-    patches: BackgroundSpace | npt.NDArray[np.float64],
-    cell_pairs: npt.NDArray[np.int32] | None = None,
-    *,
-    penalty_degree: int | None = None,
-    quadrature_degree: int | None = None,
-    deformation_values: npt.NDArray[np.float64] | None = None,
-    max_newton_iterations: int = 20,
-    newton_tolerance: float = 1e-13,
-    chunk_size: int | None = None,
-    on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
-    reject_folded: bool = False,
-    report: dict[str, float] | None = None,
-) -> PenaltyMatrices:
-    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches.
-
-    For each patch :math:`\omega_F = T_1 \cup T_2` the matrix :math:`A_F` with
-    :math:`J_s(u, v)|_{\omega_F} = v_F^T A_F u_F`, dofs ordered ``[dofs of T_1, dofs of
-    T_2]``:
-
-    .. math::
-        A_F = \sum_{j=1,2}\sum_q w_q\,|\det DF_j(\hat x_q)|\; d_{j,q} d_{j,q}^T,\qquad
-        d_{1,q} = [N(\hat x_q), -N(\hat x^{(2)}_q)],\quad
-        d_{2,q} = [N(\hat x^{(1)}_q), -N(\hat x_q)],
-
-    with :math:`(\hat x_q, w_q)` a Gauss rule on the reference cell and
-    :math:`\hat x^{(o)}_q = F_o^{-1}(F_j(\hat x_q))` the reference point of the same
-    physical point in the other cell, where the P^k basis :math:`N` is evaluated outside
-    the reference cell (the polynomial extension :math:`\mathcal{E}_o`).
-
-    With ``deformation_values`` (the displacement :math:`D = \Theta_h - \mathrm{id}` at
-    one time, a P^{q_s} field of ``patches``) the patch is the deformed one: the maps are
-    :math:`\Phi_j = F_j + D_j` (:math:`D_j` the polynomial of :math:`D` on :math:`T_j`),
-    the weights carry :math:`|\det D\Phi_j|`, and :math:`\hat x^{(o)}_q =
-    \Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton, started at the affine pull-back
-    and stopped at ``|residual| <= newton_tolerance * h_{T_o}``. Where that Newton fails,
-    the pull-back is continued from the affine map (:func:`_continued_pull_back`); the
-    points where that fails too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0`
-    between the affine and the deformed preimage), so :math:`\Phi_o^{-1}` does not exist
-    there. They are handled by ``on_newton_failure`` and always counted in the result.
-
-    Args:
-        element: basix P^k element of :math:`u` (e.g. ``V.element.basix_element``).
-        patches: A :class:`BackgroundSpace` (then ``cell_pairs`` is needed), or the
-            vertex coordinates of the patches, shape ``(n, 2, tdim + 1, gdim)``, in the
-            vertex order that the dof numbering of ``element`` refers to.
-        cell_pairs: Local cell indices :math:`(T_1, T_2)`, shape ``(n, 2)``, e.g. from
-            :func:`band_facets`; only with a :class:`BackgroundSpace`.
-        penalty_degree: Spatial degree of the penalty rule on each cell. Default
-            :math:`2k` (exact on the undeformed patch); with a deformation
-            :math:`2k + d(q_s - 1)`. The paper's rule is ``penalty_degree=2 * k`` also on
-            the deformed patch. The basix default rule of the smallest degree >= this with
-            positive weights is used (the tetrahedron rules of degree 3, 7, 8 have a
-            negative weight).
-        quadrature_degree: Former name of ``penalty_degree`` (the same meaning).
-        deformation_values: Dof values of :math:`D` in ``patches.vector_space``, shape
-            ``(num_dofs, gdim)`` (ghosts included), or ``None`` for the undeformed patch.
-        max_newton_iterations: Newton step limit of the deformed pull-back.
-        newton_tolerance: Newton tolerance relative to the cell diameter.
-        chunk_size: Patches per vectorised chunk; default keeps each chunk array below
-            32 MiB.
-        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError` on every rank) or
-            ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
-            the points where :math:`\Phi_o` has no inverse (coarse meshes with large
-            deformations), and raise a ``UserWarning`` (every rank) with the count and the
-            largest residual. ``"affine_quiet"``: the same without the warnings, for a
-            caller that reports the counts of the result itself (summed over its calls,
-            as :class:`~dolfinx_st.discretisation.assembly.PatchGhostPenalty` does).
-        reject_folded: Where Newton converges to a preimage at which :math:`\det D\Phi_o`
-            has the wrong sign (a folded sheet of the extended map, often far outside
-            the patch), treat the point as failed: continue from the affine map, else
-            use the affine pull-back. Default ``False`` keeps today's values (such
-            points are counted as ``folded_points`` and warned about).
-        report: If given, filled with the attributes of the result (``"failed_points"``,
-            ``"max_residual_over_h"``, ``"recovered_points"``, ``"folded_points"``).
-
-    Returns:
-        Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite,
-        as a :class:`PenaltyMatrices` array that carries the counts (over all ranks with a
-        deformation: the call is then collective).
-
-    Raises:
-        ValueError: Inconsistent shapes or arguments.
-        PatchNewtonError: With a deformation and ``on_newton_failure="raise"``, if no
-            pull-back was found at some point of some rank (raised on every rank).
-    """
-    tdims = {basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
-    if element.cell_type not in tdims:
-        raise ValueError(f"element must be on triangles or tetrahedra, got {element.cell_type}")
-    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
-        raise ValueError(
-            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
-        )
-    if penalty_degree is not None and quadrature_degree is not None:
-        if int(penalty_degree) != int(quadrature_degree):
-            raise ValueError(
-                f"penalty_degree={penalty_degree} and quadrature_degree={quadrature_degree} "
-                "name the same rule: pass only penalty_degree"
-            )
-    degree_arg = penalty_degree if penalty_degree is not None else quadrature_degree
-    tdim = tdims[element.cell_type]
-    geometry_element: _Element | None = None
-    cell_deformation: npt.NDArray[np.float64] | None = None
-    comm: MPI.Comm | None = None
-    if isinstance(patches, BackgroundSpace):
-        if cell_pairs is None:
-            raise ValueError("cell_pairs (n, 2) is needed with a BackgroundSpace")
-        pairs = np.asarray(cell_pairs, dtype=np.int32).reshape(-1, 2)
-        vertices = patches.cell_vertices[pairs]
-        if deformation_values is not None:
-            values = np.asarray(deformation_values, dtype=np.float64)
-            if values.shape != (patches.num_dofs, patches.gdim):
-                raise ValueError(
-                    f"deformation_values must have shape {(patches.num_dofs, patches.gdim)}, "
-                    f"got {values.shape}"
-                )
-            geometry_element = patches.element
-            cell_deformation = values[patches.cell_dofs[pairs]]  # (n, 2, ngdofs, gdim)
-            comm = patches.mesh.comm
-    else:
-        if cell_pairs is not None:
-            raise ValueError("cell_pairs is only used with a BackgroundSpace")
-        if deformation_values is not None:
-            raise ValueError("deformation_values needs a BackgroundSpace (its P^{q_s} dofs)")
-        vertices = np.asarray(patches, dtype=np.float64)
-    if vertices.ndim != 4 or vertices.shape[1:3] != (2, tdim + 1) or vertices.shape[3] != tdim:
-        raise ValueError(
-            f"patch vertices must have shape (n, 2, {tdim + 1}, {tdim}) for a "
-            f"{element.cell_type.name} element, got {vertices.shape}"
-        )
-    if max_newton_iterations < 0 or not newton_tolerance > 0:
-        raise ValueError("max_newton_iterations must be >= 0 and newton_tolerance > 0")
-
-    k = element.degree
-    if degree_arg is None:
-        degree_arg = 2 * k
-        if geometry_element is not None:
-            degree_arg += tdim * (geometry_element.degree - 1)
-    if int(degree_arg) < 0:
-        raise ValueError(f"penalty_degree must be >= 0 (the paper uses 2k), got {degree_arg}")
-    points, weights = _positive_quadrature(element.cell_type, int(degree_arg))
-
-    n = vertices.shape[0]
-    nd = element.dim
-    if chunk_size is None:
-        width = 2 * nd  # entries per point of the largest per-chunk arrays
-        if geometry_element is not None:
-            width = max(width, (tdim + 1) * geometry_element.dim * tdim)
-        chunk_size = max(1, _CHUNK_ENTRIES // (2 * points.shape[0] * width))
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    matrices = np.empty((n, 2 * nd, 2 * nd)).view(PenaltyMatrices)
-    num_folded = 0
-    chunks = [(start, min(start + chunk_size, n)) for start in range(0, n, chunk_size)]
-    failures = []
-    for start, stop in chunks:
-        chunk, chunk_failures, folded = _patch_matrices_chunk(
-            element,
-            vertices[start:stop],
-            points,
-            weights,
-            geometry_element,
-            None if cell_deformation is None else cell_deformation[start:stop],
-            tolerance=newton_tolerance,
-            max_iterations=max_newton_iterations,
-            reject_folded=reject_folded,
-        )
-        matrices[start:stop] = chunk
-        num_folded += folded
-        if chunk_failures:
-            chunk_failures["sides"] = chunk_failures["sides"] + 2 * start  # patch-global
-            failures.append(chunk_failures)
-    counts = np.array([0, 0, num_folded], dtype=np.int64)  # failed, recovered, folded
-    max_residual = 0.0
-    failed: dict[str, npt.NDArray] = {}
-    if failures:
-        failed = {key: np.concatenate([f[key] for f in failures]) for key in failures[0]}
-    if failed and failed["sides"].size:
-        assert geometry_element is not None
-        # Newton from the affine start failed: continue from the affine map, all at once
-        x_cont, state = _continued_pull_back(
-            geometry_element,
-            failed["jac"],
-            failed["deformation"],
-            failed["target"],
-            failed["start"],
-            failed["h"],
-            tolerance=newton_tolerance,
-        )
-        ok = state == 1
-        counts[:2] = (int(np.sum(~ok)), int(np.sum(ok)))
-        # the residual |Phi_o(X) - y| / h of the affine pull-back where it stays: how far
-        # the point used is from a preimage
-        affine = failed["affine"][~ok]
-        values, _ = _values_and_gradients(geometry_element, affine, failed["deformation"][~ok])
-        residual = np.einsum("pgt,pt->pg", failed["jac"][~ok], affine) + values
-        residual -= failed["target"][~ok]
-        ratio = np.linalg.norm(residual, axis=1) / failed["h"][~ok]
-        max_residual = float(ratio.max(initial=0.0))
-        # recompute the patches with a continued pull-back point
-        sides, qpoints, x_ok = failed["sides"][ok], failed["points"][ok], x_cont[ok]
-        for start, stop in chunks:
-            here = (sides >= 2 * start) & (sides < 2 * stop)
-            if not here.any():
-                continue
-            patches_here = np.unique(sides[here] // 2)
-            local = np.searchsorted(patches_here, sides[here] // 2)
-            chunk, _, _ = _patch_matrices_chunk(
-                element,
-                vertices[patches_here],
-                points,
-                weights,
-                geometry_element,
-                None if cell_deformation is None else cell_deformation[patches_here],
-                tolerance=newton_tolerance,
-                max_iterations=max_newton_iterations,
-                reject_folded=reject_folded,
-                override=(2 * local + sides[here] % 2, qpoints[here], x_ok[here]),
-            )
-            matrices[patches_here] = chunk
-    if comm is not None:
-        counts = comm.allreduce(counts, op=MPI.SUM)
-        max_residual = comm.allreduce(max_residual, op=MPI.MAX)
-    matrices.failed_points = int(counts[0])
-    matrices.recovered_points = int(counts[1])
-    matrices.folded_points = int(counts[2])
-    matrices.max_residual_over_h = float(max_residual)
-    if report is not None:
-        report["failed_points"] = matrices.failed_points
-        report["max_residual_over_h"] = matrices.max_residual_over_h
-        report["recovered_points"] = matrices.recovered_points
-        report["folded_points"] = matrices.folded_points
-    if matrices.failed_points > 0 and on_newton_failure == "raise":
-        raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
-    if on_newton_failure == "affine_quiet":
-        return matrices
-    if matrices.failed_points > 0:
-        warnings.warn(
-            f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
-            f"{matrices.failed_points} quadrature point(s) (it folds there); the affine "
-            f"pull-back is used, with residual / h up to {matrices.max_residual_over_h:.2e}. "
-            "Refine the mesh or reduce the deformation (e.g. a wider smooth blending).",
-            UserWarning,
-            stacklevel=2,
-        )
-    if matrices.folded_points > 0:
-        warnings.warn(
-            f"deformed patch pull-back: at {matrices.folded_points} quadrature point(s) "
-            "Newton converged to a preimage where the neighbour's deformed map is folded "
-            "(det D Phi_o of the wrong sign); that preimage is used. Refine the mesh or "
-            "reduce the deformation.",
-            UserWarning,
-            stacklevel=2,
-        )
-    return matrices
-
-
-def _patch_matrix_reference(
-    element: _Element, vertices: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
-    r"""Undeformed :math:`A_F` of one patch through transfer matrices (for testing only).
-
-    :math:`\mathcal{E}_2 u|_{T_1}` is a P^k polynomial on :math:`T_1`, so it equals the
-    interpolant with nodal values :math:`P u_2`, :math:`P_{ab} = N_b(F_2^{-1}F_1(\xi_a))`
-    (:math:`\xi_a` the reference nodes). With the reference mass matrix :math:`M`,
-    :math:`A_F = |\det J_1| [I, -P]^T M [I, -P] + |\det J_2| [Q, -I]^T M [Q, -I]`,
-    :math:`Q_{ab} = N_b(F_1^{-1}F_2(\xi_a))`.
-
-    Args:
-        element: basix P^k Lagrange element (its ``points`` are the nodes).
-        vertices: Shape ``(2, tdim + 1, gdim)``.
-
-    Returns:
-        Shape ``(2 ndofs, 2 ndofs)``.
-    """
-    nodes = np.asarray(element.points, dtype=np.float64)  # type: ignore[attr-defined]
-    nd = element.dim
-    q_points, q_weights = basix.make_quadrature(element.cell_type, 2 * element.degree)
-    basis = element.tabulate(0, np.asarray(q_points))[0, :, :, 0]
-    mass = basis.T @ (np.asarray(q_weights)[:, None] * basis)
-    origin, jac, inv_jac, det = _affine_maps(np.asarray(vertices, dtype=np.float64))
-    blocks = []
-    for j, o in ((0, 1), (1, 0)):
-        x = origin[j] + nodes @ jac[j].T
-        transfer = element.tabulate(0, (x - origin[o]) @ inv_jac[o].T)[0, :, :, 0]
-        b = np.zeros((nd, 2 * nd))
-        b[:, j * nd : (j + 1) * nd] = np.eye(nd) if j == 0 else -np.eye(nd)
-        b[:, o * nd : (o + 1) * nd] = -transfer if j == 0 else transfer
-        blocks.append(det[j] * b.T @ mass @ b)
-    return blocks[0] + blocks[1]

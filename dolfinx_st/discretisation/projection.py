@@ -8,7 +8,7 @@ Per slab find :math:`u_h \in V_h^n = (P^{k_s}(\mathcal{T}^n) \otimes P^{k_t}(I_n
 
 :math:`\mathcal{T}^n` the cells that meet :math:`\Omega^{lin}(t)` for some
 :math:`t \in I_n`, and the direct ghost penalty :math:`J` of
-:class:`~dolfinx_st.discretisation.assembly.PatchGhostPenalty` on the deformed patches.
+:class:`~dolfinx_st.discretisation.ghost_penalty.PatchGhostPenalty` on the deformed patches.
 The projection is written in the UFL form layer of :mod:`dolfinx_st.integration.forms`,
 in the lines a user writes for it::
 
@@ -34,7 +34,8 @@ import ufl
 from dolfinx import fem
 
 from dolfinx_st._typing import SpaceTimeCallable
-from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.discretisation.solvers import direct_options, iterative_options
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (

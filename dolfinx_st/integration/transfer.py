@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 from dolfinx import fem
 
-from dolfinx_st._kernels import invert_deformed_maps
+from dolfinx_st._inverse_map import invert_deformed_maps
 
 if TYPE_CHECKING:
     from dolfinx_st.integration.forms import SpaceTimeFunction, SpaceTimeFunctionSpace

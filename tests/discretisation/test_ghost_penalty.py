@@ -15,11 +15,11 @@ import pytest
 from dolfinx import fem
 
 from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.discretisation.ghost_penalty import (
+from dolfinx_st.discretisation.ghost_penalty import band_facets
+from dolfinx_st.discretisation.patch_matrices import (
     PatchNewtonError,
     PenaltyMatrices,
     _patch_matrix_reference,
-    band_facets,
     patch_penalty_matrices,
 )
 from dolfinx_st.geometry.space import BackgroundSpace

@@ -44,7 +44,8 @@ from dolfinx_st import (
     create_box_mesh,
     load_case,
 )
-from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.integration import measures
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,

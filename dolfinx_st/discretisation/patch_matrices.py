@@ -1,0 +1,554 @@
+r"""Direct (facet-patch) ghost penalty :math:`J` of the stabilised L² projection.
+
+The paper's projection (section "Interpolation Quality", table ``num_res2``) solves
+:math:`(u_h, v_h)_{Q_h^n} + J(u_h, v_h) = (u, v_h)_{Q_h^n}`; this module builds the spatial
+part of :math:`J`.
+
+For an interior facet :math:`F` with neighbouring cells :math:`T_1, T_2` and the patch
+:math:`\omega_F = T_1 \cup T_2`, the spatial part of the direct ghost penalty is
+
+.. math::
+    J_s(u, v) = \sum_F \int_{\omega_F} (\mathcal{E}_1 u - \mathcal{E}_2 u)
+    (\mathcal{E}_1 v - \mathcal{E}_2 v)\,dx,
+
+where :math:`\mathcal{E}_j u` is the polynomial of :math:`u|_{T_j}` (degree :math:`k`)
+extended to all of :math:`\omega_F`. The integrals are evaluated per patch with a
+basix Gauss-type rule (positive weights) on each of :math:`T_1, T_2`; the extension is
+evaluated by pulling the points back with the other cell's (affine or deformed) element
+map, since basix tabulates the polynomial basis outside the reference cell too. On the
+deformed patch (the patch integral lives on :math:`\Theta_h(\omega_F)`) the points of
+one cell are mapped into the other through the deformed element maps :math:`F_j + D_j`.
+The factor :math:`\gamma` and the time integral are left to the caller.
+
+The pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton started at the affine
+pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuation from
+the affine map (:func:`_continued_pull_back`). Points where the neighbour's deformed map
+folds (no inverse connected to the affine one) keep the affine pull-back; they are
+counted in the result (:class:`PenaltyMatrices`) and warned about, never silent.
+
+Everything is vectorised over facets with NumPy; the local matrices are returned as a
+dense ``(n, 2 ndofs, 2 ndofs)`` array (:class:`PenaltyMatrices`), summed per dof pair by
+the caller (:mod:`dolfinx_st.discretisation.projection`).
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+from mpi4py import MPI
+
+import basix
+import numpy as np
+import numpy.typing as npt
+
+from dolfinx_st._inverse_map import (
+    _continued_pull_back,
+    _det_small,
+    _Element,
+    _values_and_gradients,
+    invert_deformed_maps,
+)
+from dolfinx_st.geometry.space import BackgroundSpace
+
+__all__ = [
+    "PatchNewtonError",
+    "PenaltyMatrices",
+    "patch_penalty_matrices",
+]
+
+# Bound on the number of float64 entries of the per-chunk point/basis arrays
+# (facets x points x 2 ndofs); 2**22 entries = 32 MiB per array.
+_CHUNK_ENTRIES = 2**22
+
+
+class PatchNewtonError(RuntimeError):
+    r"""Newton for the deformed pull-back :math:`(F_j + D_j)^{-1}(y)` did not converge.
+
+    Raised on every rank by :func:`patch_penalty_matrices` with a deformation.
+    ``total`` is the global number of failed points, ``max_residual`` the largest final
+    residual divided by the cell diameter.
+    """
+
+    def __init__(self, total: int, max_residual: float):
+        """Build the message."""
+        self.total = total
+        self.max_residual = max_residual
+        super().__init__(
+            f"deformed patch pull-back: neither Newton nor the continuation from the affine "
+            f"map converged at {total} quadrature point(s) (residual / h of the affine "
+            f"pull-back there up to {max_residual:.3e}). The deformation is too large for "
+            "the patch (the neighbour's deformed element map folds over these points): "
+            "refine the mesh, or pass on_newton_failure='affine' to use the affine pull-back "
+            "there (counted and warned about)."
+        )
+
+
+class PenaltyMatrices(np.ndarray):
+    r"""The local matrices :math:`A_F` of :func:`patch_penalty_matrices`, with its report.
+
+    A NumPy array of shape ``(n, 2 ndofs, 2 ndofs)``; arrays derived from it (views,
+    slices) carry the same attributes, which describe the whole call:
+
+    Attributes:
+        failed_points: Quadrature points (all ranks when collective) where no pull-back
+            :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` was found and the affine one
+            :math:`F_o^{-1}(F_j(\hat x_q))` was used.
+        max_residual_over_h: Largest :math:`|\Phi_o(\hat x^{(o)}_q) - \Phi_j(\hat x_q)| /
+            h_{T_o}` at those points (0 when there are none).
+        recovered_points: Points where Newton from the affine start failed and the
+            continuation found the pull-back.
+        folded_points: Points where the converged pull-back lies where
+            :math:`\det D\Phi_o` has the opposite sign of :math:`\det DF_o` (the neighbour's
+            deformed map is folded there; the value is kept, but it is reported).
+    """
+
+    failed_points: int
+    max_residual_over_h: float
+    recovered_points: int
+    folded_points: int
+
+    def __array_finalize__(self, obj: object) -> None:
+        """Carry the report over to views and slices."""
+        for name in ("failed_points", "recovered_points", "folded_points"):
+            setattr(self, name, getattr(obj, name, 0))
+        self.max_residual_over_h = getattr(obj, "max_residual_over_h", 0.0)
+
+
+def _affine_maps(
+    vertices: npt.NDArray[np.float64],
+) -> tuple[
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.float64],
+]:
+    """Origins, Jacobians, inverses and ``|det J|`` of the cells, shapes ``(..., gdim)`` etc."""
+    origin = vertices[..., 0, :]
+    jac = np.swapaxes(vertices[..., 1:, :] - vertices[..., :1, :], -1, -2)
+    return origin, jac, np.linalg.inv(jac), np.abs(np.linalg.det(jac))
+
+
+def _positive_quadrature(
+    cell: basix.CellType, degree: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Return the basix default rule of the smallest degree >= ``degree`` with positive weights.
+
+    Some Xiao-Gimbutas tetrahedron rules (degrees 3, 7, 8) have a negative weight; a
+    positive rule makes every :math:`A_F` a sum of positive semi-definite terms.
+    """
+    for d in range(max(degree, 0), degree + 10):
+        points, weights = basix.make_quadrature(cell, d)
+        if np.all(np.asarray(weights) > 0):
+            return np.asarray(points, dtype=np.float64), np.asarray(weights, dtype=np.float64)
+    raise ValueError(f"no positive basix quadrature rule of degree {degree}..{degree + 9}")
+
+
+def _patch_matrices_chunk(
+    element: _Element,
+    vertices: npt.NDArray[np.float64],
+    points: npt.NDArray[np.float64],
+    weights: npt.NDArray[np.float64],
+    geometry_element: _Element | None,
+    deformation: npt.NDArray[np.float64] | None,
+    *,
+    tolerance: float,
+    max_iterations: int,
+    reject_folded: bool = False,
+    override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
+    | None = None,
+) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
+    r"""Local matrices of :math:`J_s` for one chunk of patches.
+
+    Args:
+        element: Element of :math:`u` (P^k).
+        vertices: Shape ``(n, 2, tdim + 1, gdim)``.
+        points: Reference quadrature points, ``(nq, tdim)``.
+        weights: Reference quadrature weights, ``(nq,)``.
+        geometry_element: Element of the deformation, or ``None`` (undeformed).
+        deformation: Deformation dofs per cell, ``(n, 2, ngdofs, gdim)``, or ``None``.
+        tolerance: Newton tolerance relative to the cell diameter.
+        max_iterations: Newton step limit.
+        reject_folded: Treat converged points on a folded sheet as failed.
+        override: ``(sides, points, X)``: pull-back points that replace those of Newton
+            (``sides`` indexes the flattened ``(n, 2)`` pairs of patch and cell).
+
+    Returns:
+        ``(matrices, failures, num_folded)``: matrices of shape ``(n, 2 ndofs, 2 ndofs)``,
+        with the affine pull-back where Newton failed; ``failures`` the data of those
+        points for :func:`_continued_pull_back` (empty without a deformation);
+        ``num_folded`` the converged points where :math:`\Phi_o` is folded.
+    """
+    n = vertices.shape[0]
+    nq, tdim = points.shape
+    nd = element.dim
+    # Work relative to the first vertex of T_1: all coordinates are O(h).
+    local = vertices - vertices[:, :1, :1, :]
+    origin, jac, inv_jac, det = _affine_maps(local)  # (n,2,g), (n,2,g,t), (n,2,t,g), (n,2)
+    edges = local[:, :, :, None, :] - local[:, :, None, :, :]
+    h = np.sqrt(np.max(np.sum(edges**2, axis=-1), axis=(2, 3)))  # (n, 2)
+    basis_q = element.tabulate(0, points)[0, :, :, 0]  # (nq, nd)
+
+    # Physical points x = F_j(X_q) and weights on T_j.
+    x = origin[:, :, None, :] + points @ jac.swapaxes(-1, -2)  # (n, 2, nq, g)
+    w = np.broadcast_to(weights[None, None, :] * det[:, :, None], (n, 2, nq))
+    other = [1, 0]
+    # affine correspondence F_o^{-1}(F_j(X_q)): the Newton start on the deformed patch
+    # (D is continuous across F, so Phi_o^{-1}(Phi_j(X_q)) is close to it)
+    x_affine_other = (x - origin[:, other, None, :]) @ inv_jac[:, other].swapaxes(-1, -2)
+    if deformation is not None:
+        assert geometry_element is not None
+        gtab = geometry_element.tabulate(1, points)[..., 0]  # (tdim+1, nq, ngdofs)
+        x = x + gtab[0] @ deformation
+        grad = np.stack([gtab[1 + t] @ deformation for t in range(tdim)], axis=-1)
+        w = weights[None, None, :] * np.abs(_det_small(jac[:, :, None] + grad))
+
+    # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
+    rel = x - origin[:, other, None, :]
+    x_other = rel @ inv_jac[:, other].swapaxes(-1, -2)  # (n, 2, nq, t)
+    failures: dict[str, npt.NDArray] = {}
+    num_folded = 0
+    if deformation is not None:
+        assert geometry_element is not None
+        jac_o = jac[:, other].reshape(n * 2, *jac.shape[2:])
+        def_o = deformation[:, other].reshape(n * 2, *deformation.shape[2:])
+        rel_o = rel.reshape(n * 2, nq, -1)
+        h_o = h[:, other].reshape(n * 2)
+        x_new, converged, _, folded = invert_deformed_maps(
+            geometry_element,
+            jac_o,
+            def_o,
+            rel_o,
+            x_affine_other.reshape(n * 2, nq, tdim),
+            h_o,
+            tolerance=tolerance,
+            max_iterations=max_iterations,
+        )
+        failed = ~converged
+        if reject_folded:
+            failed |= folded  # a preimage on a folded sheet is no inverse: continue instead
+            folded[:] = False
+        num_folded = int(folded.sum())
+        # points where Newton failed keep the affine pull-back here; the caller continues
+        # them from the affine map (all chunks at once) and passes ``override`` back
+        sides, at = np.nonzero(failed)
+        x_new[sides, at] = x_other.reshape(n * 2, nq, tdim)[sides, at]
+        failures = {
+            "sides": sides,
+            "points": at,
+            "jac": jac_o[sides],
+            "deformation": def_o[sides],
+            "target": rel_o[sides, at],
+            "start": x_affine_other.reshape(n * 2, nq, tdim)[sides, at],
+            "affine": x_new[sides, at],
+            "h": h_o[sides],
+        }
+        if override is not None:
+            x_new[override[0], override[1]] = override[2]
+        x_other = x_new.reshape(n, 2, nq, tdim)
+    basis_other = element.tabulate(0, x_other.reshape(-1, tdim))[0, :, :, 0].reshape(n, 2, nq, nd)
+
+    # Difference vectors d = [N^{(1)}, -N^{(2)}] at the points of T_1 and of T_2.
+    diff = np.empty((n, 2, nq, 2 * nd))
+    diff[:, 0, :, :nd] = basis_q
+    diff[:, 0, :, nd:] = -basis_other[:, 0]
+    diff[:, 1, :, :nd] = basis_other[:, 1]
+    diff[:, 1, :, nd:] = -basis_q
+    diff = diff.reshape(n, 2 * nq, 2 * nd)
+    diff *= np.sqrt(w).reshape(n, 2 * nq, 1)
+    matrices = np.matmul(diff.transpose(0, 2, 1), diff)
+    matrices = 0.5 * (matrices + matrices.transpose(0, 2, 1))  # exactly symmetric
+    return matrices, failures, num_folded
+
+
+def patch_penalty_matrices(
+    element: _Element,
+    patches: BackgroundSpace | npt.NDArray[np.float64],
+    cell_pairs: npt.NDArray[np.int32] | None = None,
+    *,
+    penalty_degree: int | None = None,
+    quadrature_degree: int | None = None,
+    deformation_values: npt.NDArray[np.float64] | None = None,
+    max_newton_iterations: int = 20,
+    newton_tolerance: float = 1e-13,
+    chunk_size: int | None = None,
+    on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
+    reject_folded: bool = False,
+    report: dict[str, float] | None = None,
+) -> PenaltyMatrices:
+    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches.
+
+    For each patch :math:`\omega_F = T_1 \cup T_2` the matrix :math:`A_F` with
+    :math:`J_s(u, v)|_{\omega_F} = v_F^T A_F u_F`, dofs ordered ``[dofs of T_1, dofs of
+    T_2]``:
+
+    .. math::
+        A_F = \sum_{j=1,2}\sum_q w_q\,|\det DF_j(\hat x_q)|\; d_{j,q} d_{j,q}^T,\qquad
+        d_{1,q} = [N(\hat x_q), -N(\hat x^{(2)}_q)],\quad
+        d_{2,q} = [N(\hat x^{(1)}_q), -N(\hat x_q)],
+
+    with :math:`(\hat x_q, w_q)` a Gauss rule on the reference cell and
+    :math:`\hat x^{(o)}_q = F_o^{-1}(F_j(\hat x_q))` the reference point of the same
+    physical point in the other cell, where the P^k basis :math:`N` is evaluated outside
+    the reference cell (the polynomial extension :math:`\mathcal{E}_o`).
+
+    With ``deformation_values`` (the displacement :math:`D = \Theta_h - \mathrm{id}` at
+    one time, a P^{q_s} field of ``patches``) the patch is the deformed one: the maps are
+    :math:`\Phi_j = F_j + D_j` (:math:`D_j` the polynomial of :math:`D` on :math:`T_j`),
+    the weights carry :math:`|\det D\Phi_j|`, and :math:`\hat x^{(o)}_q =
+    \Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton, started at the affine pull-back
+    and stopped at ``|residual| <= newton_tolerance * h_{T_o}``. Where that Newton fails,
+    the pull-back is continued from the affine map (:func:`_continued_pull_back`); the
+    points where that fails too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0`
+    between the affine and the deformed preimage), so :math:`\Phi_o^{-1}` does not exist
+    there. They are handled by ``on_newton_failure`` and always counted in the result.
+
+    Args:
+        element: basix P^k element of :math:`u` (e.g. ``V.element.basix_element``).
+        patches: A :class:`BackgroundSpace` (then ``cell_pairs`` is needed), or the
+            vertex coordinates of the patches, shape ``(n, 2, tdim + 1, gdim)``, in the
+            vertex order that the dof numbering of ``element`` refers to.
+        cell_pairs: Local cell indices :math:`(T_1, T_2)`, shape ``(n, 2)``, e.g. from
+            :func:`band_facets`; only with a :class:`BackgroundSpace`.
+        penalty_degree: Spatial degree of the penalty rule on each cell. Default
+            :math:`2k` (exact on the undeformed patch); with a deformation
+            :math:`2k + d(q_s - 1)`. The paper's rule is ``penalty_degree=2 * k`` also on
+            the deformed patch. The basix default rule of the smallest degree >= this with
+            positive weights is used (the tetrahedron rules of degree 3, 7, 8 have a
+            negative weight).
+        quadrature_degree: Former name of ``penalty_degree`` (the same meaning).
+        deformation_values: Dof values of :math:`D` in ``patches.vector_space``, shape
+            ``(num_dofs, gdim)`` (ghosts included), or ``None`` for the undeformed patch.
+        max_newton_iterations: Newton step limit of the deformed pull-back.
+        newton_tolerance: Newton tolerance relative to the cell diameter.
+        chunk_size: Patches per vectorised chunk; default keeps each chunk array below
+            32 MiB.
+        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError` on every rank) or
+            ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
+            the points where :math:`\Phi_o` has no inverse (coarse meshes with large
+            deformations), and raise a ``UserWarning`` (every rank) with the count and the
+            largest residual. ``"affine_quiet"``: the same without the warnings, for a
+            caller that reports the counts of the result itself (summed over its calls,
+            as :class:`~dolfinx_st.discretisation.ghost_penalty.PatchGhostPenalty` does).
+        reject_folded: Where Newton converges to a preimage at which :math:`\det D\Phi_o`
+            has the wrong sign (a folded sheet of the extended map, often far outside
+            the patch), treat the point as failed: continue from the affine map, else
+            use the affine pull-back. Default ``False`` keeps today's values (such
+            points are counted as ``folded_points`` and warned about).
+        report: If given, filled with the attributes of the result (``"failed_points"``,
+            ``"max_residual_over_h"``, ``"recovered_points"``, ``"folded_points"``).
+
+    Returns:
+        Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite,
+        as a :class:`PenaltyMatrices` array that carries the counts (over all ranks with a
+        deformation: the call is then collective).
+
+    Raises:
+        ValueError: Inconsistent shapes or arguments.
+        PatchNewtonError: With a deformation and ``on_newton_failure="raise"``, if no
+            pull-back was found at some point of some rank (raised on every rank).
+    """
+    tdims = {basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
+    if element.cell_type not in tdims:
+        raise ValueError(f"element must be on triangles or tetrahedra, got {element.cell_type}")
+    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
+        raise ValueError(
+            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
+        )
+    if penalty_degree is not None and quadrature_degree is not None:
+        if int(penalty_degree) != int(quadrature_degree):
+            raise ValueError(
+                f"penalty_degree={penalty_degree} and quadrature_degree={quadrature_degree} "
+                "name the same rule: pass only penalty_degree"
+            )
+    degree_arg = penalty_degree if penalty_degree is not None else quadrature_degree
+    tdim = tdims[element.cell_type]
+    geometry_element: _Element | None = None
+    cell_deformation: npt.NDArray[np.float64] | None = None
+    comm: MPI.Comm | None = None
+    if isinstance(patches, BackgroundSpace):
+        if cell_pairs is None:
+            raise ValueError("cell_pairs (n, 2) is needed with a BackgroundSpace")
+        pairs = np.asarray(cell_pairs, dtype=np.int32).reshape(-1, 2)
+        vertices = patches.cell_vertices[pairs]
+        if deformation_values is not None:
+            values = np.asarray(deformation_values, dtype=np.float64)
+            if values.shape != (patches.num_dofs, patches.gdim):
+                raise ValueError(
+                    f"deformation_values must have shape {(patches.num_dofs, patches.gdim)}, "
+                    f"got {values.shape}"
+                )
+            geometry_element = patches.element
+            cell_deformation = values[patches.cell_dofs[pairs]]  # (n, 2, ngdofs, gdim)
+            comm = patches.mesh.comm
+    else:
+        if cell_pairs is not None:
+            raise ValueError("cell_pairs is only used with a BackgroundSpace")
+        if deformation_values is not None:
+            raise ValueError("deformation_values needs a BackgroundSpace (its P^{q_s} dofs)")
+        vertices = np.asarray(patches, dtype=np.float64)
+    if vertices.ndim != 4 or vertices.shape[1:3] != (2, tdim + 1) or vertices.shape[3] != tdim:
+        raise ValueError(
+            f"patch vertices must have shape (n, 2, {tdim + 1}, {tdim}) for a "
+            f"{element.cell_type.name} element, got {vertices.shape}"
+        )
+    if max_newton_iterations < 0 or not newton_tolerance > 0:
+        raise ValueError("max_newton_iterations must be >= 0 and newton_tolerance > 0")
+
+    k = element.degree
+    if degree_arg is None:
+        degree_arg = 2 * k
+        if geometry_element is not None:
+            degree_arg += tdim * (geometry_element.degree - 1)
+    if int(degree_arg) < 0:
+        raise ValueError(f"penalty_degree must be >= 0 (the paper uses 2k), got {degree_arg}")
+    points, weights = _positive_quadrature(element.cell_type, int(degree_arg))
+
+    n = vertices.shape[0]
+    nd = element.dim
+    if chunk_size is None:
+        width = 2 * nd  # entries per point of the largest per-chunk arrays
+        if geometry_element is not None:
+            width = max(width, (tdim + 1) * geometry_element.dim * tdim)
+        chunk_size = max(1, _CHUNK_ENTRIES // (2 * points.shape[0] * width))
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    matrices = np.empty((n, 2 * nd, 2 * nd)).view(PenaltyMatrices)
+    num_folded = 0
+    chunks = [(start, min(start + chunk_size, n)) for start in range(0, n, chunk_size)]
+    failures = []
+    for start, stop in chunks:
+        chunk, chunk_failures, folded = _patch_matrices_chunk(
+            element,
+            vertices[start:stop],
+            points,
+            weights,
+            geometry_element,
+            None if cell_deformation is None else cell_deformation[start:stop],
+            tolerance=newton_tolerance,
+            max_iterations=max_newton_iterations,
+            reject_folded=reject_folded,
+        )
+        matrices[start:stop] = chunk
+        num_folded += folded
+        if chunk_failures:
+            chunk_failures["sides"] = chunk_failures["sides"] + 2 * start  # patch-global
+            failures.append(chunk_failures)
+    counts = np.array([0, 0, num_folded], dtype=np.int64)  # failed, recovered, folded
+    max_residual = 0.0
+    failed: dict[str, npt.NDArray] = {}
+    if failures:
+        failed = {key: np.concatenate([f[key] for f in failures]) for key in failures[0]}
+    if failed and failed["sides"].size:
+        assert geometry_element is not None
+        # Newton from the affine start failed: continue from the affine map, all at once
+        x_cont, state = _continued_pull_back(
+            geometry_element,
+            failed["jac"],
+            failed["deformation"],
+            failed["target"],
+            failed["start"],
+            failed["h"],
+            tolerance=newton_tolerance,
+        )
+        ok = state == 1
+        counts[:2] = (int(np.sum(~ok)), int(np.sum(ok)))
+        # the residual |Phi_o(X) - y| / h of the affine pull-back where it stays: how far
+        # the point used is from a preimage
+        affine = failed["affine"][~ok]
+        values, _ = _values_and_gradients(geometry_element, affine, failed["deformation"][~ok])
+        residual = np.einsum("pgt,pt->pg", failed["jac"][~ok], affine) + values
+        residual -= failed["target"][~ok]
+        ratio = np.linalg.norm(residual, axis=1) / failed["h"][~ok]
+        max_residual = float(ratio.max(initial=0.0))
+        # recompute the patches with a continued pull-back point
+        sides, qpoints, x_ok = failed["sides"][ok], failed["points"][ok], x_cont[ok]
+        for start, stop in chunks:
+            here = (sides >= 2 * start) & (sides < 2 * stop)
+            if not here.any():
+                continue
+            patches_here = np.unique(sides[here] // 2)
+            local = np.searchsorted(patches_here, sides[here] // 2)
+            chunk, _, _ = _patch_matrices_chunk(
+                element,
+                vertices[patches_here],
+                points,
+                weights,
+                geometry_element,
+                None if cell_deformation is None else cell_deformation[patches_here],
+                tolerance=newton_tolerance,
+                max_iterations=max_newton_iterations,
+                reject_folded=reject_folded,
+                override=(2 * local + sides[here] % 2, qpoints[here], x_ok[here]),
+            )
+            matrices[patches_here] = chunk
+    if comm is not None:
+        counts = comm.allreduce(counts, op=MPI.SUM)
+        max_residual = comm.allreduce(max_residual, op=MPI.MAX)
+    matrices.failed_points = int(counts[0])
+    matrices.recovered_points = int(counts[1])
+    matrices.folded_points = int(counts[2])
+    matrices.max_residual_over_h = float(max_residual)
+    if report is not None:
+        report["failed_points"] = matrices.failed_points
+        report["max_residual_over_h"] = matrices.max_residual_over_h
+        report["recovered_points"] = matrices.recovered_points
+        report["folded_points"] = matrices.folded_points
+    if matrices.failed_points > 0 and on_newton_failure == "raise":
+        raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
+    if on_newton_failure == "affine_quiet":
+        return matrices
+    if matrices.failed_points > 0:
+        warnings.warn(
+            f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
+            f"{matrices.failed_points} quadrature point(s) (it folds there); the affine "
+            f"pull-back is used, with residual / h up to {matrices.max_residual_over_h:.2e}. "
+            "Refine the mesh or reduce the deformation (e.g. a wider smooth blending).",
+            UserWarning,
+            stacklevel=2,
+        )
+    if matrices.folded_points > 0:
+        warnings.warn(
+            f"deformed patch pull-back: at {matrices.folded_points} quadrature point(s) "
+            "Newton converged to a preimage where the neighbour's deformed map is folded "
+            "(det D Phi_o of the wrong sign); that preimage is used. Refine the mesh or "
+            "reduce the deformation.",
+            UserWarning,
+            stacklevel=2,
+        )
+    return matrices
+
+
+def _patch_matrix_reference(
+    element: _Element, vertices: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    r"""Undeformed :math:`A_F` of one patch through transfer matrices (for testing only).
+
+    :math:`\mathcal{E}_2 u|_{T_1}` is a P^k polynomial on :math:`T_1`, so it equals the
+    interpolant with nodal values :math:`P u_2`, :math:`P_{ab} = N_b(F_2^{-1}F_1(\xi_a))`
+    (:math:`\xi_a` the reference nodes). With the reference mass matrix :math:`M`,
+    :math:`A_F = |\det J_1| [I, -P]^T M [I, -P] + |\det J_2| [Q, -I]^T M [Q, -I]`,
+    :math:`Q_{ab} = N_b(F_1^{-1}F_2(\xi_a))`.
+
+    Args:
+        element: basix P^k Lagrange element (its ``points`` are the nodes).
+        vertices: Shape ``(2, tdim + 1, gdim)``.
+
+    Returns:
+        Shape ``(2 ndofs, 2 ndofs)``.
+    """
+    nodes = np.asarray(element.points, dtype=np.float64)  # type: ignore[attr-defined]
+    nd = element.dim
+    q_points, q_weights = basix.make_quadrature(element.cell_type, 2 * element.degree)
+    basis = element.tabulate(0, np.asarray(q_points))[0, :, :, 0]
+    mass = basis.T @ (np.asarray(q_weights)[:, None] * basis)
+    origin, jac, inv_jac, det = _affine_maps(np.asarray(vertices, dtype=np.float64))
+    blocks = []
+    for j, o in ((0, 1), (1, 0)):
+        x = origin[j] + nodes @ jac[j].T
+        transfer = element.tabulate(0, (x - origin[o]) @ inv_jac[o].T)[0, :, :, 0]
+        b = np.zeros((nd, 2 * nd))
+        b[:, j * nd : (j + 1) * nd] = np.eye(nd) if j == 0 else -np.eye(nd)
+        b[:, o * nd : (o + 1) * nd] = -transfer if j == 0 else transfer
+        blocks.append(det[j] * b.T @ mass @ b)
+    return blocks[0] + blocks[1]
