@@ -27,7 +27,6 @@ from pathlib import Path
 
 def _pullback(args: argparse.Namespace) -> None:
     import time
-    import warnings
 
     from mpi4py import MPI
 
@@ -37,7 +36,7 @@ def _pullback(args: argparse.Namespace) -> None:
     from dolfinx_st.app.meshes import create_box_mesh
     from dolfinx_st.app.studies import make_blending
     from dolfinx_st.discretisation.ghost_penalty import band_facets
-    from dolfinx_st.discretisation.patch_matrices import patch_penalty_matrices
+    from dolfinx_st.discretisation.patch_matrices import compute_patch_matrices
     from dolfinx_st.geometry.mapping import SpaceTimeMapping
     from dolfinx_st.geometry.slab import time_slabs
 
@@ -60,19 +59,16 @@ def _pullback(args: argparse.Namespace) -> None:
             basis = slab.basis(g)
             for q in range(g.size):
                 tic = time.perf_counter()
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    A = patch_penalty_matrices(
-                        mapping.space.element,
-                        mapping.space,
-                        pairs,
-                        deformation_values=np.einsum("t,tdg->dg", basis[:, q], deformation),
-                        on_newton_failure="affine_quiet",
-                        penalty_degree=args.penalty_degree,
-                    )
+                _, report = compute_patch_matrices(
+                    mapping.space.element,
+                    mapping.space,
+                    pairs,
+                    deformation_values=np.einsum("t,tdg->dg", basis[:, q], deformation),
+                    penalty_degree=args.penalty_degree,
+                )
                 seconds += time.perf_counter() - tic
-                counts += (A.failed_points, A.recovered_points, A.folded_points)
-                worst = max(worst, A.max_residual_over_h)
+                counts += (report.failed_points, report.recovered_points, report.folded_points)
+                worst = max(worst, report.max_residual_over_h)
         if comm.rank == 0:
             print(
                 f"{args.case} k={k} {args.blending} level {level}: failed {counts[0]} "

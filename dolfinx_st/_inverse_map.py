@@ -13,7 +13,7 @@ between slabs (the preimage through the previous slab's map,
   few Newton steps on 2x2 or 3x3 systems at 10^4..10^5 points; in NumPy each step is a
   dozen array passes, so the passes, not the flops, cost. Here one compiled loop runs
   Newton to the end at each point.
-- :func:`_continued_pull_back`: where that Newton fails, the continuation (homotopy) from
+- :func:`continued_pull_back`: where that Newton fails, the continuation (homotopy) from
   the affine map; the penalty uses it (the transfer keeps the cell's start point there and
   the evaluation looks in the next cell instead).
 
@@ -37,12 +37,17 @@ import numpy.typing as npt
 from dolfinx_st._newton import batched_newton
 
 __all__ = [
+    "Element",
+    "continued_pull_back",
+    "det_small",
     "invert_deformed_maps",
     "monomial_coefficients",
+    "solve_small",
+    "values_and_gradients",
 ]
 
 
-class _Element(Protocol):
+class Element(Protocol):
     """What is used of a basix element (``basix.create_element`` or ``V.element.basix_element``)."""
 
     @property
@@ -264,7 +269,7 @@ def invert_deformed_maps(
     return np.ascontiguousarray(x[..., :2]), done, ratio, folded
 
 
-def _det_small(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+def det_small(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Determinants of many 2x2 or 3x3 matrices, shape ``(..., d, d)``."""
     if a.shape[-1] == 2:
         return a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
@@ -275,22 +280,22 @@ def _det_small(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     )
 
 
-def _solve_small(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+def solve_small(a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Solve many 2x2 or 3x3 systems ``a x = b`` (Cramer); ``a (..., d, d)``, ``b (..., d)``."""
     a = a.copy()
-    det = _det_small(a)
+    det = det_small(a)
     d = a.shape[-1]
     x = np.empty(b.shape)
     for i in range(d):
         column = a[..., :, i].copy()
         a[..., :, i] = b
-        x[..., i] = _det_small(a)
+        x[..., i] = det_small(a)
         a[..., :, i] = column
     return x / det[..., None]
 
 
-def _values_and_gradients(
-    geometry_element: _Element, x: npt.NDArray[np.float64], deformation: npt.NDArray[np.float64]
+def values_and_gradients(
+    geometry_element: Element, x: npt.NDArray[np.float64], deformation: npt.NDArray[np.float64]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     r"""Values :math:`D(X)` and gradients :math:`\nabla_X D(X)` at ``x (p, tdim)``.
 
@@ -302,8 +307,8 @@ def _values_and_gradients(
     return values, gradients
 
 
-def _continued_pull_back(
-    geometry_element: _Element,
+def continued_pull_back(
+    geometry_element: Element,
     jac: npt.NDArray[np.float64],
     deformation: npt.NDArray[np.float64],
     target: npt.NDArray[np.float64],
@@ -348,7 +353,7 @@ def _continued_pull_back(
     """
     num = start.shape[0]
     d_j = target - np.einsum("pgt,pt->pg", jac, start)
-    orientation = np.sign(_det_small(jac))
+    orientation = np.sign(det_small(jac))
     x = start.copy()
     s = np.zeros(num)
     ds = np.full(num, 0.25)
@@ -358,8 +363,8 @@ def _continued_pull_back(
         if work.size == 0:
             break
         s_new = np.minimum(s[work] + ds[work], 1.0)
-        values, gradients = _values_and_gradients(geometry_element, x[work], deformation[work])
-        tangent = -_solve_small(jac[work] + s[work, None, None] * gradients, values - d_j[work])
+        values, gradients = values_and_gradients(geometry_element, x[work], deformation[work])
+        tangent = -solve_small(jac[work] + s[work, None, None] * gradients, values - d_j[work])
         guess = x[work] + (s_new - s[work])[:, None] * tangent
 
         def homotopy(
@@ -369,7 +374,7 @@ def _continued_pull_back(
             s_new: npt.NDArray[np.float64] = s_new,
         ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
             points = work[active]
-            val, grad = _values_and_gradients(geometry_element, y, deformation[points])
+            val, grad = values_and_gradients(geometry_element, y, deformation[points])
             residual = np.einsum("pgt,pt->pg", jac[points], y - start[points])
             residual += s_new[active, None] * (val - d_j[points])
             return residual, jac[points] + s_new[active, None, None] * grad
@@ -380,7 +385,7 @@ def _continued_pull_back(
         y = corrected.solution
         _, jac_new = homotopy(y, np.arange(work.size))
         final = s_new == 1.0
-        crossed = _det_small(jac_new) * orientation[work] <= 0.0
+        crossed = det_small(jac_new) * orientation[work] <= 0.0
         accept = (
             corrected.converged
             & (corrected.residual_norm <= np.where(final, tolerance, 1e-8) * h[work])

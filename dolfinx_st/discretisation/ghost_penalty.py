@@ -8,7 +8,7 @@ r"""The deformed-patch ghost penalty :math:`J` of the slab systems, and its band
 
 on the facets :math:`\mathcal{F}^n` of :func:`band_facets` (interior facets with a cut cell
 on one side), with the patch matrices of
-:func:`~dolfinx_st.discretisation.patch_matrices.patch_penalty_matrices`; it adds them to
+:func:`~dolfinx_st.discretisation.patch_matrices.compute_patch_matrices`; it adds them to
 dolfinx's block CSR matrix of a slab (:func:`_add_patch_blocks`) without forming the
 space-time blocks.
 """
@@ -27,7 +27,8 @@ import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st._deprecation import moved_names
-from dolfinx_st.discretisation.patch_matrices import patch_penalty_matrices
+from dolfinx_st.discretisation.patch_matrices import compute_patch_matrices
+from dolfinx_st.discretisation.penalty_report import PullBackReport
 from dolfinx_st.geometry.slab import gauss_legendre
 from dolfinx_st.integration.forms import SpaceTimeFunctionSpace, _time_basis
 
@@ -36,18 +37,19 @@ __all__ = ["PatchGhostPenalty", "band_facets"]
 __getattr__ = moved_names(
     __name__,
     {
-        "PatchNewtonError": "dolfinx_st.discretisation.patch_matrices",
-        "PenaltyMatrices": "dolfinx_st.discretisation.patch_matrices",
+        "PatchNewtonError": "dolfinx_st.discretisation.penalty_report",
+        "PenaltyMatrices": "dolfinx_st.discretisation.penalty_report",
+        "patch_penalty_matrices": "dolfinx_st.discretisation.patch_matrices",
         "_CHUNK_ENTRIES": "dolfinx_st.discretisation.patch_matrices",
-        "_Element": "dolfinx_st.discretisation.patch_matrices",
+        "_Element": "dolfinx_st._inverse_map:Element",
         "_affine_maps": "dolfinx_st.discretisation.patch_matrices",
         "_positive_quadrature": "dolfinx_st.discretisation.patch_matrices",
         "_patch_matrices_chunk": "dolfinx_st.discretisation.patch_matrices",
         "_patch_matrix_reference": "dolfinx_st.discretisation.patch_matrices",
-        "_det_small": "dolfinx_st._inverse_map",
-        "_solve_small": "dolfinx_st._inverse_map",
-        "_values_and_gradients": "dolfinx_st._inverse_map",
-        "_continued_pull_back": "dolfinx_st._inverse_map",
+        "_det_small": "dolfinx_st._inverse_map:det_small",
+        "_solve_small": "dolfinx_st._inverse_map:solve_small",
+        "_values_and_gradients": "dolfinx_st._inverse_map:values_and_gradients",
+        "_continued_pull_back": "dolfinx_st._inverse_map:continued_pull_back",
         "invert_deformed_maps": "dolfinx_st._inverse_map",
     },
 )
@@ -89,8 +91,9 @@ class PatchGhostPenalty:
         self.time_points = int(time_points or space.time_degree + 1)
         self.deformed = deformed
         self.penalty_degree = penalty_degree
-        self.affine_points = 0
-        self.max_residual = 0.0
+        self.report = PullBackReport()
+        """The :class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` of the last
+        :meth:`factored_blocks`, summed over the time points (all ranks)."""
         self._band: tuple[Any, npt.NDArray[np.int32], npt.NDArray[np.int32]] | None = None
 
     def _band_facets(self) -> tuple[npt.NDArray[np.int32], npt.NDArray[np.int32]]:
@@ -101,6 +104,16 @@ class PatchGhostPenalty:
             band = mapping.cut_cells | mapping.inside_cells
             self._band = (geometry, *band_facets(mapping.mesh, mapping.cut_cells, band))
         return self._band[1], self._band[2]
+
+    @property
+    def affine_points(self) -> int:
+        """Points of the last slab (all ranks, all time points) with the affine pull-back."""
+        return self.report.failed_points
+
+    @property
+    def max_residual(self) -> float:
+        """Largest pull-back residual / h at those points (0 where there are none)."""
+        return self.report.max_residual_over_h
 
     def facet_pairs(self) -> npt.NDArray[np.int32]:
         """Cell pairs ``(n, 2)`` of the penalty facets owned by this rank."""
@@ -130,8 +143,7 @@ class PatchGhostPenalty:
         slab = mapping.current_slab()
         pairs = self.facet_pairs()
         comm = mapping.mesh.comm
-        self.affine_points = 0
-        self.max_residual = 0.0
+        self.report = PullBackReport()
         if comm.allreduce(pairs.shape[0], op=MPI.SUM) == 0:
             return None
         g, gw = gauss_legendre(self.time_points)
@@ -141,8 +153,7 @@ class PatchGhostPenalty:
         options: dict[str, Any] = {}
         if self.penalty_degree is not None:
             options["penalty_degree"] = self.penalty_degree
-        affine = 0
-        max_residual = 0.0
+        report = PullBackReport()
         time_factors = np.einsum("q,jq,lq->qjl", gw, psi, psi)
         moving = False
         if self.deformed:
@@ -154,20 +165,13 @@ class PatchGhostPenalty:
             spatial = np.empty((pairs.shape[0], 2 * element.dim, 2 * element.dim, g.size))
             for q in range(g.size):
                 d_q = np.einsum("t,tdg->dg", geometry_basis[:, q], deformation)
-                m = patch_penalty_matrices(
-                    element,
-                    mapping.space,
-                    pairs,
-                    deformation_values=d_q,
-                    on_newton_failure="affine_quiet",
-                    **options,
+                m, report_q = compute_patch_matrices(
+                    element, mapping.space, pairs, deformation_values=d_q, **options
                 )
-                # the counts of the result are global (collective call)
-                affine += int(getattr(m, "failed_points", 0))
-                max_residual = max(max_residual, float(getattr(m, "max_residual_over_h", 0.0)))
+                report = report + report_q  # global counts (collective call)
                 spatial[..., q] = m
         else:
-            m = np.asarray(patch_penalty_matrices(element, mapping.space, pairs, **options))
+            m, _ = compute_patch_matrices(element, mapping.space, pairs, **options)
             spatial = m[..., None]
             time_factors = time_factors.sum(axis=0, keepdims=True)
         h = np.max(mapping.space.cell_diameters[pairs], axis=1)
@@ -178,8 +182,7 @@ class PatchGhostPenalty:
         dofs = np.concatenate(
             [st.space.cell_dofs[pairs[:, 0]], st.space.cell_dofs[pairs[:, 1]]], axis=1
         )
-        self.affine_points = affine
-        self.max_residual = max_residual
+        self.report = report
         if self.affine_points:
             warnings.warn(
                 f"ghost penalty: the deformed-patch pull-back did not converge at "

@@ -22,19 +22,21 @@ The factor :math:`\gamma` and the time integral are left to the caller.
 
 The pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton started at the affine
 pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuation from
-the affine map (:func:`_continued_pull_back`). Points where the neighbour's deformed map
-folds (no inverse connected to the affine one) keep the affine pull-back; they are
-counted in the result (:class:`PenaltyMatrices`) and warned about, never silent.
+the affine map (:mod:`dolfinx_st._inverse_map`). Points where the neighbour's deformed
+map folds (no inverse connected to the affine one) keep the affine pull-back; they are
+counted in the :class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` that
+:func:`compute_patch_matrices` returns with the matrices, never silent.
 
-Everything is vectorised over facets with NumPy; the local matrices are returned as a
-dense ``(n, 2 ndofs, 2 ndofs)`` array (:class:`PenaltyMatrices`), summed per dof pair by
-the caller (:mod:`dolfinx_st.discretisation.projection`).
+Everything is vectorised over facets with NumPy; the local matrices are a dense
+``(n, 2 ndofs, 2 ndofs)`` array, added per dof pair by the caller
+(:class:`~dolfinx_st.discretisation.ghost_penalty.PatchGhostPenalty`).
 """
 
 from __future__ import annotations
 
 import warnings
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 from mpi4py import MPI
 
@@ -43,76 +45,30 @@ import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st._inverse_map import (
-    _continued_pull_back,
-    _det_small,
-    _Element,
-    _values_and_gradients,
+    Element,
+    continued_pull_back,
+    det_small,
     invert_deformed_maps,
+    values_and_gradients,
+)
+from dolfinx_st.discretisation.penalty_report import (
+    PatchNewtonError,
+    PenaltyMatrices,
+    PullBackReport,
 )
 from dolfinx_st.geometry.space import BackgroundSpace
 
 __all__ = [
     "PatchNewtonError",
     "PenaltyMatrices",
+    "PullBackReport",
+    "compute_patch_matrices",
     "patch_penalty_matrices",
 ]
 
 # Bound on the number of float64 entries of the per-chunk point/basis arrays
 # (facets x points x 2 ndofs); 2**22 entries = 32 MiB per array.
 _CHUNK_ENTRIES = 2**22
-
-
-class PatchNewtonError(RuntimeError):
-    r"""Newton for the deformed pull-back :math:`(F_j + D_j)^{-1}(y)` did not converge.
-
-    Raised on every rank by :func:`patch_penalty_matrices` with a deformation.
-    ``total`` is the global number of failed points, ``max_residual`` the largest final
-    residual divided by the cell diameter.
-    """
-
-    def __init__(self, total: int, max_residual: float):
-        """Build the message."""
-        self.total = total
-        self.max_residual = max_residual
-        super().__init__(
-            f"deformed patch pull-back: neither Newton nor the continuation from the affine "
-            f"map converged at {total} quadrature point(s) (residual / h of the affine "
-            f"pull-back there up to {max_residual:.3e}). The deformation is too large for "
-            "the patch (the neighbour's deformed element map folds over these points): "
-            "refine the mesh, or pass on_newton_failure='affine' to use the affine pull-back "
-            "there (counted and warned about)."
-        )
-
-
-class PenaltyMatrices(np.ndarray):
-    r"""The local matrices :math:`A_F` of :func:`patch_penalty_matrices`, with its report.
-
-    A NumPy array of shape ``(n, 2 ndofs, 2 ndofs)``; arrays derived from it (views,
-    slices) carry the same attributes, which describe the whole call:
-
-    Attributes:
-        failed_points: Quadrature points (all ranks when collective) where no pull-back
-            :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` was found and the affine one
-            :math:`F_o^{-1}(F_j(\hat x_q))` was used.
-        max_residual_over_h: Largest :math:`|\Phi_o(\hat x^{(o)}_q) - \Phi_j(\hat x_q)| /
-            h_{T_o}` at those points (0 when there are none).
-        recovered_points: Points where Newton from the affine start failed and the
-            continuation found the pull-back.
-        folded_points: Points where the converged pull-back lies where
-            :math:`\det D\Phi_o` has the opposite sign of :math:`\det DF_o` (the neighbour's
-            deformed map is folded there; the value is kept, but it is reported).
-    """
-
-    failed_points: int
-    max_residual_over_h: float
-    recovered_points: int
-    folded_points: int
-
-    def __array_finalize__(self, obj: object) -> None:
-        """Carry the report over to views and slices."""
-        for name in ("failed_points", "recovered_points", "folded_points"):
-            setattr(self, name, getattr(obj, name, 0))
-        self.max_residual_over_h = getattr(obj, "max_residual_over_h", 0.0)
 
 
 def _affine_maps(
@@ -145,11 +101,11 @@ def _positive_quadrature(
 
 
 def _patch_matrices_chunk(
-    element: _Element,
+    element: Element,
     vertices: npt.NDArray[np.float64],
     points: npt.NDArray[np.float64],
     weights: npt.NDArray[np.float64],
-    geometry_element: _Element | None,
+    geometry_element: Element | None,
     deformation: npt.NDArray[np.float64] | None,
     *,
     tolerance: float,
@@ -176,7 +132,8 @@ def _patch_matrices_chunk(
     Returns:
         ``(matrices, failures, num_folded)``: matrices of shape ``(n, 2 ndofs, 2 ndofs)``,
         with the affine pull-back where Newton failed; ``failures`` the data of those
-        points for :func:`_continued_pull_back` (empty without a deformation);
+        points for :func:`~dolfinx_st._inverse_map.continued_pull_back` (empty without a
+        deformation);
         ``num_folded`` the converged points where :math:`\Phi_o` is folded.
     """
     n = vertices.shape[0]
@@ -201,7 +158,7 @@ def _patch_matrices_chunk(
         gtab = geometry_element.tabulate(1, points)[..., 0]  # (tdim+1, nq, ngdofs)
         x = x + gtab[0] @ deformation
         grad = np.stack([gtab[1 + t] @ deformation for t in range(tdim)], axis=-1)
-        w = weights[None, None, :] * np.abs(_det_small(jac[:, :, None] + grad))
+        w = weights[None, None, :] * np.abs(det_small(jac[:, :, None] + grad))
 
     # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
     rel = x - origin[:, other, None, :]
@@ -261,8 +218,8 @@ def _patch_matrices_chunk(
     return matrices, failures, num_folded
 
 
-def patch_penalty_matrices(
-    element: _Element,
+def compute_patch_matrices(
+    element: Element,
     patches: BackgroundSpace | npt.NDArray[np.float64],
     cell_pairs: npt.NDArray[np.int32] | None = None,
     *,
@@ -272,11 +229,9 @@ def patch_penalty_matrices(
     max_newton_iterations: int = 20,
     newton_tolerance: float = 1e-13,
     chunk_size: int | None = None,
-    on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
     reject_folded: bool = False,
-    report: dict[str, float] | None = None,
-) -> PenaltyMatrices:
-    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches.
+) -> tuple[npt.NDArray[np.float64], PullBackReport]:
+    r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches, and their report.
 
     For each patch :math:`\omega_F = T_1 \cup T_2` the matrix :math:`A_F` with
     :math:`J_s(u, v)|_{\omega_F} = v_F^T A_F u_F`, dofs ordered ``[dofs of T_1, dofs of
@@ -298,10 +253,11 @@ def patch_penalty_matrices(
     the weights carry :math:`|\det D\Phi_j|`, and :math:`\hat x^{(o)}_q =
     \Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton, started at the affine pull-back
     and stopped at ``|residual| <= newton_tolerance * h_{T_o}``. Where that Newton fails,
-    the pull-back is continued from the affine map (:func:`_continued_pull_back`); the
-    points where that fails too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0`
-    between the affine and the deformed preimage), so :math:`\Phi_o^{-1}` does not exist
-    there. They are handled by ``on_newton_failure`` and always counted in the result.
+    the pull-back is continued from the affine map
+    (:func:`~dolfinx_st._inverse_map.continued_pull_back`); the points where that fails
+    too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0` between the affine and
+    the deformed preimage), so :math:`\Phi_o^{-1}` does not exist there: they keep the
+    affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` and are counted in the report.
 
     Args:
         element: basix P^k element of :math:`u` (e.g. ``V.element.basix_element``).
@@ -309,7 +265,8 @@ def patch_penalty_matrices(
             vertex coordinates of the patches, shape ``(n, 2, tdim + 1, gdim)``, in the
             vertex order that the dof numbering of ``element`` refers to.
         cell_pairs: Local cell indices :math:`(T_1, T_2)`, shape ``(n, 2)``, e.g. from
-            :func:`band_facets`; only with a :class:`BackgroundSpace`.
+            :func:`~dolfinx_st.discretisation.ghost_penalty.band_facets`; only with a
+            :class:`BackgroundSpace`.
         penalty_degree: Spatial degree of the penalty rule on each cell. Default
             :math:`2k` (exact on the undeformed patch); with a deformation
             :math:`2k + d(q_s - 1)`. The paper's rule is ``penalty_degree=2 * k`` also on
@@ -323,112 +280,38 @@ def patch_penalty_matrices(
         newton_tolerance: Newton tolerance relative to the cell diameter.
         chunk_size: Patches per vectorised chunk; default keeps each chunk array below
             32 MiB.
-        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError` on every rank) or
-            ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
-            the points where :math:`\Phi_o` has no inverse (coarse meshes with large
-            deformations), and raise a ``UserWarning`` (every rank) with the count and the
-            largest residual. ``"affine_quiet"``: the same without the warnings, for a
-            caller that reports the counts of the result itself (summed over its calls,
-            as :class:`~dolfinx_st.discretisation.ghost_penalty.PatchGhostPenalty` does).
         reject_folded: Where Newton converges to a preimage at which :math:`\det D\Phi_o`
             has the wrong sign (a folded sheet of the extended map, often far outside
             the patch), treat the point as failed: continue from the affine map, else
             use the affine pull-back. Default ``False`` keeps today's values (such
-            points are counted as ``folded_points`` and warned about).
-        report: If given, filled with the attributes of the result (``"failed_points"``,
-            ``"max_residual_over_h"``, ``"recovered_points"``, ``"folded_points"``).
+            points are counted as ``folded_points``).
 
     Returns:
-        Local matrices, shape ``(n, 2 ndofs, 2 ndofs)``, symmetric positive semi-definite,
-        as a :class:`PenaltyMatrices` array that carries the counts (over all ranks with a
-        deformation: the call is then collective).
+        ``(matrices, report)``: the local matrices, shape ``(n, 2 ndofs, 2 ndofs)``,
+        symmetric positive semi-definite (dimensionless reference measure times
+        :math:`|\det D\Phi_j|`: units of volume), and the :class:`PullBackReport` (over all
+        ranks with a deformation: the call is then collective). Failed points neither
+        raise nor warn here: :meth:`PullBackReport.check` does that.
 
     Raises:
         ValueError: Inconsistent shapes or arguments.
-        PatchNewtonError: With a deformation and ``on_newton_failure="raise"``, if no
-            pull-back was found at some point of some rank (raised on every rank).
     """
-    tdims = {basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
-    if element.cell_type not in tdims:
-        raise ValueError(f"element must be on triangles or tetrahedra, got {element.cell_type}")
-    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
-        raise ValueError(
-            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
-        )
-    if penalty_degree is not None and quadrature_degree is not None:
-        if int(penalty_degree) != int(quadrature_degree):
-            raise ValueError(
-                f"penalty_degree={penalty_degree} and quadrature_degree={quadrature_degree} "
-                "name the same rule: pass only penalty_degree"
-            )
-    degree_arg = penalty_degree if penalty_degree is not None else quadrature_degree
-    tdim = tdims[element.cell_type]
-    geometry_element: _Element | None = None
-    cell_deformation: npt.NDArray[np.float64] | None = None
-    comm: MPI.Comm | None = None
-    if isinstance(patches, BackgroundSpace):
-        if cell_pairs is None:
-            raise ValueError("cell_pairs (n, 2) is needed with a BackgroundSpace")
-        pairs = np.asarray(cell_pairs, dtype=np.int32).reshape(-1, 2)
-        vertices = patches.cell_vertices[pairs]
-        if deformation_values is not None:
-            values = np.asarray(deformation_values, dtype=np.float64)
-            if values.shape != (patches.num_dofs, patches.gdim):
-                raise ValueError(
-                    f"deformation_values must have shape {(patches.num_dofs, patches.gdim)}, "
-                    f"got {values.shape}"
-                )
-            geometry_element = patches.element
-            cell_deformation = values[patches.cell_dofs[pairs]]  # (n, 2, ngdofs, gdim)
-            comm = patches.mesh.comm
-    else:
-        if cell_pairs is not None:
-            raise ValueError("cell_pairs is only used with a BackgroundSpace")
-        if deformation_values is not None:
-            raise ValueError("deformation_values needs a BackgroundSpace (its P^{q_s} dofs)")
-        vertices = np.asarray(patches, dtype=np.float64)
-    if vertices.ndim != 4 or vertices.shape[1:3] != (2, tdim + 1) or vertices.shape[3] != tdim:
-        raise ValueError(
-            f"patch vertices must have shape (n, 2, {tdim + 1}, {tdim}) for a "
-            f"{element.cell_type.name} element, got {vertices.shape}"
-        )
+    data = _PatchData.create(element, patches, cell_pairs, deformation_values)
+    data.set_rule(penalty_degree, quadrature_degree)
+    data.tolerance, data.max_iterations = newton_tolerance, max_newton_iterations
+    data.reject_folded = reject_folded
     if max_newton_iterations < 0 or not newton_tolerance > 0:
         raise ValueError("max_newton_iterations must be >= 0 and newton_tolerance > 0")
-
-    k = element.degree
-    if degree_arg is None:
-        degree_arg = 2 * k
-        if geometry_element is not None:
-            degree_arg += tdim * (geometry_element.degree - 1)
-    if int(degree_arg) < 0:
-        raise ValueError(f"penalty_degree must be >= 0 (the paper uses 2k), got {degree_arg}")
-    points, weights = _positive_quadrature(element.cell_type, int(degree_arg))
-
-    n = vertices.shape[0]
-    nd = element.dim
-    if chunk_size is None:
-        width = 2 * nd  # entries per point of the largest per-chunk arrays
-        if geometry_element is not None:
-            width = max(width, (tdim + 1) * geometry_element.dim * tdim)
-        chunk_size = max(1, _CHUNK_ENTRIES // (2 * points.shape[0] * width))
+    n = data.vertices.shape[0]
+    chunk_size = data.chunk_size() if chunk_size is None else chunk_size
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    matrices = np.empty((n, 2 * nd, 2 * nd)).view(PenaltyMatrices)
+    matrices = np.empty((n, 2 * element.dim, 2 * element.dim))
     num_folded = 0
     chunks = [(start, min(start + chunk_size, n)) for start in range(0, n, chunk_size)]
     failures = []
     for start, stop in chunks:
-        chunk, chunk_failures, folded = _patch_matrices_chunk(
-            element,
-            vertices[start:stop],
-            points,
-            weights,
-            geometry_element,
-            None if cell_deformation is None else cell_deformation[start:stop],
-            tolerance=newton_tolerance,
-            max_iterations=max_newton_iterations,
-            reject_folded=reject_folded,
-        )
+        chunk, chunk_failures, folded = data.matrices(slice(start, stop))
         matrices[start:stop] = chunk
         num_folded += folded
         if chunk_failures:
@@ -440,23 +323,151 @@ def patch_penalty_matrices(
     if failures:
         failed = {key: np.concatenate([f[key] for f in failures]) for key in failures[0]}
     if failed and failed["sides"].size:
-        assert geometry_element is not None
+        counts[:2], max_residual = data.continue_failed(failed, chunks, matrices)
+    if data.comm is not None:
+        counts = data.comm.allreduce(counts, op=MPI.SUM)
+        max_residual = data.comm.allreduce(max_residual, op=MPI.MAX)
+    report = PullBackReport(
+        failed_points=int(counts[0]),
+        max_residual_over_h=float(max_residual),
+        recovered_points=int(counts[1]),
+        folded_points=int(counts[2]),
+    )
+    return matrices, report
+
+
+@dataclass
+class _PatchData:
+    """The patches of one :func:`compute_patch_matrices` call, their rule and Newton settings."""
+
+    element: Element
+    vertices: npt.NDArray[np.float64]
+    geometry_element: Element | None = None
+    cell_deformation: npt.NDArray[np.float64] | None = None
+    comm: MPI.Comm | None = None
+    points: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
+    weights: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros(0))
+    tolerance: float = 1e-13
+    max_iterations: int = 20
+    reject_folded: bool = False
+
+    @classmethod
+    def create(
+        cls,
+        element: Element,
+        patches: BackgroundSpace | npt.NDArray[np.float64],
+        cell_pairs: npt.NDArray[np.int32] | None,
+        deformation_values: npt.NDArray[np.float64] | None,
+    ) -> _PatchData:
+        """Vertices (and deformation dofs) of the patches, checked against ``element``."""
+        tdims = {basix.CellType.triangle: 2, basix.CellType.tetrahedron: 3}
+        if element.cell_type not in tdims:
+            raise ValueError(f"element must be on triangles or tetrahedra, got {element.cell_type}")
+        tdim = tdims[element.cell_type]
+        if isinstance(patches, BackgroundSpace):
+            if cell_pairs is None:
+                raise ValueError("cell_pairs (n, 2) is needed with a BackgroundSpace")
+            pairs = np.asarray(cell_pairs, dtype=np.int32).reshape(-1, 2)
+            data = cls(element, patches.cell_vertices[pairs])
+            if deformation_values is not None:
+                values = np.asarray(deformation_values, dtype=np.float64)
+                if values.shape != (patches.num_dofs, patches.gdim):
+                    raise ValueError(
+                        "deformation_values must have shape "
+                        f"{(patches.num_dofs, patches.gdim)}, got {values.shape}"
+                    )
+                data.geometry_element = patches.element
+                data.cell_deformation = values[patches.cell_dofs[pairs]]  # (n, 2, ngdofs, gdim)
+                data.comm = patches.mesh.comm
+        else:
+            if cell_pairs is not None:
+                raise ValueError("cell_pairs is only used with a BackgroundSpace")
+            if deformation_values is not None:
+                raise ValueError("deformation_values needs a BackgroundSpace (its P^{q_s} dofs)")
+            data = cls(element, np.asarray(patches, dtype=np.float64))
+        vertices = data.vertices
+        if vertices.ndim != 4 or vertices.shape[1:3] != (2, tdim + 1) or vertices.shape[3] != tdim:
+            raise ValueError(
+                f"patch vertices must have shape (n, 2, {tdim + 1}, {tdim}) for a "
+                f"{element.cell_type.name} element, got {vertices.shape}"
+            )
+        return data
+
+    def set_rule(self, penalty_degree: int | None, quadrature_degree: int | None) -> None:
+        """The positive rule of the penalty degree (default :math:`2k + d(q_s - 1)`)."""
+        if penalty_degree is not None and quadrature_degree is not None:
+            if int(penalty_degree) != int(quadrature_degree):
+                raise ValueError(
+                    f"penalty_degree={penalty_degree} and quadrature_degree="
+                    f"{quadrature_degree} name the same rule: pass only penalty_degree"
+                )
+        degree = penalty_degree if penalty_degree is not None else quadrature_degree
+        if degree is None:
+            degree = 2 * self.element.degree
+            if self.geometry_element is not None:
+                degree += self.vertices.shape[3] * (self.geometry_element.degree - 1)
+        if int(degree) < 0:
+            raise ValueError(f"penalty_degree must be >= 0 (the paper uses 2k), got {degree}")
+        self.points, self.weights = _positive_quadrature(self.element.cell_type, int(degree))
+
+    def chunk_size(self) -> int:
+        """Patches per chunk that keep each per-chunk array below 32 MiB."""
+        width = 2 * self.element.dim  # entries per point of the largest per-chunk arrays
+        if self.geometry_element is not None:
+            tdim = self.vertices.shape[3]
+            width = max(width, (tdim + 1) * self.geometry_element.dim * tdim)
+        return max(1, _CHUNK_ENTRIES // (2 * self.points.shape[0] * width))
+
+    def matrices(
+        self,
+        patches: slice | npt.NDArray[np.intp],
+        override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
+        | None = None,
+    ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
+        """:func:`_patch_matrices_chunk` of some of the patches."""
+        return _patch_matrices_chunk(
+            self.element,
+            self.vertices[patches],
+            self.points,
+            self.weights,
+            self.geometry_element,
+            None if self.cell_deformation is None else self.cell_deformation[patches],
+            tolerance=self.tolerance,
+            max_iterations=self.max_iterations,
+            reject_folded=self.reject_folded,
+            override=override,
+        )
+
+    def continue_failed(
+        self,
+        failed: dict[str, npt.NDArray],
+        chunks: list[tuple[int, int]],
+        matrices: npt.NDArray[np.float64],
+    ) -> tuple[tuple[int, int], float]:
+        """Continue the points where Newton failed (all at once); recompute their patches.
+
+        Returns:
+            ``((failed, recovered), max_residual)`` on this rank: the points where the
+            continuation failed too (they keep the affine pull-back), those where it found
+            the pull-back, and the largest residual / h of the affine pull-back at the first.
+        """
+        assert self.geometry_element is not None
         # Newton from the affine start failed: continue from the affine map, all at once
-        x_cont, state = _continued_pull_back(
-            geometry_element,
+        x_cont, state = continued_pull_back(
+            self.geometry_element,
             failed["jac"],
             failed["deformation"],
             failed["target"],
             failed["start"],
             failed["h"],
-            tolerance=newton_tolerance,
+            tolerance=self.tolerance,
         )
         ok = state == 1
-        counts[:2] = (int(np.sum(~ok)), int(np.sum(ok)))
+        counts = (int(np.sum(~ok)), int(np.sum(ok)))
         # the residual |Phi_o(X) - y| / h of the affine pull-back where it stays: how far
         # the point used is from a preimage
         affine = failed["affine"][~ok]
-        values, _ = _values_and_gradients(geometry_element, affine, failed["deformation"][~ok])
+        values, _ = values_and_gradients(self.geometry_element, affine, failed["deformation"][~ok])
         residual = np.einsum("pgt,pt->pg", failed["jac"][~ok], affine) + values
         residual -= failed["target"][~ok]
         ratio = np.linalg.norm(residual, axis=1) / failed["h"][~ok]
@@ -469,58 +480,73 @@ def patch_penalty_matrices(
                 continue
             patches_here = np.unique(sides[here] // 2)
             local = np.searchsorted(patches_here, sides[here] // 2)
-            chunk, _, _ = _patch_matrices_chunk(
-                element,
-                vertices[patches_here],
-                points,
-                weights,
-                geometry_element,
-                None if cell_deformation is None else cell_deformation[patches_here],
-                tolerance=newton_tolerance,
-                max_iterations=max_newton_iterations,
-                reject_folded=reject_folded,
-                override=(2 * local + sides[here] % 2, qpoints[here], x_ok[here]),
-            )
-            matrices[patches_here] = chunk
-    if comm is not None:
-        counts = comm.allreduce(counts, op=MPI.SUM)
-        max_residual = comm.allreduce(max_residual, op=MPI.MAX)
-    matrices.failed_points = int(counts[0])
-    matrices.recovered_points = int(counts[1])
-    matrices.folded_points = int(counts[2])
-    matrices.max_residual_over_h = float(max_residual)
+            override = (2 * local + sides[here] % 2, qpoints[here], x_ok[here])
+            matrices[patches_here] = self.matrices(patches_here, override)[0]
+        return counts, max_residual
+
+
+def patch_penalty_matrices(
+    element: Element,
+    patches: BackgroundSpace | npt.NDArray[np.float64],
+    cell_pairs: npt.NDArray[np.int32] | None = None,
+    *,
+    on_newton_failure: Literal["raise", "affine", "affine_quiet"] = "raise",
+    report: dict[str, float] | None = None,
+    **options: Any,
+) -> PenaltyMatrices:
+    r""":func:`compute_patch_matrices` as an array that carries its report; failures raise or warn.
+
+    The matrices :math:`A_F` of :func:`compute_patch_matrices` (``options`` are its keyword
+    arguments), shape ``(n, 2 ndofs, 2 ndofs)``, as a :class:`PenaltyMatrices` array whose
+    ``report`` is the :class:`PullBackReport` (``failed_points``, ... read it).
+
+    Args:
+        element: basix P^k element of :math:`u`.
+        patches: A :class:`BackgroundSpace` or the patch vertices (see
+            :func:`compute_patch_matrices`).
+        cell_pairs: Local cell indices :math:`(T_1, T_2)`, shape ``(n, 2)``.
+        on_newton_failure: ``"raise"`` (:class:`PatchNewtonError` on every rank) or
+            ``"affine"``: use the affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` at
+            the points where :math:`\Phi_o` has no inverse (coarse meshes with large
+            deformations), and raise a ``UserWarning`` (every rank) with the count and the
+            largest residual (:meth:`PullBackReport.check`). ``"affine_quiet"``
+            (deprecated: call :func:`compute_patch_matrices`, which returns the report and
+            never warns): the same without the warnings.
+        report: Deprecated (use the result's ``report``): filled with the report's fields.
+        **options: Keyword arguments of :func:`compute_patch_matrices`.
+
+    Returns:
+        :class:`PenaltyMatrices` (collective with a deformation).
+
+    Raises:
+        ValueError: Inconsistent shapes or arguments.
+        PatchNewtonError: With a deformation and ``on_newton_failure="raise"``, if no
+            pull-back was found at some point of some rank (raised on every rank).
+    """
+    if on_newton_failure not in ("raise", "affine", "affine_quiet"):
+        raise ValueError(
+            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
+        )
+    if on_newton_failure == "affine_quiet" or report is not None:
+        warnings.warn(
+            "patch_penalty_matrices(on_newton_failure='affine_quiet') and report= are "
+            "deprecated: compute_patch_matrices returns the matrices with their "
+            "PullBackReport (dolfinx_st.discretisation.patch_matrices)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+    values, pull_back = compute_patch_matrices(element, patches, cell_pairs, **options)
+    matrices = values.view(PenaltyMatrices)
+    matrices.report = pull_back
     if report is not None:
-        report["failed_points"] = matrices.failed_points
-        report["max_residual_over_h"] = matrices.max_residual_over_h
-        report["recovered_points"] = matrices.recovered_points
-        report["folded_points"] = matrices.folded_points
-    if matrices.failed_points > 0 and on_newton_failure == "raise":
-        raise PatchNewtonError(matrices.failed_points, matrices.max_residual_over_h)
-    if on_newton_failure == "affine_quiet":
-        return matrices
-    if matrices.failed_points > 0:
-        warnings.warn(
-            f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
-            f"{matrices.failed_points} quadrature point(s) (it folds there); the affine "
-            f"pull-back is used, with residual / h up to {matrices.max_residual_over_h:.2e}. "
-            "Refine the mesh or reduce the deformation (e.g. a wider smooth blending).",
-            UserWarning,
-            stacklevel=2,
-        )
-    if matrices.folded_points > 0:
-        warnings.warn(
-            f"deformed patch pull-back: at {matrices.folded_points} quadrature point(s) "
-            "Newton converged to a preimage where the neighbour's deformed map is folded "
-            "(det D Phi_o of the wrong sign); that preimage is used. Refine the mesh or "
-            "reduce the deformation.",
-            UserWarning,
-            stacklevel=2,
-        )
+        report.update(pull_back.as_dict())
+    if on_newton_failure != "affine_quiet":
+        pull_back.check(on_newton_failure, stacklevel=2)
     return matrices
 
 
 def _patch_matrix_reference(
-    element: _Element, vertices: npt.NDArray[np.float64]
+    element: Element, vertices: npt.NDArray[np.float64]
 ) -> npt.NDArray[np.float64]:
     r"""Undeformed :math:`A_F` of one patch through transfer matrices (for testing only).
 

@@ -19,7 +19,9 @@ from dolfinx_st.discretisation.ghost_penalty import band_facets
 from dolfinx_st.discretisation.patch_matrices import (
     PatchNewtonError,
     PenaltyMatrices,
+    PullBackReport,
     _patch_matrix_reference,
+    compute_patch_matrices,
     patch_penalty_matrices,
 )
 from dolfinx_st.geometry.space import BackgroundSpace
@@ -451,18 +453,18 @@ def test_fold_is_counted_warned_and_raised_everywhere(comm) -> None:
     space, pairs = _deformed_setup(comm, 2, 2)
     element = _element(2, 2)
     D = _bumps(space, 0.05)
-    report: dict[str, float] = {}
     with pytest.warns(UserWarning) as record:
         A = patch_penalty_matrices(
-            element, space, pairs, deformation_values=D, on_newton_failure="affine", report=report
+            element, space, pairs, deformation_values=D, on_newton_failure="affine"
         )
     messages = [str(w.message) for w in record]
     assert any(f"no inverse at {A.failed_points} quadrature" in m for m in messages)
     assert any(f"at {A.folded_points} quadrature point(s) Newton converged" in m for m in messages)
     assert A.failed_points > 0 and A.folded_points > 0
     assert A.max_residual_over_h > 1e-3
-    assert report["failed_points"] == A.failed_points
-    assert report["max_residual_over_h"] == A.max_residual_over_h
+    assert isinstance(A.report, PullBackReport)
+    assert A.report.failed_points == A.failed_points
+    assert A.report.max_residual_over_h == A.max_residual_over_h
     assert comm.allgather(A.failed_points) == [A.failed_points] * comm.size
     assert A[:1].failed_points == A.failed_points  # views carry the report
     eigenvalues = np.linalg.eigvalsh(A)
@@ -472,10 +474,19 @@ def test_fold_is_counted_warned_and_raised_everywhere(comm) -> None:
     assert info.value.total == A.failed_points
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the caller reports: no warning, the same counts
-        quiet = patch_penalty_matrices(
-            element, space, pairs, deformation_values=D, on_newton_failure="affine_quiet"
+        quiet, quiet_report = compute_patch_matrices(element, space, pairs, deformation_values=D)
+    assert np.array_equal(quiet, A) and quiet_report == A.report
+    with pytest.warns(DeprecationWarning, match="compute_patch_matrices"):
+        report: dict[str, float] = {}
+        old = patch_penalty_matrices(
+            element,
+            space,
+            pairs,
+            deformation_values=D,
+            on_newton_failure="affine_quiet",
+            report=report,
         )
-    assert np.array_equal(quiet, A) and quiet.failed_points == A.failed_points
+    assert np.array_equal(old, A) and report == A.report.as_dict()
     serial_space, serial_pairs = _deformed_setup(MPI.COMM_SELF, 2, 2)
     with pytest.warns(UserWarning):
         serial = patch_penalty_matrices(
