@@ -57,7 +57,7 @@ from ufl.algorithms.apply_derivatives import apply_derivatives
 
 from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
 from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
-from dolfinx_st.discretisation.solvers import SolverChoice
+from dolfinx_st.discretisation.solvers import SolverChoice, gmres_asm_ilu_options
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
@@ -90,15 +90,7 @@ UFL = SimpleNamespace(
 
 CaseFunction = Callable[[Any, Any, SimpleNamespace], Any]
 
-ITERATIVE_PETSC_OPTIONS: dict[str, Any] = {
-    "ksp_type": "gmres",
-    "ksp_rtol": 1e-12,
-    "ksp_max_it": 2000,
-    "pc_type": "asm",
-    "pc_asm_overlap": 2,
-    "sub_pc_type": "ilu",
-    "sub_pc_factor_levels": 2,
-}
+ITERATIVE_PETSC_OPTIONS: dict[str, Any] = gmres_asm_ilu_options()
 """``petsc_options`` of the iterative slab solve (``dolfinx-st solve --iterative``): GMRES
 to a relative residual of 1e-12, preconditioned by additive Schwarz (overlap 2) with ILU(2)
 on each rank's block. It runs on any number of ranks; a slab that does not converge raises."""

@@ -36,7 +36,12 @@ from dolfinx import fem
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
 from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
-from dolfinx_st.discretisation.solvers import direct_options, iterative_options
+from dolfinx_st.discretisation.solvers import (
+    asm_options,
+    direct_options,
+    iterative_options,
+    jacobi_cg_options,
+)
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.forms import (
     CompiledSpaceTimeForm,
@@ -47,8 +52,6 @@ from dolfinx_st.integration.forms import (
 from dolfinx_st.integration.norms import SquaredNorm
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
-
-# MUMPS ICNTL(7): sequential fill-reducing orderings
 
 
 @dataclass
@@ -84,7 +87,10 @@ def solver_options(
     direct_options`, ``ICNTL(7)`` = ``mumps_ordering``; ``"auto"`` is QAMD in 2D and METIS
     in 3D, measured fastest); ``"iterative"``: CG with the nearest-Kronecker preconditioner
     (:func:`~dolfinx_st.discretisation.solvers.iterative_options`); ``"asm"``: CG with
-    additive Schwarz (overlap 1) and a MUMPS Cholesky per rank; ``"cg"``: CG with Jacobi.
+    additive Schwarz (overlap 1) and a MUMPS Cholesky per rank
+    (:func:`~dolfinx_st.discretisation.solvers.asm_options`); ``"cg"``: CG with Jacobi
+    (:func:`~dolfinx_st.discretisation.solvers.jacobi_cg_options`). The presets are those
+    of :mod:`dolfinx_st.discretisation.solvers`.
     """
     direct = direct_options(True, gdim, mumps_ordering)
     icntl = direct["mat_mumps_icntl_7"]
@@ -93,27 +99,9 @@ def solver_options(
     if solver == "iterative":
         return iterative_options(True, max(rtol, 1e-12))
     if solver == "asm":
-        return {
-            "ksp_type": "cg",
-            "ksp_rtol": rtol,
-            "ksp_atol": 0.0,
-            "ksp_max_it": 1000,
-            "pc_type": "asm",
-            "pc_asm_overlap": 1,
-            "pc_asm_type": "basic",
-            "sub_ksp_type": "preonly",
-            "sub_pc_type": "cholesky",
-            "sub_pc_factor_mat_solver_type": "mumps",
-            "sub_mat_mumps_icntl_7": icntl,
-        }
+        return asm_options(rtol, icntl)
     if solver == "cg":
-        return {
-            "ksp_type": "cg",
-            "ksp_rtol": rtol,
-            "ksp_atol": 0.0,
-            "ksp_max_it": 10000,
-            "pc_type": "jacobi",
-        }
+        return jacobi_cg_options(rtol)
     raise ValueError(
         f"solver must be 'auto', 'direct', 'iterative', 'mumps', 'asm' or 'cg', got {solver!r}"
     )

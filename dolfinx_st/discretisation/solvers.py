@@ -21,13 +21,18 @@ sphere3d), 40–70 for the DG slabs whose domain moves slowly (kite, sphere3d, g
 by 1.2× a level); on DG slabs where the domain crosses more than a cell per slab
 (circle_updown's first and last slabs at speed 2) it is no good, and the direct solver stays.
 
-The presets: :func:`direct_options` (MUMPS LU or Cholesky), :func:`iterative_options`
-(GMRES or CG with :class:`KroneckerPreconditioner`); :func:`choose_solver` resolves
-``"auto"`` by the measured crossover (:data:`ITERATIVE_MIN_UNKNOWNS`).
+The presets, all of the library's here: :func:`direct_options` (MUMPS LU or Cholesky, on
+:func:`mumps_options`), :func:`iterative_options` (GMRES or CG with
+:class:`KroneckerPreconditioner`), :func:`newton_options` (SNES), :func:`asm_options`,
+:func:`jacobi_cg_options` and :func:`gmres_asm_ilu_options`; :func:`choose_solver` resolves
+``"auto"`` by the measured crossover (:data:`ITERATIVE_MIN_UNKNOWNS`), :func:`matrix_type_for`
+the matrix type of a preset, and :class:`SlabKSP` is the one KSP of a problem's slabs.
 """
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from typing import Any, Literal
 
 from mpi4py import MPI
@@ -40,18 +45,45 @@ __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
     "MUMPS_ORDERINGS",
     "KroneckerPreconditioner",
+    "MatrixType",
+    "SlabKSP",
     "SolverChoice",
+    "asm_options",
     "choose_solver",
     "direct_options",
+    "gmres_asm_ilu_options",
     "iterative_options",
+    "jacobi_cg_options",
+    "matrix_type_for",
+    "mumps_options",
     "nearest_kronecker",
+    "newton_options",
+    "release_quietly",
+    "remove_options",
+    "set_options",
     "solver_petsc_options",
 ]
 
 SolverChoice = Literal["direct", "iterative", "auto"]
 
+MatrixType = Literal["auto", "aij", "baij", "sbaij"]
+"""PETSc types of a slab matrix (``"auto"``: :func:`matrix_type_for`)."""
+
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6}
 """MUMPS's fill-reducing orderings, ``ICNTL(7)``."""
+
+
+def mumps_options(symmetric: bool) -> dict[str, Any]:
+    """``petsc_options`` of one MUMPS factorisation (LU, or Cholesky where ``symmetric``).
+
+    MUMPS's own defaults otherwise; the slab solves add their settings
+    (:func:`direct_options`), the Newton steps take it as it is (:func:`newton_options`).
+    """
+    return {
+        "ksp_type": "preonly",
+        "pc_type": "cholesky" if symmetric else "lu",
+        "pc_factor_mat_solver_type": "mumps",
+    }
 
 
 def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[str, Any]:
@@ -81,9 +113,7 @@ def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[s
             f"mumps_ordering must be 'auto' or one of {sorted(MUMPS_ORDERINGS)}, got {ordering!r}"
         )
     return {
-        "ksp_type": "preonly",
-        "pc_type": "cholesky" if symmetric else "lu",
-        "pc_factor_mat_solver_type": "mumps",
+        **mumps_options(symmetric),
         "mat_mumps_icntl_7": MUMPS_ORDERINGS[ordering],
         "mat_mumps_icntl_14": 100,
         "mat_mumps_icntl_8": 0,
@@ -133,6 +163,119 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
         "pc_type": "python",
         "pc_python_type": f"{__name__}.KroneckerPreconditioner",
     }
+
+
+def newton_options() -> dict[str, Any]:
+    """``petsc_options`` of the nonlinear slab solve: SNES Newton, each step by MUMPS LU.
+
+    ``newtonls`` with the ``bt`` line search to a relative residual of 1e-10 (at most 25
+    steps); the steps by :func:`mumps_options`.
+    """
+    return {
+        "snes_type": "newtonls",
+        "snes_linesearch_type": "bt",
+        "snes_rtol": 1e-10,
+        "snes_atol": 1e-14,
+        "snes_max_it": 25,
+        **mumps_options(False),
+    }
+
+
+def asm_options(rtol: float, mumps_ordering: int) -> dict[str, Any]:
+    """CG with additive Schwarz (overlap 1) and a MUMPS Cholesky per rank.
+
+    ``mumps_ordering`` is that Cholesky's ``ICNTL(7)``, ``rtol`` the relative tolerance
+    (the projection's ``"asm"``).
+    """
+    return {
+        "ksp_type": "cg",
+        "ksp_rtol": rtol,
+        "ksp_atol": 0.0,
+        "ksp_max_it": 1000,
+        "pc_type": "asm",
+        "pc_asm_overlap": 1,
+        "pc_asm_type": "basic",
+        "sub_ksp_type": "preonly",
+        "sub_pc_type": "cholesky",
+        "sub_pc_factor_mat_solver_type": "mumps",
+        "sub_mat_mumps_icntl_7": mumps_ordering,
+    }
+
+
+def jacobi_cg_options(rtol: float) -> dict[str, Any]:
+    """CG with Jacobi to the relative tolerance ``rtol`` (the projection's ``"cg"``)."""
+    return {
+        "ksp_type": "cg",
+        "ksp_rtol": rtol,
+        "ksp_atol": 0.0,
+        "ksp_max_it": 10000,
+        "pc_type": "jacobi",
+    }
+
+
+def gmres_asm_ilu_options() -> dict[str, Any]:
+    """GMRES with additive Schwarz (overlap 2) and ILU(2) per rank, to 1e-12 relative.
+
+    The DG slabs on any number of ranks (``dolfinx-st solve --iterative``).
+    """
+    return {
+        "ksp_type": "gmres",
+        "ksp_rtol": 1e-12,
+        "ksp_max_it": 2000,
+        "pc_type": "asm",
+        "pc_asm_overlap": 2,
+        "sub_pc_type": "ilu",
+        "sub_pc_factor_levels": 2,
+    }
+
+
+def matrix_type_for(matrix_type: str, options: dict[str, Any]) -> str:
+    """Resolve ``"auto"``: block types where MUMPS factorises, AIJ otherwise.
+
+    Args:
+        matrix_type: ``"auto"``, ``"aij"``, ``"baij"`` or ``"sbaij"``.
+        options: The KSP's ``petsc_options``.
+
+    Returns:
+        ``"sbaij"`` for MUMPS Cholesky, ``"baij"`` for MUMPS LU, ``"aij"`` otherwise (what
+        every preconditioner takes); a type other than ``"auto"`` as it is.
+    """
+    if matrix_type not in ("auto", "aij", "baij", "sbaij"):
+        raise ValueError(
+            f"matrix_type must be 'auto', 'aij', 'baij' or 'sbaij', got {matrix_type!r}"
+        )
+    if matrix_type != "auto":
+        return matrix_type
+    direct = options.get("ksp_type") == "preonly"
+    mumps = options.get("pc_factor_mat_solver_type") == "mumps"
+    if direct and mumps and options.get("pc_type") == "cholesky":
+        return "sbaij"
+    if direct and mumps and options.get("pc_type") == "lu":
+        return "baij"
+    return "aij"
+
+
+def set_options(prefix: str, options: dict[str, Any]) -> None:
+    """Put ``options`` into PETSc's options database under ``prefix``."""
+    opts = PETSc.Options()
+    for key, value in options.items():
+        opts[f"{prefix}{key}"] = value
+
+
+def remove_options(prefix: str, options: dict[str, Any]) -> None:
+    """Remove the keys of ``options`` under ``prefix`` from PETSc's options database."""
+    opts = PETSc.Options()
+    for key in options:
+        opts.delValue(f"{prefix}{key}")
+
+
+def release_quietly(*steps: Callable[[], None]) -> None:
+    """Run clean-up steps, stopping silently at the first failure (for ``__del__``)."""
+    try:
+        for step in steps:
+            step()
+    except Exception:
+        pass
 
 
 def choose_solver(
@@ -304,3 +447,131 @@ class KroneckerPreconditioner:
     def destroy(self, pc: PETSc.PC) -> None:
         """Free the factorisation of :math:`S`."""
         self._destroy()
+
+
+class SlabKSP:
+    r"""The one PETSc KSP of a problem's slabs, with its options under a prefix.
+
+    Args:
+        comm: Communicator of the slab matrices.
+        prefix: The options prefix.
+        petsc_options: The user's options; they override ``solver`` (``None``: the preset).
+        solver: ``"direct"``, ``"iterative"`` or ``"auto"`` (per slab,
+            :func:`choose_solver`).
+        symmetric: The matrices are symmetric positive definite (Cholesky, CG).
+        gdim: Space dimension (the ordering and the crossover).
+
+    Attributes:
+        choice: ``solver``, or ``"petsc_options"`` where those were given.
+        options: The options under the prefix now.
+        used: The solver of the last slab (``"direct"``, ``"iterative"`` or
+            ``"petsc_options"``).
+        iterations: Krylov iterations of the last slab.
+        iterative_fallbacks: Slabs whose iterative solve failed and that MUMPS solved.
+        ksp: The PETSc KSP (reset for each slab, its options kept).
+    """
+
+    def __init__(
+        self,
+        comm: MPI.Comm,
+        prefix: str,
+        petsc_options: dict[str, Any] | None,
+        solver: SolverChoice,
+        symmetric: bool,
+        gdim: int,
+    ):
+        """Put the options under ``prefix`` and create the KSP."""
+        choose_solver(solver, 0, 2)  # validates the name
+        self.prefix = prefix
+        # petsc_options override everything; otherwise the preset of the choice, resolved
+        # per slab for "auto" (the matrix type is that of the direct preset)
+        self.choice: SolverChoice | Literal["petsc_options"] = (
+            "petsc_options" if petsc_options else solver
+        )
+        self.symmetric = bool(symmetric)
+        self.gdim = gdim
+        self.options: dict[str, Any] = (
+            dict(petsc_options)
+            if petsc_options
+            else solver_petsc_options(
+                "iterative" if solver == "iterative" else "direct", self.symmetric, gdim
+            )
+        )
+        self.used: str = "petsc_options" if petsc_options else str(solver)
+        self.iterations = 0
+        self.iterative_fallbacks = 0
+        set_options(prefix, self.options)
+        self.ksp = PETSc.KSP().create(comm)
+        self.ksp.setOptionsPrefix(prefix)
+        self.ksp.setFromOptions()
+
+    def use_preset(self, choice: str) -> None:
+        """Put the preset of ``choice`` (``"direct"`` / ``"iterative"``) under the prefix."""
+        if choice == self.used:
+            return
+        remove_options(self.prefix, self.options)
+        self.options = solver_petsc_options(
+            choice,  # type: ignore[arg-type]
+            self.symmetric,
+            self.gdim,
+        )
+        set_options(self.prefix, self.options)
+        self.used = choice
+
+    def _solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec) -> int:
+        # a new operator of new (local) sizes each slab: reset the one KSP, keep its options
+        self.ksp.reset()
+        self.ksp.setOptionsPrefix(self.prefix)
+        self.ksp.setFromOptions()
+        self.ksp.setOperators(A)
+        self.ksp.solve(b, x)
+        return int(self.ksp.getConvergedReason())
+
+    def solve(self, A: PETSc.Mat, b: PETSc.Vec, x: PETSc.Vec, stacklevel: int = 2) -> None:
+        """Solve ``A x = b`` with the slab's solver; MUMPS where the iterative one fails.
+
+        ``stacklevel`` of the fallback's warning counts from the caller (2: its caller).
+
+        Raises:
+            RuntimeError: The solve failed (with MUMPS's INFOG where it says why).
+        """
+        if self.choice in ("auto", "iterative"):
+            self.use_preset(choose_solver(self.choice, A.getSize()[0], self.gdim))  # type: ignore[arg-type]
+        reason = self._solve(A, b, x)
+        self.iterations = int(self.ksp.getIterationNumber())
+        if reason < 0 and self.used == "iterative":
+            # the direct solve gives the same solution (to the Krylov tolerance): no silent
+            # change of results, but the slab is counted and the user is told
+            self.iterative_fallbacks += 1
+            warnings.warn(
+                f"the iterative slab solve did not converge (KSP reason {reason} after "
+                f"{self.iterations} iterations, {A.getSize()[0]} unknowns); this slab was "
+                "solved by MUMPS instead (solver='direct' avoids the retry)",
+                UserWarning,
+                stacklevel=stacklevel + 1,
+            )
+            self.use_preset("direct")
+            reason = self._solve(A, b, x)
+        if reason < 0:
+            detail = ""
+            try:  # MUMPS says why a factorisation failed (e.g. -9: workspace too small)
+                factor = self.ksp.getPC().getFactorMatrix()
+                detail = (
+                    f"; MUMPS INFOG(1) = {factor.getMumpsInfog(1)}, "
+                    f"INFOG(2) = {factor.getMumpsInfog(2)} (-9: raise mat_mumps_icntl_14)"
+                )
+            except Exception:
+                pass
+            raise RuntimeError(
+                f"space-time solve failed (KSP converged reason {reason}{detail}); check "
+                f"petsc_options (prefix {self.prefix!r})"
+            )
+
+    def remove_options(self) -> None:
+        """Remove the options from PETSc's database."""
+        remove_options(self.prefix, self.options)
+
+    def destroy(self) -> None:
+        """Destroy the KSP and remove the options."""
+        self.ksp.destroy()
+        self.remove_options()
