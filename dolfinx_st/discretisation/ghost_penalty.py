@@ -20,7 +20,6 @@ import weakref
 from typing import Any
 
 from mpi4py import MPI
-from petsc4py import PETSc
 
 import dolfinx
 import numpy as np
@@ -191,15 +190,6 @@ class PatchGhostPenalty:
                 stacklevel=2,
             )
         return dofs, spatial, time_factors
-
-
-def _petsc_csr(indptr: npt.NDArray, indices: npt.NDArray, data: npt.NDArray) -> tuple:
-    """CSR arrays in PETSc's index type, the values flat and contiguous."""
-    return (
-        indptr.astype(PETSc.IntType),
-        indices.astype(PETSc.IntType),
-        np.ascontiguousarray(data, dtype=PETSc.ScalarType).ravel(),
-    )
 
 
 def _block_positions(A: dolfinx.la.MatrixCSR, rows: npt.NDArray, cols: npt.NDArray) -> npt.NDArray:

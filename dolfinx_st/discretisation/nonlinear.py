@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from typing import Any, Literal
+from typing import Any
 
 from petsc4py import PETSc
 
@@ -45,6 +45,13 @@ from dolfinx_st._deprecation import moved_names
 from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
 from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.discretisation.linearisation import _depends_on, _split, _terms
+from dolfinx_st.discretisation.solvers import (
+    MatrixType,
+    newton_options,
+    release_quietly,
+    remove_options,
+    set_options,
+)
 from dolfinx_st.integration.forms import SpaceTimeForm, SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["DEFAULT_PETSC_OPTIONS", "SpaceTimeNonlinearProblem"]
@@ -66,18 +73,10 @@ __getattr__ = moved_names(
 
 _counter = itertools.count()
 
-DEFAULT_PETSC_OPTIONS: dict[str, Any] = {
-    "snes_type": "newtonls",
-    "snes_linesearch_type": "bt",
-    "snes_rtol": 1e-10,
-    "snes_atol": 1e-14,
-    "snes_max_it": 25,
-    "ksp_type": "preonly",
-    "pc_type": "lu",
-    "pc_factor_mat_solver_type": "mumps",
-}
+DEFAULT_PETSC_OPTIONS: dict[str, Any] = newton_options()
 """Defaults of :class:`SpaceTimeNonlinearProblem`'s ``petsc_options``: Newton with line
-search to a relative residual of 1e-10, each step by MUMPS LU."""
+search to a relative residual of 1e-10, each step by MUMPS LU
+(:func:`~dolfinx_st.discretisation.solvers.newton_options`)."""
 
 
 class _SlabPenalty:
@@ -110,6 +109,137 @@ def _reason_name(reason: int) -> str:
         if not name.startswith("_") and getattr(PETSc.SNES.ConvergedReason, name) == reason:
             return name
     return str(reason)
+
+
+class _NewtonSystems:
+    r"""The slab systems of :math:`R(x) = (A + P)x + b + F_{nl}(x)` and :math:`R'(x)`.
+
+    ``affine``: :math:`A + P` and :math:`b` (the derivative of the affine terms, the
+    penalty, the terms free of u); ``base``: the user's Jacobian's terms free of u (None:
+    ``affine``'s matrix is the Jacobian's part of the slab); ``nonlinear``: the terms of
+    :math:`F_{nl}` and :math:`F_{nl}'` assembled at every iteration (None where there are
+    none). All are :class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem` of
+    the same pattern and active dofs.
+    """
+
+    def __init__(
+        self,
+        F: SpaceTimeForm,
+        u: SpaceTimeFunction,
+        J: SpaceTimeForm | None,
+        penalty: PatchGhostPenalty | None,
+        petsc_options: dict[str, Any],
+        jit_options: dict[str, Any] | None,
+        matrix_type: MatrixType,
+    ):
+        space = u.space
+        self.space = space
+        shared = _SlabPenalty(penalty) if penalty is not None else None
+        parts = _split(F, u)
+
+        def system(a: dict[str, Any], L: dict[str, Any], keep: bool) -> SpaceTimeLinearProblem:
+            bilinear = SpaceTimeForm(a) if a else _zero_bilinear(space)
+            return SpaceTimeLinearProblem(
+                bilinear,
+                SpaceTimeForm(L),
+                space,
+                penalty=shared,  # type: ignore[arg-type]
+                u=u,
+                petsc_options=petsc_options,
+                jit_options=jit_options,
+                matrix_type=matrix_type,
+                keep_blocks=keep,
+                reuse_slab_patterns=True,
+            )
+
+        # residual R(x) = (A + P) x + b + F_nl(x)
+        self.affine = system(parts["linear"], parts["constant"], J is None)
+        self.base: SpaceTimeLinearProblem | None = None
+        jacobian_terms = parts["jacobian"]
+        if J is not None:  # the user's Jacobian: its terms free of u once per slab
+            constant = {}
+            jacobian_terms = {}
+            for kind, e in J.integrands.items():
+                for term in _terms(e):
+                    group = jacobian_terms if _depends_on(term, u) else constant
+                    group[kind] = group[kind] + term if kind in group else term
+            self.base = system(constant, {}, True)
+        self.nonlinear: SpaceTimeLinearProblem | None = None
+        self.has_jacobian_terms = bool(jacobian_terms)
+        self.has_residual_terms = bool(parts["nonlinear"])
+        if self.has_jacobian_terms or self.has_residual_terms:
+            self.nonlinear = system(jacobian_terms, parts["nonlinear"], False)
+        self.num_iteration_forms = {
+            "residual": len(parts["nonlinear"]),
+            "jacobian": len(jacobian_terms),
+        }
+        self._work: dolfinx.la.MatrixCSR | None = None
+        self._work_vector: Any = None
+        self._base_data: npt.NDArray[np.float64] | None = None
+
+    def assemble(self) -> tuple[PETSc.Mat, PETSc.Mat, dict[str, float]]:
+        """Once per slab: ``(A + P, b)``, the Jacobian's slab part and the work matrix.
+
+        Returns:
+            ``(A + P, the Jacobian's slab part, seconds per stage)``.
+        """
+        st = self.space
+        A, _ = self.affine.assemble()
+        seconds = dict(self.affine.seconds)
+        base = self.affine
+        if self.base is not None:
+            self.base.assemble()
+            for key, value in self.base.seconds.items():
+                seconds[key] = seconds.get(key, 0.0) + value
+            base = self.base
+            if not np.array_equal(base.active_dofs, self.affine.active_dofs):
+                raise RuntimeError("the Jacobian's and the residual's active dofs differ")
+        self._base_data = base.layout.data
+        tic = time.perf_counter()
+        if self.nonlinear is not None:
+            assembler = self.nonlinear.assembler
+            self._work = assembler.create_block_matrix()
+            blocks = int(self._work.indptr[st.V.dofmap.index_map.size_local])
+            if blocks != self.affine.layout.blocks:
+                raise RuntimeError("the nonlinear terms' sparsity differs; report this bug")
+            self._work_vector = dolfinx.la.vector(st.V.dofmap.index_map, bs=st.num_time_dofs)
+        seconds["nonlinear_pattern"] = time.perf_counter() - tic
+        assert base.A is not None
+        return A, base.A, seconds
+
+    def residual(self, x: PETSc.Vec, f: PETSc.Vec) -> None:
+        r""":math:`R(x) = (A + P)x + b + F_{nl}(x)` into ``f`` (``u`` holds ``x``)."""
+        assert self.affine.A is not None and self.affine.b is not None
+        self.affine.A.mult(x, f)
+        f.axpy(1.0, self.affine.b)
+        if self.has_residual_terms:
+            assert self.nonlinear is not None
+            nt = self.space.num_time_dofs
+            w = self._work_vector
+            w.array[:] = 0.0
+            self.nonlinear.assembler.assemble_vector_into(w)
+            w.scatter_reverse(dolfinx.la.InsertMode.add)
+            f.array[:] += w.array.reshape(-1, nt)[self.affine.active_dofs].ravel()
+
+    def jacobian(self, J: PETSc.Mat) -> None:
+        r"""The iteration's terms :math:`F_{nl}'(x)` plus the slab part into ``J``."""
+        if not self.has_jacobian_terms:
+            return
+        assert self.nonlinear is not None and self._work is not None
+        work = self._work
+        work.data[:] = 0.0
+        self.nonlinear.assembler.assemble_matrix_into(work)
+        work.scatter_reverse()
+        layout = self.affine.layout
+        data = layout.blocks_of(work.data, self.space.num_time_dofs) + self._base_data
+        J.setValuesBlockedCSR(layout.indptr, layout.indices, np.ascontiguousarray(data).ravel())
+        J.assemble()
+
+    def destroy(self) -> None:
+        """Destroy the systems' PETSc objects and remove their options."""
+        for problem in (self.affine, self.base, self.nonlinear):
+            if problem is not None:
+                problem.destroy()
 
 
 class SpaceTimeNonlinearProblem:
@@ -162,11 +292,11 @@ class SpaceTimeNonlinearProblem:
         space: SpaceTimeFunctionSpace,
         *,
         J: SpaceTimeForm | None = None,
-        penalty: PatchGhostPenalty | None = None,
+        jit_options: dict[str, Any] | None = None,
+        matrix_type: MatrixType = "auto",
         petsc_options: dict[str, Any] | None = None,
         petsc_options_prefix: str | None = None,
-        jit_options: dict[str, Any] | None = None,
-        matrix_type: Literal["auto", "aij", "baij", "sbaij"] = "auto",
+        penalty: PatchGhostPenalty | None = None,
     ):
         """Split F into its once-per-slab and per-iteration parts and compile them (ffcx)."""
         if not isinstance(F, SpaceTimeForm):
@@ -182,64 +312,21 @@ class SpaceTimeNonlinearProblem:
         self.space = space
         self.u = u
         self.penalty = penalty
-        shared = _SlabPenalty(penalty) if penalty is not None else None
-        parts = _split(F, u)
         options = dict(DEFAULT_PETSC_OPTIONS)
         options.update(petsc_options or {})
         self.petsc_options = options
         self.petsc_options_prefix = petsc_options_prefix or f"dolfinx_st_snes_{next(_counter)}_"
         linear_options = {k: v for k, v in options.items() if not k.startswith("snes_")}
-
-        def system(a: dict[str, Any], L: dict[str, Any], keep: bool) -> SpaceTimeLinearProblem:
-            bilinear = SpaceTimeForm(a) if a else _zero_bilinear(space)
-            problem = SpaceTimeLinearProblem(
-                bilinear,
-                SpaceTimeForm(L),
-                space,
-                penalty=shared,  # type: ignore[arg-type]
-                u=u,
-                petsc_options=linear_options,
-                jit_options=jit_options,
-                matrix_type=matrix_type,
-            )
-            problem._keep_data = keep
-            problem._reuse = True
-            return problem
-
-        # residual R(x) = (A + P) x + b + F_nl(x)
-        self._affine = system(parts["linear"], parts["constant"], J is None)
-        self.matrix_type = self._affine.matrix_type
-        self._base: SpaceTimeLinearProblem | None = None
-        jacobian_terms = parts["jacobian"]
-        if J is not None:  # the user's Jacobian: its terms free of u once per slab
-            constant = {}
-            jacobian_terms = {}
-            for kind, e in J.integrands.items():
-                for term in _terms(e):
-                    group = jacobian_terms if _depends_on(term, u) else constant
-                    group[kind] = group[kind] + term if kind in group else term
-            self._base = system(constant, {}, True)
-        self._nonlinear: SpaceTimeLinearProblem | None = None
-        self._has_jacobian_terms = bool(jacobian_terms)
-        self._has_residual_terms = bool(parts["nonlinear"])
-        if self._has_jacobian_terms or self._has_residual_terms:
-            self._nonlinear = system(jacobian_terms, parts["nonlinear"], False)
-        self.num_iteration_forms = {
-            "residual": len(parts["nonlinear"]),
-            "jacobian": len(jacobian_terms),
-        }
+        self._systems = _NewtonSystems(F, u, J, penalty, linear_options, jit_options, matrix_type)
+        self.matrix_type = self._systems.affine.matrix_type
+        self.num_iteration_forms = self._systems.num_iteration_forms
         """Measures whose terms are assembled at every Newton iteration."""
-        opts = PETSc.Options()
-        for key, value in options.items():
-            opts[f"{self.petsc_options_prefix}{key}"] = value
+        set_options(self.petsc_options_prefix, options)
         self.solver: PETSc.SNES | None = None
         self.A: PETSc.Mat | None = None
         self.b: PETSc.Vec | None = None
         self._x: PETSc.Vec | None = None
         self._state: Any = None
-        self._work: dolfinx.la.MatrixCSR | None = None
-        self._work_vector: Any = None
-        self._base_data: npt.NDArray[np.float64] | None = None
         self.seconds: dict[str, float] = {}
         self.newton_seconds: list[dict[str, float]] = []
         self._records: list[dict[str, float]] = []
@@ -262,27 +349,8 @@ class SpaceTimeNonlinearProblem:
             return
         self._destroy_slab_objects()
         comm = st.mesh.comm
-        A, _ = self._affine.assemble()
-        seconds = dict(self._affine.seconds)
-        layout = self._affine._layout
-        base = self._affine
-        if self._base is not None:
-            self._base.assemble()
-            for key, value in self._base.seconds.items():
-                seconds[key] = seconds.get(key, 0.0) + value
-            base = self._base
-            if not np.array_equal(base.active_dofs, self._affine.active_dofs):
-                raise RuntimeError("the Jacobian's and the residual's active dofs differ")
-        self._base_data = base._layout["data"]
-        tic = time.perf_counter()
-        if self._nonlinear is not None:
-            self._work = fem.create_matrix(self._nonlinear._pattern_form())
-            if int(self._work.indptr[st.V.dofmap.index_map.size_local]) != layout["blocks"]:
-                raise RuntimeError("the nonlinear terms' sparsity differs; report this bug")
-            self._work_vector = dolfinx.la.vector(st.V.dofmap.index_map, bs=st.num_time_dofs)
-        seconds["nonlinear_pattern"] = time.perf_counter() - tic
-        assert base.A is not None
-        self.A = base.A.duplicate(copy=True)
+        A, jacobian, seconds = self._systems.assemble()
+        self.A = jacobian.duplicate(copy=True)
         self.b = A.createVecLeft()
         self._x = A.createVecRight()
         snes = PETSc.SNES().create(comm)
@@ -305,7 +373,7 @@ class SpaceTimeNonlinearProblem:
         As :attr:`SpaceTimeLinearProblem.active_dofs`; the slab is set up on first use.
         """
         self._setup_slab()
-        return self._affine.active_dofs
+        return self._systems.affine.active_dofs
 
     @property
     def x(self) -> PETSc.Vec:
@@ -321,7 +389,7 @@ class SpaceTimeNonlinearProblem:
     def _from_function(self, x: PETSc.Vec) -> None:
         nt = self.space.num_time_dofs
         values = self.u.coefficients.x.array.reshape(-1, nt)
-        x.array[:] = values[self._affine.active_dofs].ravel()
+        x.array[:] = values[self._systems.affine.active_dofs].ravel()
 
     def vector_to_function(self, x: PETSc.Vec) -> None:
         """Write ``x`` (active dofs, the layout of :attr:`x`) into ``u``.
@@ -331,7 +399,7 @@ class SpaceTimeNonlinearProblem:
         nt = self.space.num_time_dofs
         values = self.u.coefficients.x.array.reshape(-1, nt)
         values[:] = 0.0
-        values[self._affine.active_dofs] = x.array_r.reshape(-1, nt)
+        values[self._systems.affine.active_dofs] = x.array_r.reshape(-1, nt)
         self.u.coefficients.x.scatter_forward()
 
     def function_to_vector(self, x: PETSc.Vec | None = None) -> PETSc.Vec:
@@ -351,40 +419,15 @@ class SpaceTimeNonlinearProblem:
         r""":math:`R(x) = (A + P)x + b + F_{nl}(x)` into ``f``."""
         tic = time.perf_counter()
         self.vector_to_function(x)
-        assert self._affine.A is not None and self._affine.b is not None
-        self._affine.A.mult(x, f)
-        f.axpy(1.0, self._affine.b)
-        if self._has_residual_terms:
-            assert self._nonlinear is not None
-            nt = self.space.num_time_dofs
-            w = self._work_vector
-            w.array[:] = 0.0
-            self._nonlinear._assemble_vector(w)
-            w.scatter_reverse(dolfinx.la.InsertMode.add)
-            f.array[:] += w.array.reshape(-1, nt)[self._affine.active_dofs].ravel()
+        self._systems.residual(x, f)
         self._record("residual", time.perf_counter() - tic)
 
     def _jacobian(self, snes: Any, x: PETSc.Vec, J: PETSc.Mat, P: PETSc.Mat) -> None:
         r""":math:`R'(x) = A + P + F_{nl}'(x)`: the iteration's terms into the slab's matrix."""
         tic = time.perf_counter()
-        if self._has_jacobian_terms:
-            assert self._nonlinear is not None and self._work is not None
+        if self._systems.has_jacobian_terms:
             self.vector_to_function(x)
-            work = self._work
-            work.data[:] = 0.0
-            self._nonlinear._assemble_matrix(work)
-            work.scatter_reverse()
-            layout = self._affine._layout
-            nt2 = self.space.num_time_dofs**2
-            data = work.data[: layout["blocks"] * nt2].reshape(-1, nt2)
-            if layout["order"] is not None:
-                data = data[layout["order"]]
-            if layout["upper"] is not None:
-                data = data[layout["upper"]]
-            data = data + self._base_data
-            indptr, cols = layout["csr"]
-            J.setValuesBlockedCSR(indptr, cols, np.ascontiguousarray(data).ravel())
-            J.assemble()
+            self._systems.jacobian(J)
         self._record("jacobian", time.perf_counter() - tic)
 
     def _monitor(self, snes: Any, its: int, norm: float) -> None:
@@ -488,25 +531,17 @@ class SpaceTimeNonlinearProblem:
     @property
     def num_active_dofs(self) -> int:
         """Active space-time dofs of the slab (all ranks)."""
-        return self._affine.num_active_dofs
+        return self._systems.affine.num_active_dofs
 
     def _remove_options(self) -> None:
-        opts = PETSc.Options()
-        for key in self.petsc_options:
-            opts.delValue(f"{self.petsc_options_prefix}{key}")
+        remove_options(self.petsc_options_prefix, self.petsc_options)
 
     def destroy(self) -> None:
         """Destroy the PETSc objects of the problem and its systems; remove the options."""
         self._destroy_slab_objects()
-        for problem in (self._affine, self._base, self._nonlinear):
-            if problem is not None:
-                problem.destroy()
+        self._systems.destroy()
         self._remove_options()
 
     def __del__(self) -> None:  # pragma: no cover - best effort
         """Remove the options and destroy the slab's PETSc objects."""
-        try:
-            self._remove_options()
-            self._destroy_slab_objects()
-        except Exception:
-            pass
+        release_quietly(self._remove_options, self._destroy_slab_objects)

@@ -88,7 +88,8 @@ class PullBackReport:
         """Raise or warn as ``on_newton_failure`` says (the same on every rank: global counts).
 
         ``"raise"``: :class:`PatchNewtonError` where points failed; otherwise (and with
-        ``"affine"``) a ``UserWarning`` for the failed and one for the folded points.
+        ``"affine"``) a ``UserWarning`` for the failed and one for the folded points;
+        ``stacklevel`` counts from the caller (2: its caller).
         """
         if self.failed_points > 0 and on_newton_failure == "raise":
             raise PatchNewtonError(self.failed_points, self.max_residual_over_h)
