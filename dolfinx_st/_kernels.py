@@ -14,6 +14,8 @@ import numba
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st._deprecation import moved_names
+
 # the inverse element maps moved to _inverse_map; integration/evaluation.py imports them here
 from dolfinx_st._inverse_map import invert_deformed_maps, monomial_coefficients
 
@@ -24,6 +26,11 @@ __all__ = [
     "negative_part_simplices",
     "take_time_blocks",
 ]
+
+__getattr__ = moved_names(
+    __name__,
+    dict.fromkeys(("_det3", "_exponents", "_invert", "_padded"), "dolfinx_st._inverse_map"),
+)
 
 
 @numba.njit(cache=True, inline="always")

@@ -50,6 +50,8 @@ __getattr__ = moved_names(
         "_values_and_gradients": "dolfinx_st._inverse_map:values_and_gradients",
         "_continued_pull_back": "dolfinx_st._inverse_map:continued_pull_back",
         "invert_deformed_maps": "dolfinx_st._inverse_map",
+        "batched_newton": "dolfinx_st._newton",
+        "BackgroundSpace": "dolfinx_st.geometry.space",
     },
 )
 
