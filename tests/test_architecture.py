@@ -65,7 +65,10 @@ def _private_reads(path: Path) -> list[str]:
             found += [
                 f"{node.lineno}: from {node.module} import {a.name}"
                 for a in node.names
-                if a.name.startswith("_") and not a.name.startswith("__")
+                if a.name.startswith("_")
+                and not a.name.startswith("__")
+                # a private module of the package (``from dolfinx_st import _kernels``)
+                and not (PACKAGE / f"{a.name}.py").exists()
             ]
     return found
 

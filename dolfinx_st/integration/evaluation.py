@@ -17,7 +17,7 @@ from mpi4py import MPI
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st._kernels import invert_deformed_maps
+from dolfinx_st._inverse_map import invert_deformed_maps
 from dolfinx_st.integration.rules import negative_part_simplices
 
 if TYPE_CHECKING:

@@ -44,7 +44,8 @@ from dolfinx_st import (
     create_box_mesh,
     load_case,
 )
-from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.integration import measures
 from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
@@ -284,7 +285,7 @@ def test_factorised_assembly_equals_blocked(kite, monkeypatch, time_degree) -> N
         return dense, rhs
 
     A_factorised, b_factorised = assembled()
-    monkeypatch.setattr(st, "factorise", lambda form, *args: (form, None, []))
+    monkeypatch.setattr(st.factorisation, "split", lambda *args: None)
     A_blocked, b_blocked = assembled()
     # observed: <= 4e-16 relative to the largest entry
     scale = np.abs(A_blocked).max()
