@@ -19,12 +19,12 @@ The rest of the form layer lives in its own modules: the space and its operators
 from __future__ import annotations
 
 import enum
-import importlib
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import ufl
+
+from dolfinx_st._deprecation import moved_names
 
 __all__ = ["MEASURES", "Part", "SpaceTimeForm", "SpaceTimeMeasure"]
 
@@ -248,27 +248,19 @@ def _has_derivatives_beyond_grad(e: ufl.core.expr.Expr) -> bool:
     )
 
 
-# names that lived here before the form layer was split (issue 21): module of their new home
-_MOVED = {
-    "SpaceTimeFunctionSpace": "space",
-    "SpaceTimeFunction": "space",
-    "CompiledSpaceTimeForm": "compiled",
-    "FormFactory": "compiled",
-    "assemble_scalar": "compiled",
-    "compile_forms": "compiled",
-    "check_quadrature_degree": "compiled",
-}
-
-
-def __getattr__(name: str) -> Any:
-    """The old home of the moved names: the object, with a ``DeprecationWarning``."""
-    if name in _MOVED:
-        module = f"dolfinx_st.integration.{_MOVED[name]}"
-        warnings.warn(
-            f"dolfinx_st.integration.forms.{name} moved to {module}.{name} (or import it from "
-            "dolfinx_st)",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        return getattr(importlib.import_module(module), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+# names that lived here before the form layer was split (issue 21), served from their homes
+__getattr__ = moved_names(
+    __name__,
+    {
+        "SpaceTimeFunctionSpace": "dolfinx_st.integration.space",
+        "SpaceTimeFunction": "dolfinx_st.integration.space",
+        "CompiledSpaceTimeForm": "dolfinx_st.integration.compiled",
+        "FormFactory": "dolfinx_st.integration.compiled",
+        "assemble_scalar": "dolfinx_st.integration.compiled",
+        "compile_forms": "dolfinx_st.integration.compiled",
+        "check_quadrature_degree": "dolfinx_st.integration.compiled",
+        "_time_basis": "dolfinx_st.integration.time_factorisation:time_basis",
+        "_weighted_moments": "dolfinx_st.integration.fitted_weights:weighted_moments",
+        "_monomials": "dolfinx_st.integration.fitted_weights:monomials",
+    },
+)
