@@ -20,11 +20,9 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, time_slabs
+from dolfinx_st.app.cases import load_dg_case
 from dolfinx_st.app.solve import case_mesh
-from dolfinx_st.discretisation.convection_diffusion import (
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dg_circle_updown import load_mesh

@@ -17,10 +17,8 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, create_box_mesh, time_slabs
-from dolfinx_st.discretisation.convection_diffusion import (
-    ConvectionDiffusionCase,
-    SpaceTimeConvectionDiffusion,
-)
+from dolfinx_st.app.cases import ConvectionDiffusionCase
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 
 
 def main() -> None:

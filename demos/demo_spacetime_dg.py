@@ -79,11 +79,9 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, domain_triangles, time_slabs
+from dolfinx_st.app.cases import load_dg_case
 from dolfinx_st.app.solve import case_mesh, convection_diffusion_study
-from dolfinx_st.discretisation.convection_diffusion import (
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.io import MovingDomainWriter
 
 warnings.filterwarnings("ignore", category=UserWarning)  # coarse-level limiter notes

@@ -31,15 +31,17 @@ from dolfinx_st._version import __version__, check_environment, check_jit_toolch
 check_environment()
 check_jit_toolchain()
 
-from dolfinx_st.app.cases import Case, available_cases, load_case
+from dolfinx_st.app.cases import (
+    Case,
+    ConvectionDiffusionCase,
+    available_cases,
+    load_case,
+    load_dg_case,
+)
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.studies import geometry_study, projection_study
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
-from dolfinx_st.discretisation.convection_diffusion import (
-    ConvectionDiffusionCase,
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.discretisation.nonlinear import SpaceTimeNonlinearProblem, derivative
 from dolfinx_st.discretisation.projection import ProjectionResult, SpaceTimeL2Projection
 from dolfinx_st.geometry.averaging import oswald_average

@@ -13,9 +13,23 @@ CORE = ("geometry", "integration", "discretisation")
 
 
 def _imported_modules(path: Path) -> list[tuple[int, str]]:
-    """``(line, module)`` of every import statement of a source file."""
+    """``(line, module)`` of every import statement of a source file.
+
+    The body of a module-level ``__getattr__`` is left out: it is the lazy re-export of a
+    name that moved to the app (with a DeprecationWarning, for old scripts), which the core
+    itself never calls.
+    """
+    tree = ast.parse(path.read_text())
+    shims = [
+        node
+        for node in tree.body
+        if isinstance(node, ast.FunctionDef) and node.name == "__getattr__"
+    ]
+    skipped = {id(n) for shim in shims for n in ast.walk(shim)}
     found = []
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -41,3 +55,8 @@ def test_the_check_sees_an_app_import(tmp_path) -> None:
     source = tmp_path / "bad.py"
     source.write_text("from dolfinx_st.app.meshes import create_box_mesh\nimport numpy\n")
     assert _imported_modules(source) == [(1, "dolfinx_st.app.meshes"), (2, "numpy")]
+    source.write_text(
+        "def __getattr__(name):\n    from dolfinx_st.app import cases\n\n"
+        "def f():\n    from dolfinx_st.app import cli\n"
+    )
+    assert _imported_modules(source) == [(5, "dolfinx_st.app")]  # the shim is left out

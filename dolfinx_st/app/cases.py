@@ -33,16 +33,26 @@ import math
 import os
 import sys
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st._typing import SpaceTimeCallable
+from dolfinx_st.discretisation.convection_diffusion import NUMPY, CaseFunction
 
-__all__ = ["Case", "available_cases", "load_case"]
+__all__ = [
+    "Case",
+    "ConvectionDiffusionCase",
+    "available_cases",
+    "available_dg_cases",
+    "load_case",
+    "load_dg_case",
+]
 
 
 def _is_real(value: object) -> bool:
@@ -381,3 +391,187 @@ def _case_from_module(module: Any, path: Path) -> Case:
         )
     except (TypeError, ValueError) as err:
         raise ValueError(f"Case file {str(path)!r}: {err}") from err
+
+
+# --- convection-diffusion cases (``dolfinx-st solve``) --------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConvectionDiffusionCase:
+    r"""A convection–diffusion problem on :math:`\Omega(t) = \{\phi(\cdot, t) < 0\}`.
+
+    The functions take ``(x, t, m)``: ``x`` indexable by component (``x[0]``, ``x[1]``, ...),
+    ``t`` the time and ``m`` the namespace :data:`NUMPY` or :data:`UFL`, so that one
+    definition gives numpy values and exact UFL expressions (and derivatives).
+
+    Attributes:
+        name: Case name.
+        gdim: 2 or 3.
+        box: Background box ``(lower, upper)``.
+        t_end: Final time :math:`T`.
+        levelset: :math:`\phi(x, t, m)`.
+        velocity: :math:`w(x, t, m)` as a sequence of ``gdim`` components.
+        alpha: Diffusion :math:`\alpha > 0`.
+        solution: Exact :math:`u(x, t, m)` (for errors; default source and initial value).
+        source: :math:`f(x, t, m)`; None: derived from ``solution`` with UFL.
+        initial: :math:`u_0(x, m)`; None: ``solution`` at :math:`t = 0`.
+        h0: Mesh size of level 0; level :math:`i` has :math:`h_0 2^{-i}`.
+        dt0: Time step of level 0; level :math:`i` has :math:`\Delta t_0 2^{-i}`.
+        refine: True: the mesh of level :math:`i` is the level-0 mesh refined :math:`i`
+            times (uniformly), as ngsxfem's demo does; False: a new mesh of size
+            :math:`h_0 2^{-i}`.
+        distance_limiter: The case's own :math:`\alpha_0` of the mapping's distance limiter
+            :math:`|d_{h,i}G_{h,i}| \le \alpha_0 h_T`, used by the study and the CLI unless
+            the user passes one (circle_updown: 0.5, ngsxfem's demo threshold); None: none.
+    """
+
+    name: str
+    gdim: int
+    box: tuple[tuple[float, ...], tuple[float, ...]]
+    t_end: float
+    levelset: CaseFunction
+    velocity: CaseFunction
+    alpha: float
+    solution: CaseFunction | None = None
+    source: CaseFunction | None = None
+    initial: Callable[[Any, SimpleNamespace], Any] | None = None
+    h0: float = 0.5
+    dt0: float = 0.125
+    refine: bool = False
+    distance_limiter: float | None = None
+
+    def __post_init__(self) -> None:
+        """Check the data: one of ``solution``/``source`` and a positive ``alpha``."""
+        if not self.alpha > 0:
+            raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
+        if self.solution is None and self.source is None:
+            raise ValueError(f"case {self.name!r} needs a solution u or a source f")
+        if self.solution is None and self.initial is None:
+            raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
+        if not self.t_end > 0:
+            raise ValueError(f"case {self.name!r}: T_END must be > 0, got {self.t_end}")
+        if self.distance_limiter is not None and not (
+            math.isfinite(self.distance_limiter) and self.distance_limiter > 0
+        ):
+            raise ValueError(
+                f"case {self.name!r}: LIMITER (alpha_0) must be > 0 or None, got "
+                f"{self.distance_limiter}"
+            )
+
+    def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
+        """The level set as a dolfinx-style callable ``phi(x, t)``, ``x`` of shape (3, n)."""
+        return np.asarray(self.levelset(x, t, NUMPY), dtype=np.float64) + 0.0 * x[0]
+
+    def mesh_size(self, level: int) -> float:
+        """:math:`h_0 2^{-i}`."""
+        return self.h0 * 2.0**-level
+
+    def num_slabs(self, level: int) -> int:
+        r"""Slabs of :math:`[0, T]` at level ``i`` (:math:`\Delta t \le \Delta t_0 2^{-i}`)."""
+        return max(1, math.ceil(self.t_end / (self.dt0 * 2.0**-level) - 1e-12))
+
+
+def _dg_kite_r(x, t, m):
+    rho = (1.0 - x[1] ** 2) * t
+    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2)
+
+
+def _updown_rho(t, m):
+    return m.sin(2.0 * m.pi * t) / m.pi
+
+
+def _updown_r(x, t, m):
+    return m.sqrt(x[0] ** 2 + (x[1] - _updown_rho(t, m)) ** 2)
+
+
+def _dg_sphere_r(x, t, m):
+    rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
+    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2 + x[2] ** 2)
+
+
+_DG_CASES: dict[str, ConvectionDiffusionCase] = {
+    "kite": ConvectionDiffusionCase(
+        name="kite",
+        gdim=2,
+        box=((-1.6, -1.6), (2.1, 1.6)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _dg_kite_r(x, t, m) - 1.0,
+        velocity=lambda x, t, m: (1.0 - x[1] ** 2, m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _dg_kite_r(x, t, m)) * m.sin(m.pi * t),
+        h0=0.9,
+        dt0=0.125,
+    ),
+    "circle_updown": ConvectionDiffusionCase(
+        name="circle_updown",
+        gdim=2,
+        box=((-0.6, -1.0), (0.6, 1.0)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _updown_r(x, t, m) - 0.5,
+        velocity=lambda x, t, m: (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _updown_r(x, t, m) / 0.5) * m.sin(m.pi * t),
+        h0=0.5,
+        dt0=0.5,
+        refine=True,
+        distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
+    ),
+    "sphere3d": ConvectionDiffusionCase(
+        name="sphere3d",
+        gdim=3,
+        box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
+        t_end=0.5,
+        levelset=lambda x, t, m: _dg_sphere_r(x, t, m) - 0.7,
+        velocity=lambda x, t, m: (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x)),
+        alpha=1.0,
+        solution=lambda x, t, m: m.cos(m.pi * _dg_sphere_r(x, t, m) / 0.7) * m.sin(m.pi * t),
+        h0=0.5,
+        dt0=0.125,
+    ),
+}
+
+
+def available_dg_cases() -> list[str]:
+    """Names of the built-in convection–diffusion cases."""
+    return sorted(_DG_CASES)
+
+
+def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
+    r"""A built-in case by name, or a case file.
+
+    A case file defines ``GDIM``, ``BOX``, ``T_END``, ``phi(x, t, m)``, ``w(x, t, m)``
+    (``gdim`` components), ``ALPHA`` and ``u(x, t, m)`` and/or ``f(x, t, m)`` and
+    ``u0(x, m)``, optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
+    :math:`\alpha_0`); ``m`` is the math namespace (``m.cos``,
+    ``m.sin``, ``m.exp``, ``m.sqrt``, ``m.pi``), so the same function gives numpy values
+    and UFL expressions (from which ``f`` is derived when it is not given).
+    """
+    if name_or_path in _DG_CASES:
+        return _DG_CASES[name_or_path]
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise ValueError(
+            f"unknown case {name_or_path!r}: use one of {available_dg_cases()} or a case file"
+        )
+    spec = importlib.util.spec_from_file_location(f"dolfinx_st_dg_case_{path.stem}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    missing = [n for n in ("GDIM", "BOX", "T_END", "phi", "w", "ALPHA") if not hasattr(module, n)]
+    if missing:
+        raise ValueError(f"case file {path} lacks {missing}")
+    return ConvectionDiffusionCase(
+        name=path.stem,
+        gdim=int(module.GDIM),
+        box=(tuple(module.BOX[0]), tuple(module.BOX[1])),
+        t_end=float(module.T_END),
+        levelset=module.phi,
+        velocity=module.w,
+        alpha=float(module.ALPHA),
+        solution=getattr(module, "u", None),
+        source=getattr(module, "f", None),
+        initial=getattr(module, "u0", None),
+        h0=float(getattr(module, "H0", 0.5)),
+        dt0=float(getattr(module, "DT0", 0.125)),
+        distance_limiter=getattr(module, "LIMITER", None),
+    )

@@ -37,6 +37,7 @@ import dolfinx
 import numpy as np
 
 from dolfinx_st.app import report
+from dolfinx_st.app.cases import ConvectionDiffusionCase, load_dg_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.app.studies import (
@@ -46,12 +47,7 @@ from dolfinx_st.app.studies import (
     resolve_limiter,
     run_level,
 )
-from dolfinx_st.discretisation.convection_diffusion import (
-    UFL,
-    ConvectionDiffusionCase,
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import UFL, SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh

@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, Protocol
 
 from mpi4py import MPI
 
@@ -70,11 +70,9 @@ __all__ = [
     "ITERATIVE_PETSC_OPTIONS",
     "NUMPY",
     "UFL",
-    "ConvectionDiffusionCase",
+    "ConvectionDiffusionData",
     "SlabResult",
     "SpaceTimeConvectionDiffusion",
-    "available_dg_cases",
-    "load_dg_case",
 ]
 
 NUMPY = SimpleNamespace(
@@ -103,188 +101,68 @@ to a relative residual of 1e-12, preconditioned by additive Schwarz (overlap 2) 
 on each rank's block. It runs on any number of ranks; a slab that does not converge raises."""
 
 
-@dataclass(frozen=True, kw_only=True)
-class ConvectionDiffusionCase:
-    r"""A convection–diffusion problem on :math:`\Omega(t) = \{\phi(\cdot, t) < 0\}`.
+class ConvectionDiffusionData(Protocol):
+    r"""The data of the problem that :class:`SpaceTimeConvectionDiffusion` reads.
 
-    The functions take ``(x, t, m)``: ``x`` indexable by component (``x[0]``, ``x[1]``, ...),
-    ``t`` the time and ``m`` the namespace :data:`NUMPY` or :data:`UFL`, so that one
-    definition gives numpy values and exact UFL expressions (and derivatives).
+    :class:`dolfinx_st.app.cases.Case` is one. The functions take ``(x, t, m)``: ``x``
+    indexable by component, ``t`` the time and ``m`` the namespace :data:`NUMPY` or
+    :data:`UFL` (``initial`` takes ``(x, m)``).
 
     Attributes:
-        name: Case name.
-        gdim: 2 or 3.
-        box: Background box ``(lower, upper)``.
-        t_end: Final time :math:`T`.
-        levelset: :math:`\phi(x, t, m)`.
-        velocity: :math:`w(x, t, m)` as a sequence of ``gdim`` components.
+        name: Case name (for messages).
+        gdim: Space dimension :math:`d`, 2 or 3.
         alpha: Diffusion :math:`\alpha > 0`.
-        solution: Exact :math:`u(x, t, m)` (for errors; default source and initial value).
+        velocity: :math:`w(x, t, m)`, a sequence of ``gdim`` components.
+        solution: Exact :math:`u(x, t, m)`, or None.
         source: :math:`f(x, t, m)`; None: derived from ``solution`` with UFL.
         initial: :math:`u_0(x, m)`; None: ``solution`` at :math:`t = 0`.
-        h0: Mesh size of level 0; level :math:`i` has :math:`h_0 2^{-i}`.
-        dt0: Time step of level 0; level :math:`i` has :math:`\Delta t_0 2^{-i}`.
-        refine: True: the mesh of level :math:`i` is the level-0 mesh refined :math:`i`
-            times (uniformly), as ngsxfem's demo does; False: a new mesh of size
-            :math:`h_0 2^{-i}`.
-        distance_limiter: The case's own :math:`\alpha_0` of the mapping's distance limiter
-            :math:`|d_{h,i}G_{h,i}| \le \alpha_0 h_T`, used by the study and the CLI unless
-            the user passes one (circle_updown: 0.5, ngsxfem's demo threshold); None: none.
     """
 
-    name: str
-    gdim: int
-    box: tuple[tuple[float, ...], tuple[float, ...]]
-    t_end: float
-    levelset: CaseFunction
-    velocity: CaseFunction
-    alpha: float
-    solution: CaseFunction | None = None
-    source: CaseFunction | None = None
-    initial: Callable[[Any, SimpleNamespace], Any] | None = None
-    h0: float = 0.5
-    dt0: float = 0.125
-    refine: bool = False
-    distance_limiter: float | None = None
-
-    def __post_init__(self) -> None:
-        """Check the data: one of ``solution``/``source`` and a positive ``alpha``."""
-        if not self.alpha > 0:
-            raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
-        if self.solution is None and self.source is None:
-            raise ValueError(f"case {self.name!r} needs a solution u or a source f")
-        if self.solution is None and self.initial is None:
-            raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
-        if not self.t_end > 0:
-            raise ValueError(f"case {self.name!r}: T_END must be > 0, got {self.t_end}")
-        if self.distance_limiter is not None and not (
-            math.isfinite(self.distance_limiter) and self.distance_limiter > 0
-        ):
-            raise ValueError(
-                f"case {self.name!r}: LIMITER (alpha_0) must be > 0 or None, got "
-                f"{self.distance_limiter}"
-            )
+    @property
+    def name(self) -> str: ...  # noqa: D102
+    @property
+    def gdim(self) -> int: ...  # noqa: D102
+    @property
+    def alpha(self) -> Any: ...  # noqa: D102
+    @property
+    def velocity(self) -> Any: ...  # noqa: D102
+    @property
+    def solution(self) -> Any: ...  # noqa: D102
+    @property
+    def source(self) -> Any: ...  # noqa: D102
+    @property
+    def initial(self) -> Any: ...  # noqa: D102
 
     def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-        """The level set as a dolfinx-style callable ``phi(x, t)``, ``x`` of shape (3, n)."""
-        return np.asarray(self.levelset(x, t, NUMPY), dtype=np.float64) + 0.0 * x[0]
-
-    def mesh_size(self, level: int) -> float:
-        """:math:`h_0 2^{-i}`."""
-        return self.h0 * 2.0**-level
-
-    def num_slabs(self, level: int) -> int:
-        r"""Slabs of :math:`[0, T]` at level ``i`` (:math:`\Delta t \le \Delta t_0 2^{-i}`)."""
-        return max(1, math.ceil(self.t_end / (self.dt0 * 2.0**-level) - 1e-12))
+        r""":math:`\phi(x, t)` in numpy, ``x`` of shape ``(3, n)``; returns shape ``(n,)``."""
+        ...
 
 
-def _kite_r(x, t, m):
-    rho = (1.0 - x[1] ** 2) * t
-    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2)
-
-
-def _updown_rho(t, m):
-    return m.sin(2.0 * m.pi * t) / m.pi
-
-
-def _updown_r(x, t, m):
-    return m.sqrt(x[0] ** 2 + (x[1] - _updown_rho(t, m)) ** 2)
-
-
-def _sphere_r(x, t, m):
-    rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
-    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2 + x[2] ** 2)
-
-
-_CASES: dict[str, ConvectionDiffusionCase] = {
-    "kite": ConvectionDiffusionCase(
-        name="kite",
-        gdim=2,
-        box=((-1.6, -1.6), (2.1, 1.6)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _kite_r(x, t, m) - 1.0,
-        velocity=lambda x, t, m: (1.0 - x[1] ** 2, m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _kite_r(x, t, m)) * m.sin(m.pi * t),
-        h0=0.9,
-        dt0=0.125,
-    ),
-    "circle_updown": ConvectionDiffusionCase(
-        name="circle_updown",
-        gdim=2,
-        box=((-0.6, -1.0), (0.6, 1.0)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _updown_r(x, t, m) - 0.5,
-        velocity=lambda x, t, m: (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _updown_r(x, t, m) / 0.5) * m.sin(m.pi * t),
-        h0=0.5,
-        dt0=0.5,
-        refine=True,
-        distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
-    ),
-    "sphere3d": ConvectionDiffusionCase(
-        name="sphere3d",
-        gdim=3,
-        box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _sphere_r(x, t, m) - 0.7,
-        velocity=lambda x, t, m: (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _sphere_r(x, t, m) / 0.7) * m.sin(m.pi * t),
-        h0=0.5,
-        dt0=0.125,
-    ),
+# names that moved to dolfinx_st.app.cases (issue 21): old name -> name there
+_MOVED_TO_APP = {
+    "ConvectionDiffusionCase": "ConvectionDiffusionCase",
+    "available_dg_cases": "available_dg_cases",
+    "load_dg_case": "load_dg_case",
 }
 
 
-def available_dg_cases() -> list[str]:
-    """Names of the built-in convection–diffusion cases."""
-    return sorted(_CASES)
+def __getattr__(name: str) -> Any:
+    """The case names that moved to :mod:`dolfinx_st.app.cases`, with a DeprecationWarning."""
+    if name not in _MOVED_TO_APP:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import warnings
 
+    # a lazy re-export for old scripts only: the core itself never uses the app
+    from dolfinx_st.app import cases
 
-def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
-    r"""A built-in case by name, or a case file.
-
-    A case file defines ``GDIM``, ``BOX``, ``T_END``, ``phi(x, t, m)``, ``w(x, t, m)``
-    (``gdim`` components), ``ALPHA`` and ``u(x, t, m)`` and/or ``f(x, t, m)`` and
-    ``u0(x, m)``, optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
-    :math:`\alpha_0`); ``m`` is the math namespace (``m.cos``,
-    ``m.sin``, ``m.exp``, ``m.sqrt``, ``m.pi``), so the same function gives numpy values
-    and UFL expressions (from which ``f`` is derived when it is not given).
-    """
-    if name_or_path in _CASES:
-        return _CASES[name_or_path]
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(name_or_path)
-    if not path.is_file():
-        raise ValueError(
-            f"unknown case {name_or_path!r}: use one of {available_dg_cases()} or a case file"
-        )
-    spec = importlib.util.spec_from_file_location(f"dolfinx_st_dg_case_{path.stem}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    missing = [n for n in ("GDIM", "BOX", "T_END", "phi", "w", "ALPHA") if not hasattr(module, n)]
-    if missing:
-        raise ValueError(f"case file {path} lacks {missing}")
-    return ConvectionDiffusionCase(
-        name=path.stem,
-        gdim=int(module.GDIM),
-        box=(tuple(module.BOX[0]), tuple(module.BOX[1])),
-        t_end=float(module.T_END),
-        levelset=module.phi,
-        velocity=module.w,
-        alpha=float(module.ALPHA),
-        solution=getattr(module, "u", None),
-        source=getattr(module, "f", None),
-        initial=getattr(module, "u0", None),
-        h0=float(getattr(module, "H0", 0.5)),
-        dt0=float(getattr(module, "DT0", 0.125)),
-        distance_limiter=getattr(module, "LIMITER", None),
+    new = _MOVED_TO_APP[name]
+    warnings.warn(
+        f"dolfinx_st.discretisation.convection_diffusion.{name} moved to "
+        f"dolfinx_st.app.cases.{new}; import it from there",
+        DeprecationWarning,
+        stacklevel=2,
     )
+    return getattr(cases, new)
 
 
 @dataclass
@@ -326,7 +204,8 @@ class SpaceTimeConvectionDiffusion:
 
     Args:
         mapping: Space-time mapping :math:`\Theta_h` (FE or smooth blending).
-        case: The :class:`ConvectionDiffusionCase`.
+        case: The problem data (:class:`ConvectionDiffusionData`, e.g. a
+            :class:`dolfinx_st.app.cases.Case`).
         degree: Spatial order :math:`k_s`.
         time_degree: Temporal order :math:`k_t`.
         gamma: Ghost-penalty :math:`\gamma_J` (default 0.05).
@@ -369,7 +248,7 @@ class SpaceTimeConvectionDiffusion:
     def __init__(
         self,
         mapping: SpaceTimeMapping,
-        case: ConvectionDiffusionCase,
+        case: ConvectionDiffusionData,
         degree: int,
         time_degree: int,
         *,

@@ -29,13 +29,12 @@ from dolfinx_st import (
     create_box_mesh,
     time_slabs,
 )
+from dolfinx_st.app.cases import ConvectionDiffusionCase, load_dg_case
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
     ITERATIVE_PETSC_OPTIONS,
     UFL,
-    ConvectionDiffusionCase,
     SpaceTimeConvectionDiffusion,
-    load_dg_case,
 )
 
 
