@@ -29,6 +29,7 @@ from mpi4py import MPI
 
 import numpy as np
 
+from dolfinx_st._parallel import OtherRankError, run_on_every_rank
 from dolfinx_st.app.cases import Case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.report import ProgressBar
@@ -61,7 +62,7 @@ LevelCallback = Callable[[dict[str, Any], dict[str, Any]], None]
 (``info["levels"]`` includes ``row``, EOCs updated)."""
 
 
-class StudyError(RuntimeError):
+class StudyError(OtherRankError):
     """An exception on some rank(s) of a study, raised on the other ranks too."""
 
 
@@ -69,38 +70,14 @@ def collective[T](comm: MPI.Comm, work: Callable[[], T], what: str, wait: float 
     """Run ``work()`` on every rank; if it raises on any rank, raise on every rank.
 
     The rank that failed re-raises its own exception; the others raise
-    :class:`StudyError` naming the failing ranks and their messages. The check runs on a
-    duplicate of ``comm``, so it never mixes with a collective call inside ``work``: if a
-    rank fails while the others wait in such a call (they never reach the check), the
-    failing rank re-raises after ``wait`` seconds, and the CLI ends the job with
-    ``MPI.Abort`` (:func:`dolfinx_st.app.cli.main`).
+    :class:`StudyError` naming the failing ranks and the first message
+    (:func:`dolfinx_st._parallel.run_on_every_rank`). The check runs on a duplicate of
+    ``comm``, so it never mixes with a collective call inside ``work``: if a rank fails
+    while the others wait in such a call (they never reach the check), the failing rank
+    re-raises after ``wait`` seconds, and the CLI ends the job with ``MPI.Abort``
+    (:func:`dolfinx_st.app.cli.main`).
     """
-    check = comm.Dup()
-    error: BaseException | None = None
-    value = None
-    try:
-        value = work()
-    except Exception as exc:  # re-raised below, on every rank
-        error = exc
-    flags = np.zeros(comm.size, dtype=np.int32)
-    request = check.Iallgather(np.array([error is not None], dtype=np.int32), flags)
-    if error is None:
-        request.Wait()
-    else:
-        deadline = time.monotonic() + wait
-        while not request.Test():
-            if time.monotonic() > deadline:
-                raise error  # the others are stuck elsewhere: the caller must abort
-            time.sleep(0.01)
-    messages = check.allgather(None if error is None else f"{type(error).__name__}: {error}")
-    check.Free()
-    if error is not None:
-        raise error
-    if flags.any():
-        failed = np.flatnonzero(flags)
-        ranks = ", ".join(str(rank) for rank in failed)
-        raise StudyError(f"{what} failed on rank(s) {ranks}: {messages[failed[0]]}")
-    return value  # type: ignore[return-value]
+    return run_on_every_rank(comm, work, what, wait=wait, error_type=StudyError)
 
 
 def resolve_limiter(requested: float | None, case_default: float | None) -> float | None:

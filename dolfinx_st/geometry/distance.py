@@ -26,6 +26,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st._newton import batched_newton
+from dolfinx_st._parallel import gather_failures
 
 __all__ = [
     "DistanceNewtonError",
@@ -228,6 +229,9 @@ def raise_on_failure(
 ) -> None:
     """Raise :class:`DistanceNewtonError` on every rank if any rank has a failed point.
 
+    The ranks agree with :func:`dolfinx_st._parallel.gather_failures`: the error counts the
+    failed points of all ranks and lists the first three of each rank (six at most).
+
     Args:
         comm: Communicator of the mesh.
         failed: Shape ``(T, nc, nn)``.
@@ -236,16 +240,14 @@ def raise_on_failure(
         ratio: :math:`|d G|/h`, shape ``(T, nc, nn)``.
     """
     local = int(failed.sum())
-    total = comm.allreduce(local, op=MPI.SUM)
-    if total == 0:
-        return
-    entries = []
-    for i, c, j in np.argwhere(failed)[:3]:
-        entries.append(
-            (int(global_cells[c]), int(j), int(i), float(residual[i, c, j]), float(ratio[i, c, j]))
-        )
-    gathered = comm.allgather(entries)
-    raise DistanceNewtonError([e for rank in gathered for e in rank][:6], total)
+    entries = [
+        (int(global_cells[c]), int(j), int(i), float(residual[i, c, j]), float(ratio[i, c, j]))
+        for i, c, j in np.argwhere(failed)[:3]
+    ]
+    failures = [f for _, f in gather_failures(comm, (local, entries) if local else None)]
+    if failures:
+        points = [e for _, rank_entries in failures for e in rank_entries]
+        raise DistanceNewtonError(points[:6], sum(count for count, _ in failures))
 
 
 def clamp_distances(

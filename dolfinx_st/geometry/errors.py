@@ -3,6 +3,7 @@ r"""Geometry measures: dist*, the ideal mapping Psi, and the distance of Theta_h
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 from mpi4py import MPI
 
@@ -11,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from dolfinx_st._newton import batched_newton
+from dolfinx_st._parallel import gather_failures
 from dolfinx_st._typing import SpaceTimeCallable
 from dolfinx_st.geometry.blending import FEBlending
 from dolfinx_st.geometry.levelset import evaluate_levelset
@@ -287,26 +289,26 @@ def _mapping_errors_local(
 def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
     """Run a local computation; if it raises on one rank, raise the same error on every rank.
 
-    Catches ``ValueError`` (non-finite level set values) and :class:`IdealDistanceError`
-    (failures summed over the ranks, the largest residual).
+    Catches ``ValueError`` (non-finite level set values: the first rank's message) and
+    :class:`IdealDistanceError` (failures summed over the ranks, the largest residual), and
+    decides with :func:`dolfinx_st._parallel.gather_failures`; a ``ValueError`` anywhere
+    comes first.
     """
     value: T | None = None
-    message: str | None = None
-    ideal: tuple[int, float, float] | None = None
+    failure: tuple[str, Any] | None = None
     try:
         value = compute()
     except ValueError as exc:
-        message = str(exc)
+        failure = ("message", str(exc))
     except IdealDistanceError as exc:
-        ideal = (exc.num_failed, exc.worst_residual, exc.t)
-    messages = [m for m in comm.allgather(message) if m is not None]
+        failure = ("ideal", (exc.num_failed, exc.worst_residual, exc.t))
+    failures = [f for _, f in gather_failures(comm, failure)]
+    messages = [payload for kind, payload in failures if kind == "message"]
     if messages:
         raise ValueError(messages[0])
-    failures = [f for f in comm.allgather(ideal) if f is not None]
-    if failures:
-        raise IdealDistanceError(
-            sum(f[0] for f in failures), max(f[1] for f in failures), failures[0][2]
-        )
+    ideal = [payload for kind, payload in failures if kind == "ideal"]
+    if ideal:
+        raise IdealDistanceError(sum(f[0] for f in ideal), max(f[1] for f in ideal), ideal[0][2])
     assert value is not None
     return value
 

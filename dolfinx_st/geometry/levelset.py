@@ -13,6 +13,7 @@ import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
+from dolfinx_st._parallel import raise_on_every_rank
 from dolfinx_st._typing import LevelSetInput, SpaceTimeCallable
 from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.slab import TimeSlab
@@ -77,14 +78,15 @@ def evaluate_levelset(
 
 
 def raise_if_any(comm: MPI.Comm | None, bad: bool, name: str, t: float) -> None:
-    """Raise the non-finite-value error on every rank of ``comm`` if ``bad`` on one of them."""
-    if comm is not None:
-        bad = bool(comm.allreduce(int(bad), op=MPI.MAX))
-    if bad:
-        raise ValueError(
-            f"{name}(x, t) returned NaN or inf at t={t}; check the callable for divisions "
-            "by zero or values outside its domain on the background mesh"
-        )
+    """Raise the non-finite-value error on every rank of ``comm`` if ``bad`` on one of them.
+
+    ``comm=None``: a local check (:func:`dolfinx_st._parallel.raise_on_every_rank`).
+    """
+    message = (
+        f"{name}(x, t) returned NaN or inf at t={t}; check the callable for divisions "
+        "by zero or values outside its domain on the background mesh"
+    )
+    raise_on_every_rank(comm, message if bad else None, lambda _rank, text: ValueError(text))
 
 
 class SpaceTimeLevelSet:
