@@ -20,7 +20,7 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, time_slabs
-from dolfinx_st.app.cases import load_dg_case
+from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.solve import case_mesh
 from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 
@@ -38,7 +38,7 @@ def main() -> None:
     parser.add_argument("--gmsh", action="store_true", help="our gmsh mesh instead")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
-    case = load_dg_case("circle_updown")
+    case = load_case("circle_updown")
     if args.gmsh:
         mesh = case_mesh(case, comm, args.level)
     else:

@@ -17,7 +17,7 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, create_box_mesh, time_slabs
-from dolfinx_st.app.cases import ConvectionDiffusionCase
+from dolfinx_st.app.cases import Case
 from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 
 
@@ -27,7 +27,7 @@ def main() -> None:
     parser.add_argument("--fixed", action="store_true")
     args = parser.parse_args()
     speed = 0.0 if args.fixed else 0.2
-    case = ConvectionDiffusionCase(
+    case = Case(
         name="front",
         gdim=2,
         box=((0.0, 0.0), (1.0, 1.0)),
@@ -38,6 +38,8 @@ def main() -> None:
         velocity=lambda x, t, m: (speed + m.zero(x), m.zero(x)),
         alpha=1.0,
         solution=lambda x, t, m: m.exp(2.0 * t) + m.zero(x),
+        h0=0.5,
+        dt0=0.125,
     )
     mesh = create_box_mesh(MPI.COMM_WORLD, *case.box, 0.25, kind="structured")
     previous = None

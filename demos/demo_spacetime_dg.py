@@ -79,7 +79,7 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st import FEBlending, SpaceTimeMapping, domain_triangles, time_slabs
-from dolfinx_st.app.cases import load_dg_case
+from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.solve import case_mesh, convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.io import MovingDomainWriter
@@ -92,7 +92,7 @@ if small:
     num_levels = min(num_levels, 2)
 levels = list(range(1, num_levels + 1))
 k = 2
-case = load_dg_case("circle_updown")
+case = load_case("circle_updown")
 # -
 
 # ## The form, as it stands in the library

@@ -31,13 +31,7 @@ from dolfinx_st._version import __version__, check_environment, check_jit_toolch
 check_environment()
 check_jit_toolchain()
 
-from dolfinx_st.app.cases import (
-    Case,
-    ConvectionDiffusionCase,
-    available_cases,
-    load_case,
-    load_dg_case,
-)
+from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.studies import geometry_study, projection_study
 from dolfinx_st.discretisation.assembly import PatchGhostPenalty, SpaceTimeLinearProblem
@@ -68,7 +62,6 @@ from dolfinx_st.io import MovingDomainWriter
 __all__ = [
     "BackgroundSpace",
     "Case",
-    "ConvectionDiffusionCase",
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
@@ -104,7 +97,6 @@ __all__ = [
     "ideal_distance",
     "interface_pieces",
     "load_case",
-    "load_dg_case",
     "mapping_errors",
     "mesh_size",
     "oswald_average",
@@ -114,3 +106,15 @@ __all__ = [
     "thread_pools",
     "time_slabs",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """The old names ``ConvectionDiffusionCase`` and ``load_dg_case``, with a warning.
+
+    They are :class:`Case` and :func:`load_case` now (issue 21).
+    """
+    if name in ("ConvectionDiffusionCase", "load_dg_case"):
+        from dolfinx_st.app.cases import moved_name
+
+        return moved_name(__name__, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

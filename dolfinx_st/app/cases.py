@@ -1,58 +1,70 @@
 r"""Test cases: moving domains given by a level set, built-in or read from a user file.
 
 A case describes :math:`\Omega(t) = \{x : \phi(x, t) < 0\}` inside a fixed box
-:math:`\tilde\Omega` for :math:`t \in [0, T]`, plus the mesh size :math:`h_0` and time
-step :math:`\Delta t_0` of refinement level 0 (level :math:`i` halves both), an optional
-exact gradient :math:`\nabla_x \phi` and an optional smooth function :math:`u(x, t)`
-(the target of the L2 projection).
+:math:`\tilde\Omega` for :math:`t \in [0, T]`, the mesh size :math:`h_0` and time step
+:math:`\Delta t_0` of refinement level 0 (level :math:`i` halves both), an optional exact
+gradient :math:`\nabla_x \phi`, an optional smooth function :math:`u(x, t)` (the target of
+the L2 projection, the exact solution of the convection–diffusion problem) and, for
+``dolfinx-st solve``, the convection–diffusion data: the velocity :math:`w`, the diffusion
+:math:`\alpha`, the source :math:`f` and the initial value :math:`u_0`. One :class:`Case`
+serves the three studies; each reads what it needs.
 
-All callables use the dolfinx convention: ``x`` has shape ``(3, n)`` (rows ``x, y, z``;
-2D cases read only the first two rows), ``t`` is a float in physical time.
+The case functions take ``(x, t, m)``: ``x`` of shape ``(3, n)`` (dolfinx's convention;
+rows ``x, y, z``, 2D cases read only the first two) or a UFL vector, ``t`` the physical
+time and ``m`` the math namespace (:data:`~dolfinx_st.discretisation.convection_diffusion.NUMPY`
+or :data:`~dolfinx_st.discretisation.convection_diffusion.UFL`: ``m.cos``, ``m.sin``,
+``m.exp``, ``m.sqrt``, ``m.pi``, ``m.zero``), so that one definition gives numpy values and
+exact UFL expressions (and their derivatives). A function of ``(x, t)`` alone is numpy only:
+enough for the geometry and projection studies. A case calls either kind as ``g(x, t)``
+(numpy) or ``g(x, t, m)`` (:class:`CaseFunction`). The initial value is ``u0(x, m)``.
 
 Built-in cases (see :func:`available_cases`):
 
 - ``"kite"``: the paper's example (section *Numerical examples*),
   :math:`\rho(t, y) = (1 - y^2) t`, :math:`r = \sqrt{(x - \rho)^2 + y^2}`,
   :math:`\phi = r - 1` on :math:`[-1.6, 2.1] \times [-1.6, 1.6]`, :math:`T = 0.5`,
-  :math:`h_0 = 0.9`, :math:`\Delta t_0 = T / 4`, :math:`u = \cos(\pi r) \sin(\pi t)`.
+  :math:`h_0 = 0.9`, :math:`\Delta t_0 = T / 4`, :math:`u = \cos(\pi r) \sin(\pi t)`,
+  :math:`w = (1 - y^2, 0)`, :math:`\alpha = 1`.
 - ``"sphere3d"``: its 3D analogue, :math:`\rho = \tfrac12 (1 - y^2 - z^2) t`,
   :math:`r = \sqrt{(x - \rho)^2 + y^2 + z^2}`, :math:`\phi = r - 0.7` on
   :math:`[-1, 1.4] \times [-1, 1]^2`, :math:`T = 0.5`, :math:`h_0 = 0.5`,
-  :math:`\Delta t_0 = 0.125`, :math:`u = \cos(\pi r / 0.7) \sin(\pi t)`.
+  :math:`\Delta t_0 = 0.125`, :math:`u = \cos(\pi r / 0.7) \sin(\pi t)`,
+  :math:`w = (\tfrac12 (1 - y^2 - z^2), 0, 0)`, :math:`\alpha = 1`.
+- ``"circle_updown"``: ngsxfem's space-time DG demo, a disc of radius 0.5 moving up and
+  down, :math:`\rho = \sin(2\pi t)/\pi`, :math:`r = \sqrt{x^2 + (y - \rho)^2}`,
+  :math:`\phi = r - 0.5` on :math:`[-0.6, 0.6] \times [-1, 1]`, :math:`T = 0.5`,
+  :math:`h_0 = \Delta t_0 = 0.5` (level :math:`i`: the level-0 mesh refined :math:`i`
+  times), :math:`u = \cos(\pi r / 0.5) \sin(\pi t)`, :math:`w = (0, 2\cos(2\pi t))`,
+  :math:`\alpha = 1`, distance limiter :math:`\alpha_0 = 0.5`.
 
-A case file is a Python file that defines ``GDIM``, ``BOX``, ``T_END`` and
-``phi(x, t)``, and optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
-:math:`\alpha_0`), ``grad_phi(x, t)`` and ``u(x, t)``;
-load it with :func:`load_case`.
+A case file is a Python file that defines ``GDIM``, ``BOX``, ``T_END`` and ``phi(x, t)``
+(or ``phi(x, t, m)``), and optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance
+limiter :math:`\alpha_0`), ``grad_phi(x, t)``, ``u(x, t)`` (or ``u(x, t, m)``) and, for
+``dolfinx-st solve``, ``w(x, t, m)`` with ``ALPHA``, ``f(x, t, m)`` and ``u0(x, m)``; load it
+with :func:`load_case`.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import math
 import os
 import sys
 import uuid
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st._typing import SpaceTimeCallable
-from dolfinx_st.discretisation.convection_diffusion import NUMPY, CaseFunction
+from dolfinx_st.app.meshes import check_box
+from dolfinx_st.discretisation.convection_diffusion import NUMPY
 
-__all__ = [
-    "Case",
-    "ConvectionDiffusionCase",
-    "available_cases",
-    "available_dg_cases",
-    "load_case",
-    "load_dg_case",
-]
+__all__ = ["Case", "CaseFunction", "available_cases", "load_case"]
 
 
 def _is_real(value: object) -> bool:
@@ -61,65 +73,150 @@ def _is_real(value: object) -> bool:
     )
 
 
+def _takes_namespace(function: Callable[..., Any]) -> bool:
+    """Whether ``function`` takes a third positional argument (the namespace ``m``)."""
+    try:
+        parameters = inspect.signature(function).parameters.values()
+    except (TypeError, ValueError):  # some builtins have no signature
+        return False
+    kinds = [p.kind for p in parameters]
+    positional = (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    return inspect.Parameter.VAR_POSITIONAL in kinds or sum(k in positional for k in kinds) >= 3
+
+
+class CaseFunction:
+    r"""A case function :math:`g(x, t)`, callable as ``g(x, t)`` (numpy) and ``g(x, t, m)``.
+
+    Wraps the user's function: one of ``(x, t, m)`` gets ``m`` (:data:`NUMPY` when it is
+    not given); one of ``(x, t)`` is numpy only (``m`` other than numpy is a TypeError).
+
+    Attributes:
+        function: The user's function.
+        name: Its name in messages (e.g. ``"phi"``).
+        takes_namespace: Whether ``function`` takes ``m``.
+    """
+
+    __slots__ = ("function", "name", "takes_namespace")
+
+    def __init__(self, function: Callable[..., Any], name: str):
+        """Wrap ``function`` (see the class docstring)."""
+        self.function = function
+        self.name = name
+        self.takes_namespace = _takes_namespace(function)
+
+    def __call__(self, x: Any, t: Any, m: Any = None) -> Any:
+        """:math:`g(x, t)`: shape ``(n,)`` (``(gdim, n)`` for a gradient) for ``x`` ``(3, n)``."""
+        if self.takes_namespace:
+            return self.function(x, t, NUMPY if m is None else m)
+        if m is not None and m is not NUMPY:
+            raise TypeError(
+                f"{self.name}(x, t) is given for numpy only; the convection-diffusion solver "
+                f"needs {self.name}(x, t, m), written in the math namespace m (m.sqrt, m.cos, "
+                "m.pi, ...)"
+            )
+        return self.function(x, t)
+
+    def __eq__(self, other: object) -> bool:
+        """Equal when they wrap the same function."""
+        return isinstance(other, CaseFunction) and other.function is self.function
+
+    def __hash__(self) -> int:
+        """The hash of the wrapped function."""
+        return hash(self.function)
+
+
 @dataclass(frozen=True, kw_only=True)
 class Case:
     r"""A moving-domain test case :math:`\Omega(t) = \{\phi(\cdot, t) < 0\}`.
 
     Attributes:
         name: Case name (a built-in name, or the stem of the case file).
-        gdim: Space dimension, 2 or 3.
+        gdim: Space dimension :math:`d`, 2 or 3.
         box: ``(lower, upper)`` corners of the background box :math:`\tilde\Omega`,
             each a tuple of ``gdim`` floats.
         t_end: Final time :math:`T > 0`; the time interval is :math:`[0, T]`.
-        levelset: :math:`\phi(x, t)`; ``x`` of shape ``(3, n)``, ``t`` physical time;
-            returns shape ``(n,)``.
-        levelset_gradient: Exact spatial gradient :math:`\nabla_x \phi(x, t)`, returns
-            shape ``(gdim, n)``; ``None`` if not known (finite differences are used).
-        solution: Smooth :math:`u(x, t)` (returns ``(n,)``) for the L2 projection test,
-            or ``None``.
+        levelset: :math:`\phi(x, t)`: shape ``(n,)`` for ``x`` of shape ``(3, n)``.
+        levelset_gradient: Exact spatial gradient :math:`\nabla_x \phi(x, t)`, shape
+            ``(gdim, n)`` (numpy); ``None`` if not known (finite differences are used).
+        solution: Smooth :math:`u(x, t)`, shape ``(n,)``: the target of the L2
+            projection, the exact solution of the convection–diffusion problem; or None.
         h0: Mesh size :math:`h_0` of level 0.
         dt0: Time step :math:`\Delta t_0` of level 0.
         distance_limiter: The case's own :math:`\alpha_0` of the distance limiter
             :math:`|d_{h,i} G_{h,i}| \le \alpha_0 h_T` (``def_dhi``), used by the studies
             and the CLI unless the user passes one; None: no limiter.
+        velocity: Convection–diffusion only: :math:`w(x, t, m)`, ``gdim`` components with
+            :math:`w \cdot n = V_n` on :math:`\partial\Omega(t)`; None: not a
+            convection–diffusion case.
+        alpha: Diffusion :math:`\alpha > 0` (with ``velocity``).
+        source: :math:`f(x, t, m)`; None: derived from ``solution`` with UFL.
+        initial: :math:`u_0(x, m)`; None: ``solution`` at :math:`t = 0`.
+        refine: True: the convection–diffusion mesh of level :math:`i` is the level-0 mesh
+            refined :math:`i` times (uniformly), as ngsxfem's demo does; False: a new mesh
+            of size :math:`h_0 2^{-i}` (the geometry and projection studies always are).
     """
 
     name: str
     gdim: int
     box: tuple[tuple[float, ...], tuple[float, ...]]
     t_end: float
-    levelset: SpaceTimeCallable
-    levelset_gradient: SpaceTimeCallable | None = None
-    solution: SpaceTimeCallable | None = None
+    levelset: Callable[..., Any]
+    levelset_gradient: Callable[..., Any] | None = None
+    solution: Callable[..., Any] | None = None
     h0: float
     dt0: float
     distance_limiter: float | None = None
+    velocity: Callable[..., Any] | None = None
+    alpha: float | None = None
+    source: Callable[..., Any] | None = None
+    initial: Callable[..., Any] | None = None
+    refine: bool = False
 
     def __post_init__(self) -> None:
-        """Validate the fields and normalise ``box`` to tuples of floats."""
+        """Validate the fields, normalise ``box`` to tuples of floats, wrap the functions."""
         if not isinstance(self.name, str) or not self.name:
             raise TypeError(f"Case name must be a non-empty str; got {self.name!r}.")
         if isinstance(self.gdim, (bool, np.bool_)) or self.gdim not in (2, 3):
             raise ValueError(f"Case {self.name!r}: gdim must be 2 or 3; got {self.gdim!r}.")
         object.__setattr__(self, "gdim", int(self.gdim))
-        object.__setattr__(self, "box", _validate_box(self.box, self.gdim, self.name))
+        object.__setattr__(self, "box", _case_box(self.box, self.gdim, self.name))
         for field, value in (("t_end", self.t_end), ("h0", self.h0), ("dt0", self.dt0)):
-            if not _is_real(value) or not (math.isfinite(value) and value > 0):
-                raise ValueError(
-                    f"Case {self.name!r}: {field} must be a finite positive number; got {value!r}."
-                )
-            object.__setattr__(self, field, float(value))
+            object.__setattr__(self, field, _positive(value, f"Case {self.name!r}: {field}"))
         object.__setattr__(
             self, "distance_limiter", check_limiter(self.distance_limiter, self.name)
         )
         if not callable(self.levelset):
             raise TypeError(f"Case {self.name!r}: levelset must be callable phi(x, t).")
-        for field, value in (
-            ("levelset_gradient", self.levelset_gradient),
-            ("solution", self.solution),
+        for field, symbol in (
+            ("levelset", "phi"),
+            ("levelset_gradient", "grad_phi"),
+            ("solution", "u"),
+            ("velocity", "w"),
+            ("source", "f"),
         ):
+            value = getattr(self, field)
             if value is not None and not callable(value):
                 raise TypeError(f"Case {self.name!r}: {field} must be callable or None.")
+            if value is not None and not isinstance(value, CaseFunction):
+                object.__setattr__(self, field, CaseFunction(value, symbol))
+        if self.initial is not None and not callable(self.initial):
+            raise TypeError(f"Case {self.name!r}: initial must be callable u0(x, m) or None.")
+        if self.velocity is not None:
+            self._check_convection_diffusion()
+
+    def _check_convection_diffusion(self) -> None:
+        """``alpha > 0``, and the data that define :math:`u_h`: ``u`` or ``f`` and ``u0``."""
+        if self.alpha is None or not (_is_real(self.alpha) and self.alpha > 0):
+            raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
+        object.__setattr__(self, "alpha", float(self.alpha))
+        if self.solution is None and self.source is None:
+            raise ValueError(f"case {self.name!r} needs a solution u or a source f")
+        if self.solution is None and self.initial is None:
+            raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
+
+    def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
+        r""":math:`\phi(x, t)` in numpy, ``x`` of shape ``(3, n)``, broadcast to ``(n,)``."""
+        return np.asarray(self.levelset(x, t, NUMPY), dtype=np.float64) + 0.0 * x[0]
 
     def mesh_size(self, level: int) -> float:
         r"""Mesh size :math:`h_i = h_0 \, 2^{-i}` of refinement level ``i = level``."""
@@ -129,13 +226,23 @@ class Case:
         r"""Time step :math:`\Delta t_i = \Delta t_0 \, 2^{-i}` of level ``i = level``."""
         return self.dt0 * 2.0 ** -_check_level(level)
 
-    def num_slabs(self, level: int) -> int:
-        r"""Number of time slabs :math:`N_i = T / \Delta t_i` of level ``i = level``.
+    def num_slabs(self, level: int, *, exact: bool = True) -> int:
+        r"""Number of time slabs :math:`N_i` of :math:`[0, T]` at level ``i = level``.
+
+        Args:
+            level: The level :math:`i \ge 0`.
+            exact: True: :math:`N_i = T / \Delta t_i`, which must be an integer (the
+                geometry and projection studies); False: the fewest slabs of length
+                :math:`\le \Delta t_i` (the convection–diffusion study: any
+                :math:`\Delta t_0`, slabs of length :math:`T / N_i`).
 
         Raises:
-            ValueError: If :math:`T / \Delta t_i` is not an integer (to 1e-9 relative).
+            ValueError: ``exact`` and :math:`T / \Delta t_i` is not an integer (to 1e-9
+                relative).
         """
         ratio = self.t_end / self.time_step(level)
+        if not exact:
+            return max(1, math.ceil(ratio - 1e-12))
         n = round(ratio)
         if n < 1 or abs(ratio - n) > 1e-9 * ratio:
             raise ValueError(
@@ -144,6 +251,13 @@ class Case:
                 "for an integer m."
             )
         return int(n)
+
+
+def _positive(value: Any, what: str) -> float:
+    """``float(value)`` of a finite number > 0, else ValueError naming ``what``."""
+    if not _is_real(value) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{what} must be a finite positive number; got {value!r}.")
+    return float(value)
 
 
 def check_limiter(value: Any, name: str) -> float | None:
@@ -166,8 +280,8 @@ def _check_level(level: int) -> int:
     return int(level)
 
 
-def _validate_box(box: Any, gdim: int, name: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Check that ``box`` is ``(lower, upper)`` with ``gdim`` finite floats, upper > lower."""
+def _case_box(box: Any, gdim: int, name: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``box`` as ``(lower, upper)`` tuples of ``gdim`` floats (:func:`check_box`)."""
     hint = f"BOX must be a pair (lower, upper) of {gdim}-tuples, e.g. " + (
         "((-1.0, -1.0), (1.0, 1.0))" if gdim == 2 else "((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))"
     )
@@ -180,14 +294,11 @@ def _validate_box(box: Any, gdim: int, name: str) -> tuple[tuple[float, ...], tu
             f"Case {name!r}: box has shape {arr.shape}, expected (2, {gdim}) for "
             f"gdim = {gdim}. {hint}."
         )
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"Case {name!r}: box corners must be finite; got {box!r}.")
-    if not np.all(arr[1] > arr[0]):
-        raise ValueError(
-            f"Case {name!r}: box needs upper > lower in every direction; got "
-            f"lower={arr[0].tolist()}, upper={arr[1].tolist()}."
-        )
-    return tuple(float(v) for v in arr[0]), tuple(float(v) for v in arr[1])
+    try:
+        lower, upper = check_box(arr[0], arr[1])
+    except ValueError as err:
+        raise ValueError(f"Case {name!r}: {err}") from err
+    return tuple(float(v) for v in lower), tuple(float(v) for v in upper)
 
 
 def _safe_inverse(r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -200,27 +311,30 @@ def _safe_inverse(r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
 # --- kite (the paper's example) -------------------------------------------------------
 
 
-def _kite_r(x: npt.NDArray[np.float64], t: float) -> tuple[npt.NDArray[np.float64], ...]:
+def _kite_r(x: Any, t: Any, m: Any) -> tuple[Any, Any]:
+    r""":math:`(x - \rho, r)` of the kite, :math:`\rho = (1 - y^2) t`."""
     rho = (1.0 - x[1] ** 2) * t
     xr = x[0] - rho
-    return xr, np.sqrt(xr**2 + x[1] ** 2)
+    return xr, m.sqrt(xr**2 + x[1] ** 2)
 
 
-def _kite_phi(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    _, r = _kite_r(x, t)
-    return r - 1.0
+def _kite_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return _kite_r(x, t, m)[1] - 1.0
 
 
 def _kite_grad(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    xr, r = _kite_r(x, t)
+    xr, r = _kite_r(x, t, NUMPY)
     inv = _safe_inverse(r)
     # d rho / dy = -2 y t, so d r / dy = (xr * 2 y t + y) / r.
     return np.vstack((xr * inv, (xr * 2.0 * x[1] * t + x[1]) * inv))
 
 
-def _kite_u(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    _, r = _kite_r(x, t)
-    return np.cos(np.pi * r) * np.sin(np.pi * t)
+def _kite_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return m.cos(m.pi * _kite_r(x, t, m)[1]) * m.sin(m.pi * t)
+
+
+def _kite_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
+    return (1.0 - x[1] ** 2, m.zero(x))
 
 
 # --- sphere3d (3D analogue) -----------------------------------------------------------
@@ -228,52 +342,99 @@ def _kite_u(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
 _SPHERE_RADIUS = 0.7
 
 
-def _sphere_r(x: npt.NDArray[np.float64], t: float) -> tuple[npt.NDArray[np.float64], ...]:
+def _sphere_r(x: Any, t: Any, m: Any) -> tuple[Any, Any]:
+    r""":math:`(x - \rho, r)` of sphere3d, :math:`\rho = \frac12 (1 - y^2 - z^2) t`."""
     rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
     xr = x[0] - rho
-    return xr, np.sqrt(xr**2 + x[1] ** 2 + x[2] ** 2)
+    return xr, m.sqrt(xr**2 + x[1] ** 2 + x[2] ** 2)
 
 
-def _sphere_phi(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    _, r = _sphere_r(x, t)
-    return r - _SPHERE_RADIUS
+def _sphere_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return _sphere_r(x, t, m)[1] - _SPHERE_RADIUS
 
 
 def _sphere_grad(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    xr, r = _sphere_r(x, t)
+    xr, r = _sphere_r(x, t, NUMPY)
     inv = _safe_inverse(r)
     # d rho / dy = -y t, d rho / dz = -z t.
     return np.vstack((xr * inv, (xr * x[1] * t + x[1]) * inv, (xr * x[2] * t + x[2]) * inv))
 
 
-def _sphere_u(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    _, r = _sphere_r(x, t)
-    return np.cos(np.pi * r / _SPHERE_RADIUS) * np.sin(np.pi * t)
+def _sphere_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return m.cos(m.pi * _sphere_r(x, t, m)[1] / _SPHERE_RADIUS) * m.sin(m.pi * t)
+
+
+def _sphere_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
+    return (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x))
+
+
+# --- circle_updown (ngsxfem's space-time DG demo) -------------------------------------
+
+_UPDOWN_RADIUS = 0.5
+
+
+def _updown_r(x: Any, t: Any, m: Any) -> Any:
+    r""":math:`r = \sqrt{x^2 + (y - \rho)^2}`, :math:`\rho = \sin(2\pi t) / \pi`."""
+    rho = m.sin(2.0 * m.pi * t) / m.pi
+    return m.sqrt(x[0] ** 2 + (x[1] - rho) ** 2)
+
+
+def _updown_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return _updown_r(x, t, m) - _UPDOWN_RADIUS
+
+
+def _updown_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
+    return m.cos(m.pi * _updown_r(x, t, m) / _UPDOWN_RADIUS) * m.sin(m.pi * t)
+
+
+def _updown_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
+    return (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x))
 
 
 _BUILTIN_CASES: dict[str, Case] = {
-    "kite": Case(
-        name="kite",
-        gdim=2,
-        box=((-1.6, -1.6), (2.1, 1.6)),
-        t_end=0.5,
-        levelset=_kite_phi,
-        levelset_gradient=_kite_grad,
-        solution=_kite_u,
-        h0=0.9,
-        dt0=0.125,
-    ),
-    "sphere3d": Case(
-        name="sphere3d",
-        gdim=3,
-        box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
-        t_end=0.5,
-        levelset=_sphere_phi,
-        levelset_gradient=_sphere_grad,
-        solution=_sphere_u,
-        h0=0.5,
-        dt0=0.125,
-    ),
+    case.name: case
+    for case in (
+        Case(
+            name="kite",
+            gdim=2,
+            box=((-1.6, -1.6), (2.1, 1.6)),
+            t_end=0.5,
+            levelset=_kite_phi,
+            levelset_gradient=_kite_grad,
+            solution=_kite_u,
+            h0=0.9,
+            dt0=0.125,
+            velocity=_kite_w,
+            alpha=1.0,
+        ),
+        Case(
+            name="sphere3d",
+            gdim=3,
+            box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
+            t_end=0.5,
+            levelset=_sphere_phi,
+            levelset_gradient=_sphere_grad,
+            solution=_sphere_u,
+            h0=0.5,
+            dt0=0.125,
+            velocity=_sphere_w,
+            alpha=1.0,
+        ),
+        Case(
+            name="circle_updown",
+            gdim=2,
+            box=((-0.6, -1.0), (0.6, 1.0)),
+            t_end=0.5,
+            levelset=_updown_phi,
+            solution=_updown_u,
+            h0=0.5,
+            dt0=0.5,
+            distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
+            velocity=_updown_w,
+            alpha=1.0,
+            refine=True,
+        ),
+    )
 }
 
 _REQUIRED = {
@@ -288,7 +449,7 @@ def available_cases() -> list[str]:
     """Names of the built-in cases, sorted.
 
     Returns:
-        E.g. ``["kite", "sphere3d"]``.
+        ``["circle_updown", "kite", "sphere3d"]``.
     """
     return sorted(_BUILTIN_CASES)
 
@@ -301,12 +462,16 @@ def load_case(name_or_path: str | os.PathLike[str]) -> Case:
     - ``GDIM``: 2 or 3;
     - ``BOX``: ``(lower, upper)``, two ``GDIM``-tuples, ``upper > lower``;
     - ``T_END``: the final time, ``> 0``;
-    - ``phi(x, t)``: the level set, ``x`` of shape ``(3, n)``, returns ``(n,)``;
+    - ``phi(x, t)`` or ``phi(x, t, m)``: the level set, ``x`` of shape ``(3, n)``, returns
+      ``(n,)``;
 
-    and optionally ``H0`` (default: 0.25 times the shortest box edge), ``DT0``
-    (default ``T_END / 4``), ``LIMITER`` (the distance limiter :math:`\alpha_0` the
-    studies use by default; default None), ``grad_phi(x, t)`` (returns ``(GDIM, n)``) and
-    ``u(x, t)``. The file is executed as a module (it may import numpy etc.).
+    and optionally ``H0``, ``DT0``, ``LIMITER`` (the distance limiter :math:`\alpha_0` the
+    studies use by default; default None), ``grad_phi(x, t)`` (returns ``(GDIM, n)``),
+    ``u(x, t)`` or ``u(x, t, m)``, and for the convection–diffusion study ``w(x, t, m)``
+    (``GDIM`` components) with ``ALPHA``, ``f(x, t, m)`` and ``u0(x, m)``. ``H0`` defaults
+    to 0.25 times the shortest box edge and ``DT0`` to ``T_END / 4``, but 0.5 and 0.125 in
+    a file that defines ``w`` (the defaults of the former DG case files). The file is
+    executed as a module (it may import numpy etc.).
 
     Args:
         name_or_path: A name from :func:`available_cases`, or a path to a ``.py`` file.
@@ -371,11 +536,17 @@ def _case_from_module(module: Any, path: Path) -> Case:
             f"Case file {str(path)!r}: T_END must be a finite number > 0; got {t_end!r}."
         )
     try:
-        box = _validate_box(module.BOX, int(gdim), path.stem)
+        box = _case_box(module.BOX, int(gdim), path.stem)
     except ValueError as err:
         raise ValueError(f"Case file {str(path)!r}: {err}") from err
-    h0 = getattr(module, "H0", 0.25 * min(u - lo for lo, u in zip(*box, strict=True)))
-    dt0 = getattr(module, "DT0", float(t_end) / 4.0)
+    velocity = getattr(module, "w", None)
+    if velocity is not None and not hasattr(module, "ALPHA"):
+        raise ValueError(f"Case file {str(path)!r} defines w but not the diffusion ALPHA.")
+    if velocity is None:
+        h0 = 0.25 * min(u - lo for lo, u in zip(*box, strict=True))
+        dt0 = float(t_end) / 4.0
+    else:  # the defaults of the former convection-diffusion case files
+        h0, dt0 = 0.5, 0.125
     try:
         return Case(
             name=path.stem,
@@ -385,193 +556,51 @@ def _case_from_module(module: Any, path: Path) -> Case:
             levelset=module.phi,
             levelset_gradient=getattr(module, "grad_phi", None),
             solution=getattr(module, "u", None),
-            h0=h0,
-            dt0=dt0,
+            h0=getattr(module, "H0", h0),
+            dt0=getattr(module, "DT0", dt0),
             distance_limiter=getattr(module, "LIMITER", None),
+            velocity=velocity,
+            alpha=getattr(module, "ALPHA", None),
+            source=getattr(module, "f", None),
+            initial=getattr(module, "u0", None),
         )
     except (TypeError, ValueError) as err:
         raise ValueError(f"Case file {str(path)!r}: {err}") from err
 
 
-# --- convection-diffusion cases (``dolfinx-st solve``) --------------------------------
+# --- names of the former convection-diffusion case type (issue 21) --------------------
 
 
-@dataclass(frozen=True, kw_only=True)
-class ConvectionDiffusionCase:
-    r"""A convection–diffusion problem on :math:`\Omega(t) = \{\phi(\cdot, t) < 0\}`.
-
-    The functions take ``(x, t, m)``: ``x`` indexable by component (``x[0]``, ``x[1]``, ...),
-    ``t`` the time and ``m`` the namespace :data:`NUMPY` or :data:`UFL`, so that one
-    definition gives numpy values and exact UFL expressions (and derivatives).
-
-    Attributes:
-        name: Case name.
-        gdim: 2 or 3.
-        box: Background box ``(lower, upper)``.
-        t_end: Final time :math:`T`.
-        levelset: :math:`\phi(x, t, m)`.
-        velocity: :math:`w(x, t, m)` as a sequence of ``gdim`` components.
-        alpha: Diffusion :math:`\alpha > 0`.
-        solution: Exact :math:`u(x, t, m)` (for errors; default source and initial value).
-        source: :math:`f(x, t, m)`; None: derived from ``solution`` with UFL.
-        initial: :math:`u_0(x, m)`; None: ``solution`` at :math:`t = 0`.
-        h0: Mesh size of level 0; level :math:`i` has :math:`h_0 2^{-i}`.
-        dt0: Time step of level 0; level :math:`i` has :math:`\Delta t_0 2^{-i}`.
-        refine: True: the mesh of level :math:`i` is the level-0 mesh refined :math:`i`
-            times (uniformly), as ngsxfem's demo does; False: a new mesh of size
-            :math:`h_0 2^{-i}`.
-        distance_limiter: The case's own :math:`\alpha_0` of the mapping's distance limiter
-            :math:`|d_{h,i}G_{h,i}| \le \alpha_0 h_T`, used by the study and the CLI unless
-            the user passes one (circle_updown: 0.5, ngsxfem's demo threshold); None: none.
-    """
-
-    name: str
-    gdim: int
-    box: tuple[tuple[float, ...], tuple[float, ...]]
-    t_end: float
-    levelset: CaseFunction
-    velocity: CaseFunction
-    alpha: float
-    solution: CaseFunction | None = None
-    source: CaseFunction | None = None
-    initial: Callable[[Any, SimpleNamespace], Any] | None = None
-    h0: float = 0.5
-    dt0: float = 0.125
-    refine: bool = False
-    distance_limiter: float | None = None
-
-    def __post_init__(self) -> None:
-        """Check the data: one of ``solution``/``source`` and a positive ``alpha``."""
-        if not self.alpha > 0:
-            raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
-        if self.solution is None and self.source is None:
-            raise ValueError(f"case {self.name!r} needs a solution u or a source f")
-        if self.solution is None and self.initial is None:
-            raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
-        if not self.t_end > 0:
-            raise ValueError(f"case {self.name!r}: T_END must be > 0, got {self.t_end}")
-        if self.distance_limiter is not None and not (
-            math.isfinite(self.distance_limiter) and self.distance_limiter > 0
-        ):
-            raise ValueError(
-                f"case {self.name!r}: LIMITER (alpha_0) must be > 0 or None, got "
-                f"{self.distance_limiter}"
-            )
-
-    def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-        """The level set as a dolfinx-style callable ``phi(x, t)``, ``x`` of shape (3, n)."""
-        return np.asarray(self.levelset(x, t, NUMPY), dtype=np.float64) + 0.0 * x[0]
-
-    def mesh_size(self, level: int) -> float:
-        """:math:`h_0 2^{-i}`."""
-        return self.h0 * 2.0**-level
-
-    def num_slabs(self, level: int) -> int:
-        r"""Slabs of :math:`[0, T]` at level ``i`` (:math:`\Delta t \le \Delta t_0 2^{-i}`)."""
-        return max(1, math.ceil(self.t_end / (self.dt0 * 2.0**-level) - 1e-12))
+def _convection_diffusion_case(**fields: Any) -> Case:
+    """A :class:`Case` with the defaults of the former ``ConvectionDiffusionCase``."""
+    fields.setdefault("h0", 0.5)
+    fields.setdefault("dt0", 0.125)
+    return Case(**fields)
 
 
-def _dg_kite_r(x, t, m):
-    rho = (1.0 - x[1] ** 2) * t
-    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2)
-
-
-def _updown_rho(t, m):
-    return m.sin(2.0 * m.pi * t) / m.pi
-
-
-def _updown_r(x, t, m):
-    return m.sqrt(x[0] ** 2 + (x[1] - _updown_rho(t, m)) ** 2)
-
-
-def _dg_sphere_r(x, t, m):
-    rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
-    return m.sqrt((x[0] - rho) ** 2 + x[1] ** 2 + x[2] ** 2)
-
-
-_DG_CASES: dict[str, ConvectionDiffusionCase] = {
-    "kite": ConvectionDiffusionCase(
-        name="kite",
-        gdim=2,
-        box=((-1.6, -1.6), (2.1, 1.6)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _dg_kite_r(x, t, m) - 1.0,
-        velocity=lambda x, t, m: (1.0 - x[1] ** 2, m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _dg_kite_r(x, t, m)) * m.sin(m.pi * t),
-        h0=0.9,
-        dt0=0.125,
-    ),
-    "circle_updown": ConvectionDiffusionCase(
-        name="circle_updown",
-        gdim=2,
-        box=((-0.6, -1.0), (0.6, 1.0)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _updown_r(x, t, m) - 0.5,
-        velocity=lambda x, t, m: (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _updown_r(x, t, m) / 0.5) * m.sin(m.pi * t),
-        h0=0.5,
-        dt0=0.5,
-        refine=True,
-        distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
-    ),
-    "sphere3d": ConvectionDiffusionCase(
-        name="sphere3d",
-        gdim=3,
-        box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
-        t_end=0.5,
-        levelset=lambda x, t, m: _dg_sphere_r(x, t, m) - 0.7,
-        velocity=lambda x, t, m: (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x)),
-        alpha=1.0,
-        solution=lambda x, t, m: m.cos(m.pi * _dg_sphere_r(x, t, m) / 0.7) * m.sin(m.pi * t),
-        h0=0.5,
-        dt0=0.125,
-    ),
+MOVED_NAMES: dict[str, tuple[str, Any]] = {
+    "ConvectionDiffusionCase": ("Case", _convection_diffusion_case),
+    "available_dg_cases": ("available_cases", available_cases),
+    "load_dg_case": ("load_case", load_case),
 }
+"""Old name -> (its new name here, the object the old name gives): the old names stay
+importable from here, :mod:`dolfinx_st` and
+:mod:`dolfinx_st.discretisation.convection_diffusion` with a DeprecationWarning."""
 
 
-def available_dg_cases() -> list[str]:
-    """Names of the built-in convection–diffusion cases."""
-    return sorted(_DG_CASES)
-
-
-def load_dg_case(name_or_path: str) -> ConvectionDiffusionCase:
-    r"""A built-in case by name, or a case file.
-
-    A case file defines ``GDIM``, ``BOX``, ``T_END``, ``phi(x, t, m)``, ``w(x, t, m)``
-    (``gdim`` components), ``ALPHA`` and ``u(x, t, m)`` and/or ``f(x, t, m)`` and
-    ``u0(x, m)``, optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance limiter
-    :math:`\alpha_0`); ``m`` is the math namespace (``m.cos``,
-    ``m.sin``, ``m.exp``, ``m.sqrt``, ``m.pi``), so the same function gives numpy values
-    and UFL expressions (from which ``f`` is derived when it is not given).
-    """
-    if name_or_path in _DG_CASES:
-        return _DG_CASES[name_or_path]
-    path = Path(name_or_path)
-    if not path.is_file():
-        raise ValueError(
-            f"unknown case {name_or_path!r}: use one of {available_dg_cases()} or a case file"
-        )
-    spec = importlib.util.spec_from_file_location(f"dolfinx_st_dg_case_{path.stem}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    missing = [n for n in ("GDIM", "BOX", "T_END", "phi", "w", "ALPHA") if not hasattr(module, n)]
-    if missing:
-        raise ValueError(f"case file {path} lacks {missing}")
-    return ConvectionDiffusionCase(
-        name=path.stem,
-        gdim=int(module.GDIM),
-        box=(tuple(module.BOX[0]), tuple(module.BOX[1])),
-        t_end=float(module.T_END),
-        levelset=module.phi,
-        velocity=module.w,
-        alpha=float(module.ALPHA),
-        solution=getattr(module, "u", None),
-        source=getattr(module, "f", None),
-        initial=getattr(module, "u0", None),
-        h0=float(getattr(module, "H0", 0.5)),
-        dt0=float(getattr(module, "DT0", 0.125)),
-        distance_limiter=getattr(module, "LIMITER", None),
+def moved_name(module: str, name: str, stacklevel: int = 3) -> Any:
+    """The object of an old name of :data:`MOVED_NAMES`, after a DeprecationWarning."""
+    new, value = MOVED_NAMES[name]
+    warnings.warn(
+        f"{module}.{name} is deprecated: use dolfinx_st.app.cases.{new}",
+        DeprecationWarning,
+        stacklevel=stacklevel,
     )
+    return value
+
+
+def __getattr__(name: str) -> Any:
+    """The old names of :data:`MOVED_NAMES`, with a DeprecationWarning."""
+    if name in MOVED_NAMES:
+        return moved_name(__name__, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -130,12 +130,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
     """``dolfinx-st solve``: the convection-diffusion study, a row per level as it ends."""
-    from dolfinx_st.app.cases import load_dg_case
     from dolfinx_st.app.report import solve_header, solve_row
     from dolfinx_st.app.solve import convection_diffusion_study
     from dolfinx_st.discretisation.convection_diffusion import ITERATIVE_PETSC_OPTIONS
 
-    case = load_dg_case(args.case)
+    case = load_case(args.case)
     blending = make_blending(args.blending, args.wb, args.s)
     options = dict(ITERATIVE_PETSC_OPTIONS) if args.iterative else None
     printed = False

@@ -23,16 +23,29 @@ import numpy.typing as npt
 # check_simplex_affine lives in the core (dolfinx_st.geometry.space); importable from here
 from dolfinx_st.geometry.space import check_simplex_affine
 
-__all__ = ["check_simplex_affine", "create_box_mesh", "mesh_size"]
+__all__ = ["check_box", "check_simplex_affine", "create_box_mesh", "mesh_size"]
 
 # Fixed gmsh seed so that the unstructured meshes are reproducible.
 _GMSH_RANDOM_SEED = 1
 
 
-def _validate_box(
-    lower: Sequence[float] | npt.ArrayLike, upper: Sequence[float] | npt.ArrayLike, h: float
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float]:
-    """Check and convert the box corners and the mesh size (see :func:`create_box_mesh`)."""
+def check_box(
+    lower: Sequence[float] | npt.ArrayLike, upper: Sequence[float] | npt.ArrayLike
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""The corners of a box :math:`[lower, upper] \subset \mathbb{R}^d`, checked.
+
+    Args:
+        lower: Lower corner, :math:`d = 2` or 3 numbers.
+        upper: Upper corner, :math:`d` numbers, ``upper > lower`` componentwise.
+
+    Returns:
+        ``(lower, upper)`` as float64 arrays of shape ``(d,)``.
+
+    Raises:
+        TypeError: The corners are not numbers.
+        ValueError: Not flat and of equal length 2 or 3, not finite, or ``upper <= lower``
+            in some direction.
+    """
     try:
         lo = np.asarray(lower, dtype=np.float64)
         up = np.asarray(upper, dtype=np.float64)
@@ -59,12 +72,17 @@ def _validate_box(
             f"the box needs upper > lower in every direction; got lower={lo.tolist()}, "
             f"upper={up.tolist()} (fails in direction(s) {bad}). Swap or fix the corners."
         )
+    return lo, up
+
+
+def _check_mesh_size(h: float) -> float:
+    """``float(h)`` of a finite positive mesh size (see :func:`create_box_mesh`)."""
     if isinstance(h, bool) or not isinstance(h, (int, float, np.integer, np.floating)):
         raise TypeError(f"h must be a real number (the mesh size); got {type(h).__name__}.")
     hf = float(h)
     if not (math.isfinite(hf) and hf > 0.0):
         raise ValueError(f"h must be a finite positive mesh size; got h = {h}.")
-    return lo, up, hf
+    return hf
 
 
 def _gmsh_box_model(lo: npt.NDArray[np.float64], up: npt.NDArray[np.float64], h: float) -> None:
@@ -194,7 +212,8 @@ def create_box_mesh(
         If gmsh is already initialised by the caller, a separate model is used and
         removed afterwards, but the mesh options above stay set in that gmsh session.
     """
-    lo, up, hf = _validate_box(lower, upper, h)
+    lo, up = check_box(lower, upper)
+    hf = _check_mesh_size(h)
     if not isinstance(ghost_mode, dolfinx.mesh.GhostMode):
         raise TypeError(
             f"ghost_mode must be a dolfinx.mesh.GhostMode; got {type(ghost_mode).__name__}."

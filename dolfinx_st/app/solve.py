@@ -37,7 +37,7 @@ import dolfinx
 import numpy as np
 
 from dolfinx_st.app import report
-from dolfinx_st.app.cases import ConvectionDiffusionCase, load_dg_case
+from dolfinx_st.app.cases import Case, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.app.studies import (
@@ -69,7 +69,7 @@ MeshFactory = Callable[[MPI.Comm, int], dolfinx.mesh.Mesh]
 ERROR_KEYS = (("e_T", "eoc_T"), ("e_max", "eoc_max"), ("e_H1", "eoc_H1"))
 
 
-def case_mesh(case: ConvectionDiffusionCase, comm: MPI.Comm, level: int) -> dolfinx.mesh.Mesh:
+def case_mesh(case: Case, comm: MPI.Comm, level: int) -> dolfinx.mesh.Mesh:
     r"""The background mesh :math:`\mathcal{T}_h` of ``level`` for ``case``.
 
     ``case.refine``: the level-0 gmsh mesh (:math:`h_0`) refined ``level`` times uniformly
@@ -109,7 +109,7 @@ def write_json(path: str | os.PathLike, info: dict[str, Any], comm: MPI.Comm) ->
 
 
 def convection_diffusion_study(
-    case: ConvectionDiffusionCase | str,
+    case: Case | str,
     k: int,
     levels: Sequence[int],
     *,
@@ -136,8 +136,9 @@ def convection_diffusion_study(
     :math:`q_t = k` and :math:`q_s` (default :math:`k`).
 
     Args:
-        case: A :class:`ConvectionDiffusionCase` or a name / case file for
-            :func:`load_dg_case`.
+        case: A :class:`~dolfinx_st.app.cases.Case` with the convection–diffusion data
+            (``velocity``, ``alpha``), or a name / case file for
+            :func:`~dolfinx_st.app.cases.load_case`.
         k: :math:`k = k_s = k_t` (and :math:`q_t`).
         levels: Refinement levels :math:`i`.
         comm: Communicator of the meshes (collective).
@@ -148,7 +149,7 @@ def convection_diffusion_study(
             :math:`\Theta_h = \mathrm{id}`).
         distance_limiter: :math:`\alpha_0` of the mapping's distance limiter (ngsxfem's
             threshold 0.5 on coarse meshes); None: the case's own
-            (:attr:`ConvectionDiffusionCase.distance_limiter`, 0.5 for circle_updown, none
+            (:attr:`~dolfinx_st.app.cases.Case.distance_limiter`, 0.5 for circle_updown, none
             for the others); 0: no limiter.
         petsc_options: KSP options of the slab systems (they override ``solver``).
         solver: ``"direct"``, ``"iterative"`` or ``"auto"`` (default) for the slab systems
@@ -182,7 +183,12 @@ def convection_diffusion_study(
             (a case of the wrong dimension).
     """
     if isinstance(case, str):
-        case = load_dg_case(case)
+        case = load_case(case)
+    if case.velocity is None:
+        raise ValueError(
+            f"case {case.name!r} is not a convection-diffusion case: it defines no velocity "
+            "w(x, t, m) (and diffusion ALPHA)"
+        )
     if int(k) != k or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k}")
     q_s = int(k) if q_s is None else int(q_s)
@@ -238,8 +244,8 @@ def convection_diffusion_study(
             {
                 "level": int(level),
                 "h": case.mesh_size(int(level)),
-                "dt": case.t_end / case.num_slabs(int(level)),
-                "n_slabs": case.num_slabs(int(level)),
+                "dt": case.t_end / case.num_slabs(int(level), exact=False),
+                "n_slabs": case.num_slabs(int(level), exact=False),
             },
         )
         add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
@@ -247,7 +253,7 @@ def convection_diffusion_study(
 
 
 def _dg_level(
-    case: ConvectionDiffusionCase,
+    case: Case,
     k: int,
     level: int,
     comm: MPI.Comm,
@@ -294,7 +300,7 @@ def _dg_level(
     u0 = case.initial(st.x, UFL) if case.initial is not None else case.solution(st.x, 0.0, UFL)
     initial_mass = CompiledSpaceTimeForm(st, u0 * st.dOmega_start)
     seconds["setup"] = time.perf_counter() - tic
-    n_slabs = case.num_slabs(level)
+    n_slabs = case.num_slabs(level, exact=False)
     e_max = 0.0
     grad_sq = 0.0
     ndofs = 0

@@ -138,31 +138,18 @@ class ConvectionDiffusionData(Protocol):
         ...
 
 
-# names that moved to dolfinx_st.app.cases (issue 21): old name -> name there
-_MOVED_TO_APP = {
-    "ConvectionDiffusionCase": "ConvectionDiffusionCase",
-    "available_dg_cases": "available_dg_cases",
-    "load_dg_case": "load_dg_case",
-}
-
-
 def __getattr__(name: str) -> Any:
-    """The case names that moved to :mod:`dolfinx_st.app.cases`, with a DeprecationWarning."""
-    if name not in _MOVED_TO_APP:
+    """The case names that moved to :mod:`dolfinx_st.app.cases`, with a DeprecationWarning.
+
+    ``ConvectionDiffusionCase`` is ``Case`` there now, ``load_dg_case`` ``load_case``,
+    ``available_dg_cases`` ``available_cases`` (issue 21).
+    """
+    if name not in ("ConvectionDiffusionCase", "available_dg_cases", "load_dg_case"):
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import warnings
-
     # a lazy re-export for old scripts only: the core itself never uses the app
-    from dolfinx_st.app import cases
+    from dolfinx_st.app.cases import moved_name
 
-    new = _MOVED_TO_APP[name]
-    warnings.warn(
-        f"dolfinx_st.discretisation.convection_diffusion.{name} moved to "
-        f"dolfinx_st.app.cases.{new}; import it from there",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    return getattr(cases, new)
+    return moved_name(__name__, name)
 
 
 @dataclass

@@ -23,7 +23,7 @@ def _random_points(case: Case, n: int, seed: int) -> np.ndarray:
 
 
 def test_available_cases() -> None:
-    assert available_cases() == ["kite", "sphere3d"]
+    assert available_cases() == ["circle_updown", "kite", "sphere3d"]
     for name in available_cases():
         assert load_case(name).name == name
 
@@ -236,3 +236,60 @@ def test_load_case_not_python(tmp_path: Path) -> None:
     path.write_text("GDIM = 2\n")
     with pytest.raises(ValueError, match=r"\.py"):
         load_case(str(path))
+
+
+def test_load_convection_diffusion_case_file(tmp_path: Path) -> None:
+    """A case file of the former DG loader (phi(x, t, m), w, ALPHA, u) loads with its
+    defaults H0 = 0.5, DT0 = 0.125; its functions give numpy values both ways."""
+    from dolfinx_st.discretisation.convection_diffusion import NUMPY
+
+    path = _write(
+        tmp_path,
+        "updown",
+        """
+        GDIM = 2
+        BOX = ((-0.6, -1.0), (0.6, 1.0))
+        T_END = 0.5
+        ALPHA = 1.0
+
+        def phi(x, t, m):
+            return m.sqrt(x[0] ** 2 + x[1] ** 2) - 0.5
+
+        def w(x, t, m):
+            return (m.zero(x), m.zero(x))
+
+        def u(x, t, m):
+            return m.cos(m.pi * x[0]) * m.sin(m.pi * t)
+        """,
+    )
+    case = load_case(str(path))
+    assert (case.h0, case.dt0, case.alpha, case.num_slabs(0, exact=False)) == (0.5, 0.125, 1.0, 4)
+    x = np.array([[0.5], [0.0], [0.0]])
+    np.testing.assert_allclose(case.levelset(x, 0.0), [0.0], atol=1e-15)
+    np.testing.assert_allclose(case.levelset(x, 0.0, NUMPY), [0.0], atol=1e-15)
+    np.testing.assert_allclose(case.phi(x, 0.0), [0.0], atol=1e-15)
+    assert case.velocity is not None and case.solution is not None
+
+
+def test_numpy_only_function_refuses_the_ufl_namespace() -> None:
+    from dolfinx_st.discretisation.convection_diffusion import UFL
+
+    case = load_case("kite")
+    assert case.levelset_gradient is not None
+    with pytest.raises(TypeError, match=r"grad_phi\(x, t\) is given for numpy only"):
+        case.levelset_gradient(np.zeros((3, 1)), 0.0, UFL)
+
+
+def test_num_slabs_not_exact() -> None:
+    """exact=False: the fewest slabs of length <= dt_i (the convection-diffusion rule)."""
+    case = Case(
+        name="odd",
+        gdim=2,
+        box=((0.0, 0.0), (1.0, 1.0)),
+        t_end=0.5,
+        levelset=lambda x, t: x[0],
+        h0=0.1,
+        dt0=0.3,
+    )
+    assert case.num_slabs(0, exact=False) == 2
+    assert case.num_slabs(1, exact=False) == 4

@@ -29,7 +29,7 @@ from dolfinx_st import (
     create_box_mesh,
     time_slabs,
 )
-from dolfinx_st.app.cases import ConvectionDiffusionCase, load_dg_case
+from dolfinx_st.app.cases import Case, load_case
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation.convection_diffusion import (
     ITERATIVE_PETSC_OPTIONS,
@@ -70,7 +70,7 @@ def test_iterative_solve_gives_the_direct_errors():
     assert direct["e_T"] < 0.02  # a real solve (measured 6.5e-3)
 
 
-MOVING_FRONT = ConvectionDiffusionCase(
+MOVING_FRONT = Case(
     name="moving_front",
     gdim=2,
     box=((0.0, 0.0), (1.0, 1.0)),
@@ -110,7 +110,7 @@ def test_exact_solution_in_space(k, blending):
 
 def _mass_case(source=lambda x, t, m: x[0] - x[0]):
     # f = x0 - x0: zero, but not UFL's Zero (test_literal_zero_source checks the literal)
-    base = load_dg_case("circle_updown")
+    base = load_case("circle_updown")
     return dataclasses.replace(
         base,
         name="circle_updown_f0",
@@ -177,7 +177,7 @@ def test_wrong_dimension_raises():
     mesh = dolfinx.mesh.create_unit_cube(MPI.COMM_WORLD, 2, 2, 2)
     mapping = SpaceTimeMapping(mesh, 1, 1)
     with pytest.raises(ValueError, match="2D"):
-        SpaceTimeConvectionDiffusion(mapping, load_dg_case("kite"), 1, 1)
+        SpaceTimeConvectionDiffusion(mapping, load_case("kite"), 1, 1)
 
 
 def test_bad_alpha_raises():
@@ -199,7 +199,7 @@ def test_study_bad_arguments_raise():
         convection_diffusion_study("circle_updown", 0, [0], comm=MPI.COMM_WORLD)
     with pytest.raises(ValueError, match="q_s"):
         convection_diffusion_study("circle_updown", 2, [0], comm=MPI.COMM_WORLD, q_s=0)
-    with pytest.raises(ValueError, match="unknown case"):
+    with pytest.raises(ValueError, match="[Uu]nknown case"):
         convection_diffusion_study("no_such_case", 2, [0], comm=MPI.COMM_WORLD)
 
 
@@ -227,7 +227,7 @@ def test_error_functional_is_converged_in_its_quadrature():
     from dolfinx_st.integration.forms import CompiledSpaceTimeForm, assemble_scalar
 
     comm = MPI.COMM_WORLD
-    case = load_dg_case("circle_updown")
+    case = load_case("circle_updown")
     mesh = case_mesh(case, comm, 3)
     mapping = SpaceTimeMapping(mesh, 2, 2, distance_limiter=0.5)
     solver = SpaceTimeConvectionDiffusion(mapping, case, 2, 2)

@@ -88,11 +88,11 @@ def test_squared_norm_of_a_smooth_function(space):
 def test_dg_nonnegative_error_functionals():
     r"""circle_updown k = 2 level 1: the nonnegative e_T^2, e_H1^2 equal the fitted ones to
     1e-3 and 1e-2 (level 1 is coarse; the cut cells carry much of the error)."""
-    from dolfinx_st.app.cases import load_dg_case
+    from dolfinx_st.app.cases import load_case
     from dolfinx_st.app.solve import case_mesh
     from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 
-    case = load_dg_case("circle_updown")
+    case = load_case("circle_updown")
     mesh = case_mesh(case, MPI.COMM_WORLD, 1)
     results = {}
     for route in ("fitted", "nonnegative"):
