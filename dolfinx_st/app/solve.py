@@ -42,10 +42,9 @@ from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.app.studies import (
     LevelCallback,
-    add_level,
     blending_parameters,
     resolve_limiter,
-    run_level,
+    run_levels,
 )
 from dolfinx_st.discretisation.convection_diffusion import UFL, SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.blending import Blending, FEBlending
@@ -213,7 +212,6 @@ def convection_diffusion_study(
         "has_solution": case.solution is not None,
     }
     info.update(blending_parameters(blending))
-    info["levels"] = []
 
     def callback(info: dict[str, Any], row: dict[str, Any]) -> None:
         if json_path is not None:
@@ -221,35 +219,40 @@ def convection_diffusion_study(
         if on_level is not None:
             on_level(info, row)
 
-    for level in levels:
-        row = run_level(
+    def failure_row(level: int) -> dict[str, Any]:
+        n_slabs = case.num_slabs(level, exact=False)
+        return {
+            "level": level,
+            "h": case.mesh_size(level),
+            "dt": case.t_end / n_slabs,
+            "n_slabs": n_slabs,
+        }
+
+    return run_levels(
+        info,
+        levels,
+        lambda level: _dg_level(
+            case,
+            int(k),
+            int(level),
             comm,
-            lambda level=level: _dg_level(
-                case,
-                int(k),
-                int(level),
-                comm,
-                blending,
-                gamma,
-                q_s,
-                distance_limiter,
-                petsc_options,
-                progress,
-                mesh_factory,
-                rebalance,
-                levelset_approximation,
-                solver,
-            ),
-            f"convection-diffusion study, level {level}",
-            {
-                "level": int(level),
-                "h": case.mesh_size(int(level)),
-                "dt": case.t_end / case.num_slabs(int(level), exact=False),
-                "n_slabs": case.num_slabs(int(level), exact=False),
-            },
-        )
-        add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
-    return info
+            blending,
+            gamma,
+            q_s,
+            distance_limiter,
+            petsc_options,
+            progress,
+            mesh_factory,
+            rebalance,
+            levelset_approximation,
+            solver,
+        ),
+        comm=comm,
+        what="convection-diffusion study",
+        failure_row=failure_row,
+        error_keys=ERROR_KEYS if case.solution is not None else (),
+        on_level=callback,
+    )
 
 
 def _dg_level(

@@ -55,6 +55,7 @@ __all__ = [
     "projection_study",
     "resolve_limiter",
     "run_level",
+    "run_levels",
 ]
 
 LevelCallback = Callable[[dict[str, Any], dict[str, Any]], None]
@@ -168,6 +169,49 @@ def add_level(
         on_level(info, row)
 
 
+def run_levels(
+    info: dict[str, Any],
+    levels: Sequence[int],
+    work: Callable[[int], dict[str, Any]],
+    *,
+    comm: MPI.Comm,
+    what: str,
+    failure_row: Callable[[int], dict[str, Any]],
+    error_keys: Sequence[tuple[str, str]],
+    on_level: LevelCallback | None,
+    previous: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The level loop of a study: each level one :func:`run_level`, then :func:`add_level`.
+
+    Args:
+        info: The study's parameters (``"levels"`` is set here).
+        levels: Refinement levels :math:`i`; those of ``previous`` are skipped.
+        work: ``work(level)``: the row of one level (collective).
+        comm: Communicator of the study.
+        what: The study's name in messages (``"{what}, level {i}"``).
+        failure_row: ``failure_row(level)``: the fields of a failure record.
+        error_keys: ``(error, eoc)`` key pairs of the EOCs.
+        on_level: Called after each level, see :data:`LevelCallback`.
+        previous: An earlier result of the same study (``--resume``).
+
+    Returns:
+        ``info`` with its rows.
+
+    Raises:
+        ValueError: ``previous`` was made with other parameters.
+    """
+    info["levels"] = _check_previous(previous, info)
+    done = {r["level"] for r in info["levels"]}
+    for level in levels:
+        if int(level) in done:
+            continue
+        row = run_level(
+            comm, functools.partial(work, level), f"{what}, level {level}", failure_row(int(level))
+        )
+        add_level(info, row, error_keys, on_level)
+    return info
+
+
 def blending_parameters(blending: Blending) -> dict[str, Any]:
     """``{"wb": w_b, "s": s}`` of a smooth blending (for a study's JSON), ``{}`` for FE."""
     if isinstance(blending, SmoothBlending):
@@ -241,30 +285,27 @@ def geometry_study(
         "distance_limiter": limiter,
     }
     info.update(blending_parameters(blending))
-    info["levels"] = _check_previous(previous, info)
-    done = {r["level"] for r in info["levels"]}
-    for level in levels:
-        if int(level) in done:
-            continue
-        row = run_level(
+    return run_levels(
+        info,
+        levels,
+        lambda level: _geometry_level(
+            case,
+            degree,
+            level,
             comm,
-            functools.partial(
-                _geometry_level,
-                case,
-                degree,
-                level,
-                comm,
-                blending,
-                search_direction,
-                mesh_kind,
-                progress,
-                limiter,
-            ),
-            f"geometry study, level {level}",
-            _failure_row(case, int(level)),
-        )
-        add_level(info, row, [("geometry_error", "eoc")], on_level)
-    return info
+            blending,
+            search_direction,
+            mesh_kind,
+            progress,
+            limiter,
+        ),
+        comm=comm,
+        what="geometry study",
+        failure_row=functools.partial(_failure_row, case),
+        error_keys=[("geometry_error", "eoc")],
+        on_level=on_level,
+        previous=previous,
+    )
 
 
 def _geometry_level(
@@ -440,8 +481,6 @@ def projection_study(
         "distance_limiter": resolve_limiter(distance_limiter, case.distance_limiter),
     }
     info.update(blending_parameters(blending))
-    info["levels"] = _check_previous(previous, info)
-    done = {r["level"] for r in info["levels"]}
     options: dict[str, Any] = {
         "quadrature_degree": quadrature_degree,
         "error_degree": error_degree,
@@ -450,28 +489,19 @@ def projection_study(
         "rebalance": rebalance,
         "distance_limiter": info["distance_limiter"],
     }
-    for level in levels:
-        if int(level) in done:
-            continue
-        row = run_level(
-            comm,
-            functools.partial(
-                _projection_level,
-                case,
-                degree,
-                level,
-                comm,
-                blending,
-                gamma,
-                mesh_kind,
-                options,
-                progress,
-            ),
-            f"projection study, level {level}",
-            _failure_row(case, int(level)),
-        )
-        add_level(info, row, [("err_T", "eoc_T"), ("err_Q", "eoc_Q")], on_level)
-    return info
+    return run_levels(
+        info,
+        levels,
+        lambda level: _projection_level(
+            case, degree, level, comm, blending, gamma, mesh_kind, options, progress
+        ),
+        comm=comm,
+        what="projection study",
+        failure_row=functools.partial(_failure_row, case),
+        error_keys=[("err_T", "eoc_T"), ("err_Q", "eoc_Q")],
+        on_level=on_level,
+        previous=previous,
+    )
 
 
 def _projection_level(
