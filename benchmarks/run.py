@@ -34,8 +34,8 @@ def _pullback(args: argparse.Namespace) -> None:
     import numpy as np
 
     from dolfinx_st import load_case
+    from dolfinx_st.app.levels import make_blending
     from dolfinx_st.app.meshes import create_box_mesh
-    from dolfinx_st.app.studies import make_blending
     from dolfinx_st.discretisation.ghost_penalty import band_facets, patch_penalty_matrices
     from dolfinx_st.geometry.mapping import SpaceTimeMapping
     from dolfinx_st.geometry.slab import time_slabs
@@ -85,7 +85,8 @@ def _run_here(args: argparse.Namespace, out: Path) -> None:
     from mpi4py import MPI
 
     from dolfinx_st import load_case
-    from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
+    from dolfinx_st.app.levels import make_blending
+    from dolfinx_st.app.studies import geometry_study, projection_study
 
     comm = MPI.COMM_WORLD
     case = load_case(args.case)

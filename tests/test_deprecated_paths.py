@@ -29,6 +29,14 @@ def test_old_name_warns_and_names_the_new_home(old: str, name: str, new: str) ->
     assert callable(value)
 
 
+@pytest.mark.parametrize("name", ["StudyError", "collective", "make_blending", "run_level"])
+def test_level_loop_names_stay_in_studies(name: str) -> None:
+    from dolfinx_st.app import levels, studies
+
+    with pytest.warns(DeprecationWarning, match=rf"moved to dolfinx_st\.app\.levels\.{name}"):
+        assert getattr(studies, name) is getattr(levels, name)
+
+
 def test_old_names_give_the_new_objects() -> None:
     with pytest.warns(DeprecationWarning):
         from dolfinx_st.discretisation.convection_diffusion import (
@@ -52,6 +60,6 @@ def test_old_names_give_the_new_objects() -> None:
 
 
 def test_unknown_name_is_still_an_attribute_error() -> None:
-    for old in (CD, "dolfinx_st.app.cases", "dolfinx_st"):
+    for old in (CD, "dolfinx_st.app.cases", "dolfinx_st.app.studies", "dolfinx_st"):
         with pytest.raises(AttributeError, match="no_such_name"):
             getattr(importlib.import_module(old), "no_such_name")

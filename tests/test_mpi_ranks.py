@@ -32,7 +32,8 @@ _DRIVER = """
 import json, sys
 from mpi4py import MPI
 from dolfinx_st.app.cases import load_case
-from dolfinx_st.app.studies import geometry_study, make_blending, projection_study
+from dolfinx_st.app.levels import make_blending
+from dolfinx_st.app.studies import geometry_study, projection_study
 case, k, levels, out = load_case(sys.argv[1]), int(sys.argv[2]), [int(sys.argv[3])], sys.argv[4]
 comm = MPI.COMM_WORLD
 kw = dict(comm=comm, blending=make_blending("fe"), mesh_kind=sys.argv[5])

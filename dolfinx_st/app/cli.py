@@ -3,7 +3,7 @@
 Each level's table row is printed and the JSON (``--json``) rewritten as the level
 finishes, so a study stopped at level 4 keeps levels 0-3; ``--resume`` skips the levels
 already in the JSON. An exception on any rank ends every rank: the study raises it on
-every rank after each level (:func:`~dolfinx_st.app.studies.collective`), and
+every rank after each level (:func:`~dolfinx_st.app.levels.collective`), and
 :func:`main` prints it on the rank(s) where it happened and calls ``MPI.Abort`` under
 ``mpiexec`` (so no rank waits forever in a collective call).
 """
@@ -22,6 +22,7 @@ from mpi4py import MPI
 
 from dolfinx_st._threads import thread_pools
 from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.levels import failed_levels, make_blending
 from dolfinx_st.app.report import (
     format_geometry_table,
     format_projection_table,
@@ -33,7 +34,7 @@ from dolfinx_st.app.report import (
     stage_seconds,
     write_json,
 )
-from dolfinx_st.app.studies import failed_levels, geometry_study, make_blending, projection_study
+from dolfinx_st.app.studies import geometry_study, projection_study
 
 # format_geometry_table, format_projection_table and plot_projection live in
 # dolfinx_st.app.report; they stay importable from here for existing scripts
@@ -299,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:
         if comm.size == 1:
             raise
-        from dolfinx_st.app.studies import StudyError
+        from dolfinx_st.app.levels import StudyError
 
         if not isinstance(exc, StudyError):  # this rank is where it happened
             # the message first: the other ranks abort the job a few seconds later

@@ -38,14 +38,14 @@ import numpy as np
 
 from dolfinx_st.app import report
 from dolfinx_st.app.cases import Case, load_case
-from dolfinx_st.app.meshes import create_box_mesh, mesh_size
-from dolfinx_st.app.report import ProgressBar
-from dolfinx_st.app.studies import (
+from dolfinx_st.app.levels import (
     LevelCallback,
     blending_parameters,
     resolve_limiter,
     run_levels,
 )
+from dolfinx_st.app.meshes import create_box_mesh, mesh_size
+from dolfinx_st.app.report import ProgressBar
 from dolfinx_st.discretisation.convection_diffusion import UFL, SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
@@ -175,7 +175,7 @@ def convection_diffusion_study(
         ``peak_rss_mb`` (the largest peak resident memory of a rank so far, MB),
         ``seconds`` and ``wall``; a level
         whose geometry is under-resolved is a failure record ``{"level", "h", "failed"}``
-        and the study goes on (:func:`~dolfinx_st.app.studies.run_level`).
+        and the study goes on (:func:`~dolfinx_st.app.levels.run_level`).
 
     Raises:
         ValueError: Bad arguments (e.g. ``k < 1``, an unknown case), or from the solver

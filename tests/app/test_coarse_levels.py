@@ -18,9 +18,10 @@ import pytest
 
 from dolfinx_st.app import cli
 from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.levels import failed_levels, resolve_limiter
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.solve import convection_diffusion_study
-from dolfinx_st.app.studies import failed_levels, geometry_study, resolve_limiter
+from dolfinx_st.app.studies import geometry_study
 from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs

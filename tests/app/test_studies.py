@@ -18,7 +18,8 @@ import pytest
 import dolfinx_st.app.studies as studies
 from dolfinx_st.app import cli
 from dolfinx_st.app.cases import load_case
-from dolfinx_st.app.studies import StudyError, collective, geometry_study, projection_study
+from dolfinx_st.app.levels import StudyError, collective
+from dolfinx_st.app.studies import geometry_study, projection_study
 
 ROOT = Path(__file__).resolve().parents[2]
 MPIEXEC = Path(sys.executable).parent / "mpiexec"

@@ -199,7 +199,7 @@ def test_study_bad_arguments_raise():
         convection_diffusion_study("circle_updown", 0, [0], comm=MPI.COMM_WORLD)
     with pytest.raises(ValueError, match="q_s"):
         convection_diffusion_study("circle_updown", 2, [0], comm=MPI.COMM_WORLD, q_s=0)
-    with pytest.raises(ValueError, match="[Uu]nknown case"):
+    with pytest.raises(ValueError, match=r"[Uu]nknown case"):
         convection_diffusion_study("no_such_case", 2, [0], comm=MPI.COMM_WORLD)
 
 

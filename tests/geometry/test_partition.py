@@ -13,8 +13,8 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
+from dolfinx_st.app.levels import make_blending
 from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.app.studies import make_blending
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import active_cell_samples, rebalance_mesh
