@@ -16,6 +16,7 @@ import os
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from typing import Any
 
 from mpi4py import MPI
@@ -24,10 +25,12 @@ from dolfinx_st._threads import thread_pools
 from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.levels import failed_levels, make_blending
 from dolfinx_st.app.report import (
+    SOLVE_CURVES,
     format_geometry_table,
     format_projection_table,
     geometry_header,
     geometry_row,
+    plot_convergence,
     plot_projection,
     projection_header,
     projection_row,
@@ -129,6 +132,49 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _LevelPrinter:
+    """The CLI's ``on_level``: on rank 0, each level's table row as it ends, and the JSON.
+
+    The header comes before the first row, with the rows of resumed levels (``--resume``);
+    the JSON (``--json``) is rewritten after each level.
+
+    Args:
+        comm: The study's communicator.
+        json_path: The ``--json`` file, or None.
+        header: ``header(info)``: title and column names.
+        row: ``row(info, r)``: the line of one level.
+    """
+
+    def __init__(
+        self,
+        comm: MPI.Comm,
+        json_path: str | None,
+        header: Callable[[dict[str, Any]], str],
+        row: Callable[[dict[str, Any], dict[str, Any]], str],
+    ):
+        """Nothing printed yet."""
+        self.comm = comm
+        self.json_path = json_path
+        self.header = header
+        self.row = row
+        self.printed = False
+
+    def __call__(self, info: dict[str, Any], row: dict[str, Any]) -> None:
+        """Print ``row`` (the header first, once), rewrite the JSON."""
+        if self.comm.rank != 0:
+            return
+        row["threads"] = thread_pools()  # rank 0's BLAS / OpenMP pools (dolfinx_st._threads)
+        if not self.printed:
+            print(self.header(info), flush=True)
+            for old in info["levels"]:  # resumed levels first
+                if old is not row:
+                    print(self.row(info, old))
+            self.printed = True
+        print(self.row(info, row), flush=True)
+        if self.json_path:
+            write_json(self.json_path, info)
+
+
 def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
     """``dolfinx-st solve``: the convection-diffusion study, a row per level as it ends."""
     from dolfinx_st.app.report import solve_header, solve_row
@@ -138,19 +184,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
     case = load_case(args.case)
     blending = make_blending(args.blending, args.wb, args.s)
     options = dict(ITERATIVE_PETSC_OPTIONS) if args.iterative else None
-    printed = False
-
-    def on_level(info: dict[str, Any], row: dict[str, Any]) -> None:
-        nonlocal printed
-        if comm.rank != 0:
-            return
-        row["threads"] = thread_pools()  # rank 0's BLAS / OpenMP pools (dolfinx_st._threads)
-        if not printed:
-            print(solve_header(info), flush=True)
-            printed = True
-        print(solve_row(row), flush=True)
-        if args.json:
-            write_json(args.json, info)
+    on_level = _LevelPrinter(comm, args.json, solve_header, lambda info, row: solve_row(row))
 
     info = convection_diffusion_study(
         case,
@@ -174,17 +208,8 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         print(
             "seconds per stage (last level): " + ", ".join(f"{k} {v:.2f}" for k, v in last.items())
         )
-        if args.plot and levels:
-            import matplotlib.pyplot as plt
-
-            h = [r["h"] for r in levels]
-            fig, ax = plt.subplots()
-            for key in ("e_T", "e_max", "e_H1"):
-                if levels[0].get(key) is not None:
-                    ax.loglog(h, [r[key] for r in levels], "o-", label=key)
-            ax.set_xlabel("h")
-            ax.legend()
-            fig.savefig(args.plot, dpi=120)
+        if args.plot:
+            plot_convergence(info, args.plot, SOLVE_CURVES)
     return _exit_status(info, comm)
 
 
@@ -229,23 +254,11 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
     blending = make_blending(args.blending, args.wb, args.s)
     previous = _previous(comm, args)
     geometry = args.command == "geometry"
-    header = geometry_header if geometry else projection_header
-    printed_header = False
-
-    def on_level(info: dict[str, Any], row: dict[str, Any]) -> None:
-        nonlocal printed_header
-        if comm.rank != 0:
-            return
-        row["threads"] = thread_pools()  # rank 0's BLAS / OpenMP pools (dolfinx_st._threads)
-        if not printed_header:
-            print(header(info), flush=True)
-            for old in info["levels"]:  # resumed levels first
-                if old is not row:
-                    print(geometry_row(old) if geometry else projection_row(info, old))
-            printed_header = True
-        print(geometry_row(row) if geometry else projection_row(info, row), flush=True)
-        if args.json:
-            write_json(args.json, info)
+    on_level = (
+        _LevelPrinter(comm, args.json, geometry_header, lambda info, row: geometry_row(row))
+        if geometry
+        else _LevelPrinter(comm, args.json, projection_header, projection_row)
+    )
 
     common = {
         "comm": comm,
@@ -274,7 +287,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             **common,
         )
     if comm.rank == 0:
-        if not printed_header:  # every level was resumed
+        if not on_level.printed:  # every level was resumed
             print(format_geometry_table(info) if geometry else format_projection_table(info))
         else:
             print(stage_seconds(info), flush=True)

@@ -12,10 +12,12 @@ block of seconds per stage (:func:`stage_seconds`).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -27,6 +29,7 @@ __all__ = [
     "format_projection_table",
     "geometry_header",
     "geometry_row",
+    "plot_convergence",
     "plot_projection",
     "projection_header",
     "projection_row",
@@ -74,11 +77,23 @@ def failed_row(r: dict[str, Any]) -> str | None:
     )
 
 
+def _or_failure_record(row_text: Callable[..., str]) -> Callable[..., str]:
+    """A row function that gives :func:`failed_row`'s line for a failure record.
+
+    The row ``r`` is the last positional argument of ``row_text``.
+    """
+
+    @functools.wraps(row_text)
+    def line(*args: Any) -> str:
+        failed = failed_row(args[-1])
+        return failed if failed is not None else row_text(*args)
+
+    return line
+
+
+@_or_failure_record
 def geometry_row(r: dict[str, Any]) -> str:
     """One level of the geometry table (``r`` one entry of ``info["levels"]``)."""
-    failed = failed_row(r)
-    if failed is not None:
-        return failed
     rate = "" if r.get("eoc") is None else f"{r['eoc']:.2f}"
     return (
         f"{r['level']:>2} {r['h']:>9.3e} {r['dt']:>9.3e} {r['n_slabs']:>5} {r['n_cells']:>8} "
@@ -113,15 +128,13 @@ def projection_header(info: dict[str, Any]) -> str:
     )
 
 
+@_or_failure_record
 def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
     """One level of the projection table.
 
     Its ``affine`` column counts the ghost-penalty points where the deformed pull-back
     does not exist and the affine one is used.
     """
-    failed = failed_row(r)
-    if failed is not None:
-        return failed
     rate = "" if r.get("eoc_Q") is None else f"({r['eoc_Q']:.1f})"
     return (
         (
@@ -162,8 +175,29 @@ def format_projection_table(info: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def plot_projection(info: dict[str, Any], path: str) -> None:
-    """Convergence plot (PNG) of err_T and err_Q against h with the slope h^(k+1)."""
+PROJECTION_CURVES = (("err_T", r"$L^2(\Omega_h(T))$", "o-"), ("err_Q", r"$L^2(Q_h)$", "s-"))
+"""The curves of the projection plot: ``(key, label, style)``."""
+
+SOLVE_CURVES = (("e_T", "e_T", "o-"), ("e_max", "e_max", "o-"), ("e_H1", "e_H1", "o-"))
+"""The curves of the convection–diffusion plot: ``(key, label, style)``."""
+
+
+def plot_convergence(
+    info: dict[str, Any],
+    path: str | os.PathLike,
+    curves: Sequence[tuple[str, str, str]],
+    *,
+    slope_of: str | None = None,
+) -> None:
+    r"""Convergence plot (PNG): the errors of a study's levels against :math:`h`, log-log.
+
+    Args:
+        info: The study (its failed levels are left out; nothing is drawn without levels).
+        path: The PNG file.
+        curves: ``(key, label, style)`` per error; a key that the first level does not
+            have (or has as None) is left out.
+        slope_of: Draw the slope :math:`h^{k+1}` through this error at the finest level.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -174,11 +208,13 @@ def plot_projection(info: dict[str, Any], path: str) -> None:
         return
     h = [r["h"] for r in levels]
     fig, ax = plt.subplots(figsize=(5, 4))
-    ax.loglog(h, [r["err_T"] for r in levels], "o-", label=r"$L^2(\Omega_h(T))$")
-    ax.loglog(h, [r["err_Q"] for r in levels], "s-", label=r"$L^2(Q_h)$")
+    for key, label, style in curves:
+        if levels[0].get(key) is not None:
+            ax.loglog(h, [r[key] for r in levels], style, label=label)
     k = info["k"]
-    ref = [levels[-1]["err_Q"] * (x / h[-1]) ** (k + 1) for x in h]
-    ax.loglog(h, ref, "k--", label=f"$h^{{{k + 1}}}$")
+    if slope_of is not None:
+        ref = [levels[-1][slope_of] * (x / h[-1]) ** (k + 1) for x in h]
+        ax.loglog(h, ref, "k--", label=f"$h^{{{k + 1}}}$")
     ax.set_xlabel("h")
     ax.set_ylabel("error")
     ax.set_title(f"{info['case']}, k={k}, {info['blending']} blending")
@@ -186,6 +222,11 @@ def plot_projection(info: dict[str, Any], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_projection(info: dict[str, Any], path: str) -> None:
+    """Convergence plot (PNG) of err_T and err_Q against h with the slope h^(k+1)."""
+    plot_convergence(info, path, PROJECTION_CURVES, slope_of="err_Q")
 
 
 class ProgressBar:
@@ -275,11 +316,9 @@ def solve_header(info: dict[str, Any]) -> str:
     )
 
 
+@_or_failure_record
 def solve_row(r: dict[str, Any]) -> str:
     """One level of the convection–diffusion table (errors and EOCs, mass, dofs, seconds)."""
-    failed = failed_row(r)
-    if failed is not None:
-        return failed
 
     def num(key: str) -> str:
         value = r.get(key)

@@ -313,6 +313,15 @@ def _on_every_rank[T](comm: MPI.Comm, compute: Callable[[], T]) -> T:
     return value
 
 
+def _max_over_ranks(
+    mapping: SpaceTimeMapping, local: Callable[[], dict[str, float]]
+) -> dict[str, float]:
+    """The maxima over the ranks of a rank-local ``local()`` (an error on every rank)."""
+    comm = mapping.mesh.comm
+    values = _on_every_rank(comm, local)
+    return {key: float(comm.allreduce(value, op=MPI.MAX)) for key, value in values.items()}
+
+
 def geometry_error(
     mapping: SpaceTimeMapping,
     levelset: SpaceTimeCallable,
@@ -340,14 +349,14 @@ def geometry_error(
     Raises:
         ValueError: ``phi`` returned NaN/inf on some rank (raised on every rank).
     """
-    comm = mapping.mesh.comm
-    worst = _on_every_rank(
-        comm,
-        lambda: _geometry_error_local(
-            mapping, levelset, tau=tau, quadrature_degree=quadrature_degree
-        ),
-    )
-    return float(comm.allreduce(worst, op=MPI.MAX))
+    return _max_over_ranks(
+        mapping,
+        lambda: {
+            "dist": _geometry_error_local(
+                mapping, levelset, tau=tau, quadrature_degree=quadrature_degree
+            )
+        },
+    )["dist"]
 
 
 def mapping_errors(
@@ -374,11 +383,9 @@ def mapping_errors(
         IdealDistanceError: The Newton solve for :math:`\Psi` failed on some rank (raised
             on every rank).
     """
-    comm = mapping.mesh.comm
-    local = _on_every_rank(
-        comm,
+    return _max_over_ranks(
+        mapping,
         lambda: _mapping_errors_local(
             mapping, levelset, gradient, tau=tau, quadrature_degree=quadrature_degree
         ),
     )
-    return {k: float(comm.allreduce(v, op=MPI.MAX)) for k, v in local.items()}
