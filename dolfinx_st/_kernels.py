@@ -1,20 +1,35 @@
-r"""Compiled (numba) kernels of the per-point inverse element maps.
+r"""Compiled (numba) kernels: the per-point loops that NumPy would run as many array passes.
 
-The deformed element map of a cell is :math:`\Phi(\hat x) = v_0 + J\hat x + D(\hat x)` with
-the affine part :math:`J` and the displacement :math:`D = \Theta_h - \mathrm{id}`, a
-:math:`P^{q_s}` polynomial on the cell. Two places invert it point by point: the
-deformed-patch ghost penalty (the neighbour's pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat
-x_q))`) and the transfer of :math:`u_h^{n-1,-}` between slabs (the preimage through the
-previous slab's map). Both are a few Newton steps on 2x2 or 3x3 systems at 10^4..10^5
-points; in NumPy each step is a dozen array passes, so the passes, not the flops, cost.
-Here one compiled loop runs Newton to the end at each point.
+Four jobs, each a loop over cells and points that is cheap per point but runs at
+:math:`10^4..10^5` points per slab; in NumPy each step is a dozen array passes, so the
+passes, not the flops, cost. Here one compiled loop does the work at each point.
 
-The kernel evaluates :math:`D` in monomials about the reference cell's centroid,
-:math:`D(\hat x) = \sum_m a_m (\hat x - c)^{\alpha_m}`: :func:`monomial_coefficients`
-converts the element dofs of each cell to the :math:`a_m` once (the conversion is checked
-against basix's tabulation). :math:`D` is :math:`O(h^2)` near the interface, so the rounding of
-this basis (:math:`\kappa\varepsilon|D|`) is far below the Newton tolerance
-:math:`10^{-13}h`.
+1. **Inverse deformed element maps** (:func:`invert_deformed_maps`, with
+   :func:`monomial_coefficients`). The deformed element map of a cell is
+   :math:`\Phi(\hat x) = v_0 + J\hat x + D(\hat x)` with the affine part :math:`J` and the
+   displacement :math:`D = \Theta_h - \mathrm{id}`, a :math:`P^{q_s}` polynomial on the
+   cell. Two places invert it point by point: the deformed-patch ghost penalty (the
+   neighbour's pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))`) and the transfer of
+   :math:`u_h^{n-1,-}` between slabs (the preimage through the previous slab's map), both
+   Newton on 2x2 or 3x3 systems run to the end at each point. The kernel evaluates
+   :math:`D` in monomials about the reference cell's centroid,
+   :math:`D(\hat x) = \sum_m a_m (\hat x - c)^{\alpha_m}`: :func:`monomial_coefficients`
+   converts the element dofs of each cell to the :math:`a_m` once (checked against basix's
+   tabulation). :math:`D` is :math:`O(h^2)` near the interface, so the rounding of this
+   basis (:math:`\kappa\varepsilon|D|`) is far below the Newton tolerance :math:`10^{-13}h`.
+2. **The negative part of a P1 cell** (:func:`negative_part_simplices`): the simplices of
+   :math:`\{\phi^{lin} < 0\}` in the reference cell from the vertex values of
+   :math:`\phi^{lin}` (the kernel of
+   :func:`dolfinx_st.integration.rules.negative_part_simplices`).
+3. **Space-time moments of the cut cells** (:func:`cut_cell_moments`):
+   :math:`\int_{Q^{lin}\cap(T\times I_n)} \hat x^\alpha P_b(2\tau - 1)`, summed over the
+   time samples and the simplices of the negative part without forming the points (the
+   moments that the fitted cut-cell rules of :mod:`dolfinx_st.integration.rules` match).
+4. **Time blocks of the factorised assembly** (:func:`take_time_blocks`): one time
+   point's spatial CSR blocks times their time factors added to the blocked matrix
+   :math:`(k_t + 1)^2` values per nonzero, zeroing the spatial values on the way (one
+   pass instead of a zeroing, a copy, a product and a scatter; used by
+   :mod:`dolfinx_st.discretisation.assembly`).
 """
 
 from __future__ import annotations

@@ -111,8 +111,7 @@ def rebalance_mesh(
     (largest rank load / mean load of the active cells) is used. The mesh is returned as
     it is on one rank, where its imbalance is at most ``threshold``, or where the strips
     would not divide it by ``min_gain`` (strips have longer rank interfaces than a graph
-    partition: kite, k = 2, level 4 on 2 ranks, imbalance 1.03, ran 9.9 s in strips
-    against 9.1 s as given).
+    partition, so a nearly balanced mesh runs faster as given).
 
     Args:
         mesh: An affine simplicial mesh (any distribution).
