@@ -48,18 +48,7 @@ from dolfinx_st.integration.measures import (
 __all__ = ["geometry_study", "projection_study"]
 
 # the level loop moved to dolfinx_st.app.levels (issue 21); old names stay importable here
-_MOVED_TO_LEVELS = (
-    "LevelCallback",
-    "StudyError",
-    "add_level",
-    "blending_parameters",
-    "collective",
-    "failed_levels",
-    "make_blending",
-    "resolve_limiter",
-    "run_level",
-    "run_levels",
-)
+_MOVED_TO_LEVELS = frozenset(level_loop.__all__)
 
 
 def __getattr__(name: str) -> Any:
