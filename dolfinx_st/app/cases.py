@@ -201,18 +201,30 @@ class Case:
                 object.__setattr__(self, field, CaseFunction(value, symbol))
         if self.initial is not None and not callable(self.initial):
             raise TypeError(f"Case {self.name!r}: initial must be callable u0(x, m) or None.")
-        if self.velocity is not None:
-            self._check_convection_diffusion()
+        if self.alpha is not None:
+            if not (_is_real(self.alpha) and self.alpha > 0):
+                raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
+            object.__setattr__(self, "alpha", float(self.alpha))
 
-    def _check_convection_diffusion(self) -> None:
-        """``alpha > 0``, and the data that define :math:`u_h`: ``u`` or ``f`` and ``u0``."""
-        if self.alpha is None or not (_is_real(self.alpha) and self.alpha > 0):
+    def check_convection_diffusion(self) -> Case:
+        r"""This case, if it defines the convection–diffusion problem; else ValueError.
+
+        It needs :math:`w` (``velocity``), :math:`\alpha` (``alpha``), and :math:`u`
+        (``solution``) or :math:`f` (``source``) with :math:`u_0` (``initial``). Called by
+        :func:`~dolfinx_st.app.solve.convection_diffusion_study`.
+        """
+        if self.velocity is None:
+            raise ValueError(
+                f"case {self.name!r} is not a convection-diffusion case: it defines no "
+                "velocity w(x, t, m) (and diffusion ALPHA)"
+            )
+        if self.alpha is None:
             raise ValueError(f"case {self.name!r}: alpha must be > 0, got {self.alpha}")
-        object.__setattr__(self, "alpha", float(self.alpha))
         if self.solution is None and self.source is None:
             raise ValueError(f"case {self.name!r} needs a solution u or a source f")
         if self.solution is None and self.initial is None:
             raise ValueError(f"case {self.name!r} has no solution: give the initial value u0")
+        return self
 
     def phi(self, x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
         r""":math:`\phi(x, t)` in numpy, ``x`` of shape ``(3, n)``, broadcast to ``(n,)``."""
@@ -575,7 +587,7 @@ def _convection_diffusion_case(**fields: Any) -> Case:
     """A :class:`Case` with the defaults of the former ``ConvectionDiffusionCase``."""
     fields.setdefault("h0", 0.5)
     fields.setdefault("dt0", 0.125)
-    return Case(**fields)
+    return Case(**fields).check_convection_diffusion()
 
 
 MOVED_NAMES: dict[str, tuple[str, Any]] = {

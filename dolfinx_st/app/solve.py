@@ -183,11 +183,7 @@ def convection_diffusion_study(
     """
     if isinstance(case, str):
         case = load_case(case)
-    if case.velocity is None:
-        raise ValueError(
-            f"case {case.name!r} is not a convection-diffusion case: it defines no velocity "
-            "w(x, t, m) (and diffusion ALPHA)"
-        )
+    case.check_convection_diffusion()
     if int(k) != k or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k}")
     q_s = int(k) if q_s is None else int(q_s)

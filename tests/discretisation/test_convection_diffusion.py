@@ -188,10 +188,17 @@ def test_bad_alpha_raises():
 
 
 def test_neither_solution_nor_source_raises():
+    # a case without them still serves the geometry study; the DG study checks them
+    case = dataclasses.replace(MOVING_FRONT, solution=None, source=None)
     with pytest.raises(ValueError, match="solution u or a source f"):
-        dataclasses.replace(MOVING_FRONT, solution=None, source=None)
+        case.check_convection_diffusion()
+    with pytest.raises(ValueError, match="solution u or a source f"):
+        convection_diffusion_study(case, 1, [0], comm=MPI.COMM_WORLD)
+    case = dataclasses.replace(MOVING_FRONT, solution=None, source=lambda x, t, m: 0.0 * x[0])
     with pytest.raises(ValueError, match="u0"):
-        dataclasses.replace(MOVING_FRONT, solution=None, source=lambda x, t, m: 0.0 * x[0])
+        case.check_convection_diffusion()
+    with pytest.raises(ValueError, match="velocity"):
+        dataclasses.replace(MOVING_FRONT, velocity=None).check_convection_diffusion()
 
 
 def test_study_bad_arguments_raise():
