@@ -37,11 +37,8 @@ Built-in cases (see :func:`available_cases`):
   times), :math:`u = \cos(\pi r / 0.5) \sin(\pi t)`, :math:`w = (0, 2\cos(2\pi t))`,
   :math:`\alpha = 1`, distance limiter :math:`\alpha_0 = 0.5`.
 
-A case file is a Python file that defines ``GDIM``, ``BOX``, ``T_END`` and ``phi(x, t)``
-(or ``phi(x, t, m)``), and optionally ``H0``, ``DT0``, ``LIMITER`` (the case's distance
-limiter :math:`\alpha_0`), ``grad_phi(x, t)``, ``u(x, t)`` (or ``u(x, t, m)``) and, for
-``dolfinx-st solve``, ``w(x, t, m)`` with ``ALPHA``, ``f(x, t, m)`` and ``u0(x, m)``; load it
-with :func:`load_case`.
+A case file is a Python file with the same data in capitals and the functions by their
+symbols (``phi``, ``grad_phi``, ``u``, ``w``, ``f``, ``u0``); see :func:`load_case`.
 """
 
 from __future__ import annotations
