@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st.app import case_functions
 from dolfinx_st.app.meshes import check_box
 from dolfinx_st.discretisation.convection_diffusion import NUMPY
 
@@ -310,96 +311,6 @@ def _case_box(box: Any, gdim: int, name: str) -> tuple[tuple[float, ...], tuple[
     return tuple(float(v) for v in lower), tuple(float(v) for v in upper)
 
 
-def _safe_inverse(r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Return ``1 / r`` where ``r > 0`` and 0 where ``r == 0`` (gradient of r set to 0)."""
-    inv = np.zeros_like(r)
-    np.divide(1.0, r, out=inv, where=r > 0.0)
-    return inv
-
-
-# --- kite (the paper's example) -------------------------------------------------------
-
-
-def _kite_r(x: Any, t: Any, m: Any) -> tuple[Any, Any]:
-    r""":math:`(x - \rho, r)` of the kite, :math:`\rho = (1 - y^2) t`."""
-    rho = (1.0 - x[1] ** 2) * t
-    xr = x[0] - rho
-    return xr, m.sqrt(xr**2 + x[1] ** 2)
-
-
-def _kite_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return _kite_r(x, t, m)[1] - 1.0
-
-
-def _kite_grad(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    xr, r = _kite_r(x, t, NUMPY)
-    inv = _safe_inverse(r)
-    # d rho / dy = -2 y t, so d r / dy = (xr * 2 y t + y) / r.
-    return np.vstack((xr * inv, (xr * 2.0 * x[1] * t + x[1]) * inv))
-
-
-def _kite_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return m.cos(m.pi * _kite_r(x, t, m)[1]) * m.sin(m.pi * t)
-
-
-def _kite_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
-    return (1.0 - x[1] ** 2, m.zero(x))
-
-
-# --- sphere3d (3D analogue) -----------------------------------------------------------
-
-_SPHERE_RADIUS = 0.7
-
-
-def _sphere_r(x: Any, t: Any, m: Any) -> tuple[Any, Any]:
-    r""":math:`(x - \rho, r)` of sphere3d, :math:`\rho = \frac12 (1 - y^2 - z^2) t`."""
-    rho = 0.5 * (1.0 - x[1] ** 2 - x[2] ** 2) * t
-    xr = x[0] - rho
-    return xr, m.sqrt(xr**2 + x[1] ** 2 + x[2] ** 2)
-
-
-def _sphere_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return _sphere_r(x, t, m)[1] - _SPHERE_RADIUS
-
-
-def _sphere_grad(x: npt.NDArray[np.float64], t: float) -> npt.NDArray[np.float64]:
-    xr, r = _sphere_r(x, t, NUMPY)
-    inv = _safe_inverse(r)
-    # d rho / dy = -y t, d rho / dz = -z t.
-    return np.vstack((xr * inv, (xr * x[1] * t + x[1]) * inv, (xr * x[2] * t + x[2]) * inv))
-
-
-def _sphere_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return m.cos(m.pi * _sphere_r(x, t, m)[1] / _SPHERE_RADIUS) * m.sin(m.pi * t)
-
-
-def _sphere_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
-    return (0.5 * (1.0 - x[1] ** 2 - x[2] ** 2), m.zero(x), m.zero(x))
-
-
-# --- circle_updown (ngsxfem's space-time DG demo) -------------------------------------
-
-_UPDOWN_RADIUS = 0.5
-
-
-def _updown_r(x: Any, t: Any, m: Any) -> Any:
-    r""":math:`r = \sqrt{x^2 + (y - \rho)^2}`, :math:`\rho = \sin(2\pi t) / \pi`."""
-    rho = m.sin(2.0 * m.pi * t) / m.pi
-    return m.sqrt(x[0] ** 2 + (x[1] - rho) ** 2)
-
-
-def _updown_phi(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return _updown_r(x, t, m) - _UPDOWN_RADIUS
-
-
-def _updown_u(x: Any, t: Any, m: Any = NUMPY) -> Any:
-    return m.cos(m.pi * _updown_r(x, t, m) / _UPDOWN_RADIUS) * m.sin(m.pi * t)
-
-
-def _updown_w(x: Any, t: Any, m: Any = NUMPY) -> tuple[Any, ...]:
-    return (m.zero(x), 2.0 * m.cos(2.0 * m.pi * t) + m.zero(x))
-
-
 _BUILTIN_CASES: dict[str, Case] = {
     case.name: case
     for case in (
@@ -408,12 +319,12 @@ _BUILTIN_CASES: dict[str, Case] = {
             gdim=2,
             box=((-1.6, -1.6), (2.1, 1.6)),
             t_end=0.5,
-            levelset=_kite_phi,
-            levelset_gradient=_kite_grad,
-            solution=_kite_u,
+            levelset=case_functions.kite_phi,
+            levelset_gradient=case_functions.kite_grad,
+            solution=case_functions.kite_u,
             h0=0.9,
             dt0=0.125,
-            velocity=_kite_w,
+            velocity=case_functions.kite_w,
             alpha=1.0,
         ),
         Case(
@@ -421,12 +332,12 @@ _BUILTIN_CASES: dict[str, Case] = {
             gdim=3,
             box=((-1.0, -1.0, -1.0), (1.4, 1.0, 1.0)),
             t_end=0.5,
-            levelset=_sphere_phi,
-            levelset_gradient=_sphere_grad,
-            solution=_sphere_u,
+            levelset=case_functions.sphere_phi,
+            levelset_gradient=case_functions.sphere_grad,
+            solution=case_functions.sphere_u,
             h0=0.5,
             dt0=0.125,
-            velocity=_sphere_w,
+            velocity=case_functions.sphere_w,
             alpha=1.0,
         ),
         Case(
@@ -434,12 +345,12 @@ _BUILTIN_CASES: dict[str, Case] = {
             gdim=2,
             box=((-0.6, -1.0), (0.6, 1.0)),
             t_end=0.5,
-            levelset=_updown_phi,
-            solution=_updown_u,
+            levelset=case_functions.updown_phi,
+            solution=case_functions.updown_u,
             h0=0.5,
             dt0=0.5,
             distance_limiter=0.5,  # ngsxfem's demo threshold: level 0 needs it
-            velocity=_updown_w,
+            velocity=case_functions.updown_w,
             alpha=1.0,
             refine=True,
         ),
