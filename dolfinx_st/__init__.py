@@ -35,11 +35,7 @@ from dolfinx_st.app.cases import Case, available_cases, load_case
 from dolfinx_st.app.meshes import create_box_mesh, mesh_size
 from dolfinx_st.app.studies import geometry_study, projection_study
 from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
-from dolfinx_st.discretisation.convection_diffusion import (
-    ConvectionDiffusionCase,
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.discretisation.linearisation import derivative
 from dolfinx_st.discretisation.nonlinear import SpaceTimeNonlinearProblem
@@ -66,7 +62,6 @@ __all__ = [
     "BackgroundSpace",
     "Case",
     "CompiledSpaceTimeForm",
-    "ConvectionDiffusionCase",
     "DistanceNewtonError",
     "FEBlending",
     "IdentityMapping",
@@ -104,7 +99,6 @@ __all__ = [
     "ideal_distance",
     "interface_pieces",
     "load_case",
-    "load_dg_case",
     "mapping_errors",
     "mesh_size",
     "oswald_average",
@@ -114,3 +108,15 @@ __all__ = [
     "thread_pools",
     "time_slabs",
 ]
+
+
+def __getattr__(name: str) -> object:
+    """The old names ``ConvectionDiffusionCase`` and ``load_dg_case``, with a warning.
+
+    They are :class:`Case` and :func:`load_case` now (issue 21).
+    """
+    if name in ("ConvectionDiffusionCase", "load_dg_case"):
+        from dolfinx_st.app.cases import moved_name
+
+        return moved_name(__name__, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,11 +1,27 @@
-r"""Compiled (numba) kernels of the cut-cell rules and of the slab matrices' time blocks.
+r"""Compiled (numba) kernels: the per-point loops that NumPy would run as many array passes.
 
-:func:`negative_part_simplices` and :func:`cut_cell_moments` subdivide the negative part of
-a linear level set in the reference cell (the rules of :mod:`dolfinx_st.integration.rules`);
-:func:`take_time_blocks` adds one time point's spatial blocks to the time blocks of a slab
-matrix. The per-point inverse of the deformed element map is in
-:mod:`dolfinx_st._inverse_map` (:func:`~dolfinx_st._inverse_map.invert_deformed_maps`;
-its old name here still works, with a ``DeprecationWarning``).
+Three jobs, each a loop over cells and points that is cheap per point but runs at
+:math:`10^4..10^5` points per slab; in NumPy each step is a dozen array passes, so the
+passes, not the flops, cost. Here one compiled loop does the work at each point.
+
+1. **The negative part of a P1 cell** (:func:`negative_part_simplices`): the simplices of
+   :math:`\{\phi^{lin} < 0\}` in the reference cell from the vertex values of
+   :math:`\phi^{lin}` (the kernel of
+   :func:`dolfinx_st.integration.rules.negative_part_simplices`).
+2. **Space-time moments of the cut cells** (:func:`cut_cell_moments`):
+   :math:`\int_{Q^{lin}\cap(T\times I_n)} \hat x^\alpha P_b(2\tau - 1)`, summed over the
+   time samples and the simplices of the negative part without forming the points (the
+   moments that the fitted cut-cell rules of :mod:`dolfinx_st.integration.rules` match).
+3. **Time blocks of the factorised assembly** (:func:`take_time_blocks`): one time
+   point's spatial CSR blocks times their time factors added to the blocked matrix
+   :math:`(k_t + 1)^2` values per nonzero, zeroing the spatial values on the way (one
+   pass instead of a zeroing, a copy, a product and a scatter; used by
+   :mod:`dolfinx_st.discretisation.assembly`).
+
+The fourth such loop, the per-point inverse of the deformed element maps (the penalty's
+pull-back and the slab transfer), is in :mod:`dolfinx_st._inverse_map`
+(:func:`~dolfinx_st._inverse_map.invert_deformed_maps`; its old name here still works,
+with a ``DeprecationWarning``).
 """
 
 from __future__ import annotations

@@ -37,21 +37,16 @@ import dolfinx
 import numpy as np
 
 from dolfinx_st.app import report
-from dolfinx_st.app.meshes import create_box_mesh, mesh_size
-from dolfinx_st.app.report import ProgressBar
-from dolfinx_st.app.studies import (
+from dolfinx_st.app.cases import Case, load_case
+from dolfinx_st.app.levels import (
     LevelCallback,
-    add_level,
     blending_parameters,
     resolve_limiter,
-    run_level,
+    run_levels,
 )
-from dolfinx_st.discretisation.convection_diffusion import (
-    UFL,
-    ConvectionDiffusionCase,
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.app.meshes import create_box_mesh, mesh_size
+from dolfinx_st.app.report import ProgressBar
+from dolfinx_st.discretisation.convection_diffusion import UFL, SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.blending import Blending, FEBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh
@@ -73,7 +68,7 @@ MeshFactory = Callable[[MPI.Comm, int], dolfinx.mesh.Mesh]
 ERROR_KEYS = (("e_T", "eoc_T"), ("e_max", "eoc_max"), ("e_H1", "eoc_H1"))
 
 
-def case_mesh(case: ConvectionDiffusionCase, comm: MPI.Comm, level: int) -> dolfinx.mesh.Mesh:
+def case_mesh(case: Case, comm: MPI.Comm, level: int) -> dolfinx.mesh.Mesh:
     r"""The background mesh :math:`\mathcal{T}_h` of ``level`` for ``case``.
 
     ``case.refine``: the level-0 gmsh mesh (:math:`h_0`) refined ``level`` times uniformly
@@ -113,7 +108,7 @@ def write_json(path: str | os.PathLike, info: dict[str, Any], comm: MPI.Comm) ->
 
 
 def convection_diffusion_study(
-    case: ConvectionDiffusionCase | str,
+    case: Case | str,
     k: int,
     levels: Sequence[int],
     *,
@@ -140,8 +135,9 @@ def convection_diffusion_study(
     :math:`q_t = k` and :math:`q_s` (default :math:`k`).
 
     Args:
-        case: A :class:`ConvectionDiffusionCase` or a name / case file for
-            :func:`load_dg_case`.
+        case: A :class:`~dolfinx_st.app.cases.Case` with the convection–diffusion data
+            (``velocity``, ``alpha``), or a name / case file for
+            :func:`~dolfinx_st.app.cases.load_case`.
         k: :math:`k = k_s = k_t` (and :math:`q_t`).
         levels: Refinement levels :math:`i`.
         comm: Communicator of the meshes (collective).
@@ -152,7 +148,7 @@ def convection_diffusion_study(
             :math:`\Theta_h = \mathrm{id}`).
         distance_limiter: :math:`\alpha_0` of the mapping's distance limiter (ngsxfem's
             threshold 0.5 on coarse meshes); None: the case's own
-            (:attr:`ConvectionDiffusionCase.distance_limiter`, 0.5 for circle_updown, none
+            (:attr:`~dolfinx_st.app.cases.Case.distance_limiter`, 0.5 for circle_updown, none
             for the others); 0: no limiter.
         petsc_options: KSP options of the slab systems (they override ``solver``).
         solver: ``"direct"``, ``"iterative"`` or ``"auto"`` (default) for the slab systems
@@ -179,14 +175,15 @@ def convection_diffusion_study(
         ``peak_rss_mb`` (the largest peak resident memory of a rank so far, MB),
         ``seconds`` and ``wall``; a level
         whose geometry is under-resolved is a failure record ``{"level", "h", "failed"}``
-        and the study goes on (:func:`~dolfinx_st.app.studies.run_level`).
+        and the study goes on (:func:`~dolfinx_st.app.levels.run_level`).
 
     Raises:
         ValueError: Bad arguments (e.g. ``k < 1``, an unknown case), or from the solver
             (a case of the wrong dimension).
     """
     if isinstance(case, str):
-        case = load_dg_case(case)
+        case = load_case(case)
+    case.check_convection_diffusion()
     if int(k) != k or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k}")
     q_s = int(k) if q_s is None else int(q_s)
@@ -211,7 +208,6 @@ def convection_diffusion_study(
         "has_solution": case.solution is not None,
     }
     info.update(blending_parameters(blending))
-    info["levels"] = []
 
     def callback(info: dict[str, Any], row: dict[str, Any]) -> None:
         if json_path is not None:
@@ -219,39 +215,44 @@ def convection_diffusion_study(
         if on_level is not None:
             on_level(info, row)
 
-    for level in levels:
-        row = run_level(
+    def failure_row(level: int) -> dict[str, Any]:
+        n_slabs = case.num_slabs(level, exact=False)
+        return {
+            "level": level,
+            "h": case.mesh_size(level),
+            "dt": case.t_end / n_slabs,
+            "n_slabs": n_slabs,
+        }
+
+    return run_levels(
+        info,
+        levels,
+        lambda level: _dg_level(
+            case,
+            int(k),
+            int(level),
             comm,
-            lambda level=level: _dg_level(
-                case,
-                int(k),
-                int(level),
-                comm,
-                blending,
-                gamma,
-                q_s,
-                distance_limiter,
-                petsc_options,
-                progress,
-                mesh_factory,
-                rebalance,
-                levelset_approximation,
-                solver,
-            ),
-            f"convection-diffusion study, level {level}",
-            {
-                "level": int(level),
-                "h": case.mesh_size(int(level)),
-                "dt": case.t_end / case.num_slabs(int(level)),
-                "n_slabs": case.num_slabs(int(level)),
-            },
-        )
-        add_level(info, row, ERROR_KEYS if case.solution is not None else (), callback)
-    return info
+            blending,
+            gamma,
+            q_s,
+            distance_limiter,
+            petsc_options,
+            progress,
+            mesh_factory,
+            rebalance,
+            levelset_approximation,
+            solver,
+        ),
+        comm=comm,
+        what="convection-diffusion study",
+        failure_row=failure_row,
+        error_keys=ERROR_KEYS if case.solution is not None else (),
+        on_level=callback,
+    )
 
 
 def _dg_level(
-    case: ConvectionDiffusionCase,
+    case: Case,
     k: int,
     level: int,
     comm: MPI.Comm,
@@ -298,7 +299,7 @@ def _dg_level(
     u0 = case.initial(st.x, UFL) if case.initial is not None else case.solution(st.x, 0.0, UFL)
     initial_mass = CompiledSpaceTimeForm(st, u0 * st.dOmega_start)
     seconds["setup"] = time.perf_counter() - tic
-    n_slabs = case.num_slabs(level)
+    n_slabs = case.num_slabs(level, exact=False)
     e_max = 0.0
     grad_sq = 0.0
     ndofs = 0
