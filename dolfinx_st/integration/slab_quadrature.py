@@ -32,6 +32,7 @@ import numpy.typing as npt
 import ufl
 from dolfinx import fem
 
+from dolfinx_st._parallel import raise_on_every_rank
 from dolfinx_st.geometry.slab import TimeSlab, gauss_legendre
 from dolfinx_st.integration.fitted_weights import (
     fit_weights_to_rule,
@@ -509,18 +510,19 @@ class SlabQuadrature:
             out[index] = values
             if c.cache_key is not None:
                 pq.samples[c.cache_key] = values
+
         # every rank samples the same parts: decide together, so that a bad value on one
         # rank raises on all of them instead of leaving the others waiting
-        errors = self.space.mesh.comm.allgather(error)
-        if any(errors):
+        def failed(rank: int, message: str) -> ValueError:
             for _, c in todo:
                 pq.samples.pop(c.cache_key, None)
-            rank = next(r for r, e in enumerate(errors) if e)
-            raise ValueError(
+            return ValueError(
                 f"a coefficient callable f(x, t) failed in slab [{self.slab.t_start:g}, "
-                f"{self.slab.t_end:g}] on rank {rank}: {errors[rank]}; check the callable for "
+                f"{self.slab.t_end:g}] on rank {rank}: {message}; check the callable for "
                 "NaN/inf and its (3, n) input"
             )
+
+        raise_on_every_rank(self.space.mesh.comm, error or None, failed)
         return out  # type: ignore[return-value]
 
     def prepare(
