@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Blending", "FEBlending", "SmoothBlending", "smooth_blending_function"]
+__all__ = ["Blending", "FEBlending", "SmoothBlending", "as_blending", "smooth_blending_function"]
 
 
 def smooth_blending_function(
@@ -83,3 +83,29 @@ class SmoothBlending:
 
 
 Blending = FEBlending | SmoothBlending
+
+
+def as_blending(blending: Blending | str | None) -> Blending:
+    """The blending of a mapping argument: FE (default), smooth, or their names.
+
+    ``"fe"`` / ``"smooth"`` give :class:`FEBlending` / :class:`SmoothBlending` with its
+    default :math:`w_b` and :math:`s`; None gives :class:`FEBlending`.
+
+    Raises:
+        ValueError: An unknown name.
+        TypeError: Anything else that is not a blending.
+    """
+    if isinstance(blending, str):
+        named = {"fe": FEBlending, "smooth": SmoothBlending}
+        if blending not in named:
+            raise ValueError(
+                f"blending must be 'fe', 'smooth', FEBlending() or SmoothBlending(w_b, s); "
+                f"got {blending!r}"
+            )
+        blending = named[blending]()
+    if blending is not None and not callable(blending):
+        raise TypeError(
+            f"blending must be FEBlending(), SmoothBlending(w_b, s), 'fe' or 'smooth'; got "
+            f"{type(blending).__name__}"
+        )
+    return FEBlending() if blending is None else blending

@@ -15,15 +15,12 @@ from dolfinx import fem
 from dolfinx.common import Timer
 
 from dolfinx_st._typing import LevelSetInput
-from dolfinx_st.geometry.averaging import oswald_average
-from dolfinx_st.geometry.blending import Blending, FEBlending
-from dolfinx_st.geometry.distance import (
-    clamp_distances,
-    line_polynomial_coefficients,
-    raise_on_failure,
-    solve_line_polynomials,
+from dolfinx_st.geometry.blending import Blending, FEBlending, as_blending
+from dolfinx_st.geometry.displacement import (
+    averaged_displacement,
+    cell_displacements,
+    zero_displacements,
 )
-from dolfinx_st.geometry.extension import extend_into_neighbour_layer
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet, check_levelset_approximation
 from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
@@ -47,6 +44,37 @@ def _boundary_vertex_dofs(space: BackgroundSpace) -> npt.NDArray[np.int32]:
     facets = dolfinx.mesh.exterior_facet_indices(mesh.topology)
     on_boundary = fem.locate_dofs_topological(space.scalar_space, tdim - 1, facets)
     return np.intersect1d(on_boundary, space.vertex_dofs.ravel()).astype(np.int32)
+
+
+def check_inside_box(
+    phi: SpaceTimeLevelSet, boundary_vertex_dofs: npt.NDArray[np.int32], outside_box: str
+) -> None:
+    r"""Act on :math:`\phi^{lin}_i < 0` at boundary vertices (collective, every rank).
+
+    ``outside_box``: ``"warn"`` (a ``UserWarning``), ``"raise"`` (a ``ValueError``) or
+    ``"ignore"``, where the domain :math:`\Omega^{lin}(t_i)` reaches a vertex of the
+    background mesh's boundary (``boundary_vertex_dofs``) at some time node.
+    """
+    if outside_box == "ignore":
+        return
+    values = phi.nodal_values[:, boundary_vertex_dofs]  # (T, nb)
+    local = np.count_nonzero(np.any(values < 0.0, axis=0))
+    first = np.flatnonzero(np.any(values < 0.0, axis=1))
+    comm = phi.space.mesh.comm
+    total = int(comm.allreduce(int(local), op=MPI.SUM))  # vertices shared by ranks repeat
+    if total == 0:
+        return
+    node = int(comm.allreduce(int(first[0]) if first.size else phi.slab.num_nodes, MPI.MIN))
+    message = (
+        f"the domain leaves the background mesh: phi_lin < 0 at {total} boundary vertex "
+        f"dof(s) (counted per rank) at time node {node}, t = "
+        f"{float(phi.slab.time_nodes[node]):g}; the box cuts Omega_h(t) off there. "
+        "Enlarge the background box (BOX) or end the run earlier (T_END); pass "
+        "outside_box='ignore' if the domain is meant to meet the box boundary"
+    )
+    if outside_box == "raise":
+        raise ValueError(message)
+    warnings.warn(message, UserWarning, stacklevel=3)
 
 
 @dataclass(frozen=True)
@@ -180,22 +208,7 @@ class SpaceTimeMapping:
         self.outside_box = outside_box
         self._boundary_vertex_dofs = _boundary_vertex_dofs(self.space)
         self.time_degree = int(time_degree)
-        if isinstance(blending, str):  # "fe" / "smooth" (default width and smoothness)
-            from dolfinx_st.geometry.blending import SmoothBlending
-
-            named = {"fe": FEBlending, "smooth": SmoothBlending}
-            if blending not in named:
-                raise ValueError(
-                    f"blending must be 'fe', 'smooth', FEBlending() or SmoothBlending(w_b, s); "
-                    f"got {blending!r}"
-                )
-            blending = named[blending]()
-        if blending is not None and not callable(blending):
-            raise TypeError(
-                f"blending must be FEBlending(), SmoothBlending(w_b, s), 'fe' or 'smooth'; got "
-                f"{type(blending).__name__}"
-            )
-        self.blending = FEBlending() if blending is None else blending
+        self.blending = as_blending(blending)
         self.search_direction = search_direction
         self.max_distance_ratio = float(max_distance_ratio)
         self.max_newton_iterations = int(max_newton_iterations)
@@ -314,7 +327,7 @@ class SpaceTimeMapping:
             phi = SpaceTimeLevelSet(
                 space, levelset, slab, time=time, approximation=self.levelset_approximation
             )
-            self._check_inside_box(phi)
+            check_inside_box(phi, self._boundary_vertex_dofs, self.outside_box)
         timings["levelset"] = timer.elapsed().total_seconds()
 
         with _seconds("active cells") as timer:
@@ -330,24 +343,31 @@ class SpaceTimeMapping:
         timings["active_cells"] = timer.elapsed().total_seconds()
 
         with _seconds("distance") as timer:
-            displacement, distances, search_seconds, clamped = self._cell_displacements(
-                phi, owned_active, dof_blending
-            )
+            if self._solves_distances():
+                displacement, distances, search_seconds, clamped = cell_displacements(
+                    space,
+                    phi,
+                    owned_active,
+                    dof_blending,
+                    search_direction=self.search_direction,
+                    max_newton_iterations=self.max_newton_iterations,
+                    max_distance_ratio=self.max_distance_ratio,
+                    distance_limiter=self.distance_limiter,
+                )
+            else:
+                displacement, distances, search_seconds, clamped = zero_displacements(
+                    phi, owned_active, space
+                )
         # the Oswald average of the gradients (G_{h,i}) is O(dofs of the mesh) per slab;
         # "distance" is the kernel: Taylor coefficients along G and the Newton solves
         timings["search_direction"] = search_seconds
         timings["distance"] = timer.elapsed().total_seconds() - search_seconds
 
         with _seconds("averaging") as timer:
-            nt, nc, nn, gdim = displacement.shape
-            stacked = displacement.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
-            averaged, count = oswald_average(
-                space.dof_index_map, space.cell_dofs[owned_active], stacked
+            values = averaged_displacement(
+                space, displacement, owned_active, active, isinstance(self.blending, FEBlending)
             )
-            if isinstance(self.blending, FEBlending):
-                averaged = extend_into_neighbour_layer(space, averaged, count > 0, active)
-            values = np.ascontiguousarray(averaged.reshape(-1, nt, gdim).transpose(1, 0, 2))
-            values.flags.writeable = False
+            nt = values.shape[0]
             deformation = []
             for i in range(nt):
                 f = fem.Function(space.vector_space, name=f"deformation_{i}")
@@ -366,33 +386,10 @@ class SpaceTimeMapping:
             deformation_values=values,
             distance_values=distances,
             timings=timings,
-            num_distance_solves=nt * nc * nn if self._solves_distances() else 0,
+            num_distance_solves=distances.size if self._solves_distances() else 0,
             num_clamped_nodes=clamped,
         )
         return self
-
-    def _check_inside_box(self, phi: SpaceTimeLevelSet) -> None:
-        r"""Act on :math:`\phi^{lin}_i < 0` at boundary vertices (collective, every rank)."""
-        if self.outside_box == "ignore":
-            return
-        values = phi.nodal_values[:, self._boundary_vertex_dofs]  # (T, nb)
-        local = np.count_nonzero(np.any(values < 0.0, axis=0))
-        first = np.flatnonzero(np.any(values < 0.0, axis=1))
-        comm = self.mesh.comm
-        total = int(comm.allreduce(int(local), op=MPI.SUM))  # vertices shared by ranks repeat
-        if total == 0:
-            return
-        node = int(comm.allreduce(int(first[0]) if first.size else phi.slab.num_nodes, MPI.MIN))
-        message = (
-            f"the domain leaves the background mesh: phi_lin < 0 at {total} boundary vertex "
-            f"dof(s) (counted per rank) at time node {node}, t = "
-            f"{float(phi.slab.time_nodes[node]):g}; the box cuts Omega_h(t) off there. "
-            "Enlarge the background box (BOX) or end the run earlier (T_END); pass "
-            "outside_box='ignore' if the domain is meant to meet the box boundary"
-        )
-        if self.outside_box == "raise":
-            raise ValueError(message)
-        warnings.warn(message, UserWarning, stacklevel=3)
 
     def _solves_distances(self) -> bool:
         r"""Whether :math:`d_{h,i}` needs solves.
@@ -401,77 +398,6 @@ class SpaceTimeMapping:
         and :math:`\Theta_h = \mathrm{id}` exactly.
         """
         return self.space.degree > 1
-
-    def _cell_displacements(
-        self,
-        phi: SpaceTimeLevelSet,
-        cells: npt.NDArray[np.int32],
-        dof_blending: npt.NDArray[np.float64] | None,
-    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
-        r"""Per-cell :math:`d_{h,i}G_{h,i}` at the P^{q_s} nodes of ``cells`` (``def_dhi``).
-
-        Returns:
-            ``(displacement, distances, search_direction_seconds, num_clamped)``: shapes
-            ``(T, nc, nn, gdim)`` and ``(T, nc, nn)``, the seconds of the search direction
-            :math:`G_{h,i}` and the number of nodes the limiter clamped (all ranks).
-        """
-        if not self._solves_distances():
-            return _zero_displacements(phi, cells, self.space)
-        space = self.space
-        tdim, gdim = space.tdim, space.gdim
-        nt = phi.slab.num_nodes
-        nn = space.reference_nodes.shape[0]
-        nc = cells.size
-        tab = space.node_derivatives  # (nder, nn, ndofs)
-        dofs = phi.cell_values[:, cells, :]  # (T, nc, ndofs)
-        derivs = np.einsum("ajk,tck->tcja", tab, dofs, optimize=True)  # (T, nc, nn, nder)
-        inv_jac = space.inverse_jacobians[cells]  # (nc, tdim, gdim)
-        grad_ref = derivs[..., 1 : tdim + 1]
-        gradient = np.einsum("ckg,tcjk->tcjg", inv_jac, grad_ref)  # J^{-T} grad_ref
-        with _seconds("search direction") as timer:
-            if self.search_direction == "averaged":
-                stacked = gradient.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
-                averaged, _ = oswald_average(space.dof_index_map, space.cell_dofs[cells], stacked)
-                search = (
-                    averaged[space.cell_dofs[cells]].reshape(nc, nn, nt, gdim).transpose(2, 0, 1, 3)
-                )
-            else:
-                search = gradient
-        search_seconds = timer.elapsed().total_seconds()
-        direction_ref = np.einsum("ckg,tcjg->tcjk", inv_jac, search)
-        vertex_values = phi.vertex_values[:, cells, :]  # (T, nc, tdim+1)
-        linear = np.einsum("jv,tcv->tcj", space.node_barycentric, vertex_values)
-        if dof_blending is None:
-            target = linear
-        else:
-            b = dof_blending[:, space.cell_dofs[cells]]
-            target = (1.0 - b) * linear + b * derivs[..., 0]
-        alphas, inv_fact = space.taylor_weights
-        coeffs = line_polynomial_coefficients(
-            derivs.reshape(-1, derivs.shape[-1]),
-            direction_ref.reshape(-1, tdim),
-            alphas,
-            inv_fact,
-            space.degree,
-        )
-        h = np.broadcast_to(space.cell_diameters[cells][None, :, None], (nt, nc, nn))
-        search_norm = np.linalg.norm(search, axis=-1)
-        scale = np.maximum(h * search_norm, np.finfo(np.float64).tiny).reshape(-1)
-        d, converged, residual = solve_line_polynomials(
-            coeffs, target.reshape(-1), scale, max_iterations=self.max_newton_iterations
-        )
-        d = d.reshape(nt, nc, nn)
-        ratio = np.abs(d) * search_norm / h
-        converged = converged.reshape(nt, nc, nn)
-        comm = self.mesh.comm
-        if self.distance_limiter is None:
-            failed = ~converged | ~(ratio <= self.max_distance_ratio)
-            global_cells = self.mesh.topology.index_map(tdim).local_to_global(cells)
-            raise_on_failure(comm, failed, global_cells, residual.reshape(nt, nc, nn), ratio)
-            clamped = 0
-        else:
-            d, clamped = clamp_distances(comm, d, converged, search_norm, h, self.distance_limiter)
-        return d[..., None] * search, d, search_seconds, clamped
 
     def _combine(self, weights: npt.NDArray[np.float64], name: str) -> fem.Function:
         f = fem.Function(self.space.vector_space, name=name)
@@ -530,15 +456,3 @@ class IdentityMapping(SpaceTimeMapping):
     def _solves_distances(self) -> bool:
         """Never: :math:`D_i = 0`."""
         return False
-
-
-def _zero_displacements(
-    phi: SpaceTimeLevelSet, cells: npt.NDArray[np.int32], space: BackgroundSpace
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], float, int]:
-    r"""The displacements of :math:`\Theta_h = \mathrm{id}`.
-
-    Zeros of the shapes of :meth:`SpaceTimeMapping._cell_displacements`, no search
-    direction, nothing clamped.
-    """
-    shape = (phi.slab.num_nodes, cells.size, space.reference_nodes.shape[0], space.gdim)
-    return np.zeros(shape), np.zeros(shape[:3]), 0.0, 0
