@@ -2,9 +2,8 @@
 
 Several ranks on one node each start a BLAS (OpenBLAS), OpenMP and numba pool of as many
 threads as the node has cores, so ``mpiexec -n 2`` on 2 cores runs 4 or more busy threads.
-Measured on this project's 2-core machines (issue 22): the kite projection at k = 2,
-level 4 on 2 ranks took 14.4-17.0 s with no thread variable set and 10.6-13.3 s with
-``OMP_NUM_THREADS=1``; the ghost-penalty stage 2.8-3.8 s against 1.2-1.3 s.
+On this project's 2-core machines that made 2-rank runs slower than serial ones (issue 22:
+the ghost-penalty stage took about 2.5 times as long as with ``OMP_NUM_THREADS=1``).
 
 :func:`limit_threads_under_mpi` is called by ``import dolfinx_st`` before anything loads a
 BLAS. When the process was started by an MPI launcher with more than one rank and the user

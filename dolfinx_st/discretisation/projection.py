@@ -128,8 +128,7 @@ class SpaceTimeL2Projection:
             :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab
             (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time). Kite, FE
             blending: the errors change by at most 9e-4 relative (k = 2, levels 1–3) and
-            5e-5 (k = 4, levels 1–2); the errors stage takes 1.9 s instead of 0.3 s at
-            k = 2 level 3.
+            5e-5 (k = 4, levels 1–2); the errors stage takes several times as long.
         solver: ``"mumps"`` (default; = ``"direct"``), ``"iterative"`` (CG with the
             nearest-Kronecker preconditioner, h-robust: 14–16 iterations), ``"auto"`` (per
             slab by the measured crossover,

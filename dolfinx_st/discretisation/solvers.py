@@ -96,7 +96,7 @@ def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[s
     - ``ICNTL(14) = 100``: twice the workspace MUMPS estimates (its estimate was short,
       ``INFOG(1) = -9``, for sphere3d k = 3 on 2 ranks);
     - ``ICNTL(8) = 0``: no scaling; mass + penalty systems are well scaled, and the scaling
-      took a third of the solve (70 -> 46 ms, DG circle_updown k = 2, level 4).
+      took about a third of the solve of a DG slab when it was measured.
 
     Args:
         symmetric: Cholesky (SBAIJ) instead of LU.
@@ -123,11 +123,10 @@ def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[s
 ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 20_000}
 r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dimension.
 
-Measured serially on sphere3d k = 2 (``benchmarks/slab_solvers.py``): at level 2 (20 274
-unknowns) the projection took 1.4 s per slab with the Kronecker preconditioner against
-3.1 s with MUMPS, the DG slab 2.4 s against 2.4 s; at level 1 (3 648) MUMPS is 1.7× faster.
-In 2D MUMPS wins at every level measured (up to 15 000 unknowns: 0.06 against 0.12 s for
-the projection), so 2D stays direct."""
+The crossover measured by ``benchmarks/slab_solvers.py`` (the table in the README's "Slab
+solvers"): in 3D the Kronecker-preconditioned Krylov solve overtakes MUMPS between sphere3d
+k = 2 levels 1 and 2 (3 648 and 20 274 unknowns per slab); in 2D MUMPS won at every level
+measured (up to 15 000 unknowns), so 2D stays direct."""
 
 
 def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
