@@ -207,7 +207,8 @@ class SpaceTimeConvectionDiffusion:
             nonnegative on every slab, the cut parts on the error degree and, for
             :math:`e_{H^1}`, :math:`2k_t + 4` in time). circle_updown k = 2 level 2
             against a rule of degree 12/14: e_H1 3e-5 relative off (fitted: 3e-4), e_T 2e-7
-            (fitted: 9e-7); it costs far more than the fitted rule (README, "Norms that cannot come out negative").
+            (fitted: 9e-7); it costs far more than the fitted rule (README, "Norms that
+            cannot come out negative").
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems; they override
