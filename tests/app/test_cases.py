@@ -109,8 +109,9 @@ def test_kite_levels() -> None:
         case.time_step(1.0)  # type: ignore[arg-type]
 
 
-def test_num_slabs_not_integer() -> None:
-    case = Case(
+def _odd_case() -> Case:
+    """T_END = 0.5 is not a multiple of DT0 = 0.3."""
+    return Case(
         name="odd",
         gdim=2,
         box=((0.0, 0.0), (1.0, 1.0)),
@@ -119,6 +120,10 @@ def test_num_slabs_not_integer() -> None:
         h0=0.1,
         dt0=0.3,
     )
+
+
+def test_num_slabs_not_integer() -> None:
+    case = _odd_case()
     with pytest.raises(ValueError, match="not an integer"):
         case.num_slabs(0)
 
@@ -282,14 +287,6 @@ def test_numpy_only_function_refuses_the_ufl_namespace() -> None:
 
 def test_num_slabs_not_exact() -> None:
     """exact=False: the fewest slabs of length <= dt_i (the convection-diffusion rule)."""
-    case = Case(
-        name="odd",
-        gdim=2,
-        box=((0.0, 0.0), (1.0, 1.0)),
-        t_end=0.5,
-        levelset=lambda x, t: x[0],
-        h0=0.1,
-        dt0=0.3,
-    )
+    case = _odd_case()
     assert case.num_slabs(0, exact=False) == 2
     assert case.num_slabs(1, exact=False) == 4
