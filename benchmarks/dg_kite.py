@@ -7,8 +7,9 @@ For each ``k`` this runs, in one go,
   ``python3.11 -m venv /work/ngs-venv && /work/ngs-venv/bin/pip install xfem ngsolve``),
   which also writes its netgen meshes (``maxh = 0.9·2^-i``) to a temporary folder, and
 - ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``) on
-  those meshes with FE blending and with smooth blending, and with FE blending on our own
-  gmsh mesh (``case_mesh``, what ``dolfinx-st solve --case kite`` runs).
+  those meshes with FE blending and with smooth blending (``--wb``, default 0.25), and with
+  FE blending on our own gmsh mesh (``case_mesh``, what ``dolfinx-st solve --case kite``
+  runs).
 
 Settings as the issue: :math:`k_s = k_t = q_s = q_t = k`, :math:`\gamma_J = 0.05`,
 threshold / distance limiter 0.5, Δt = 0.125·2^-i. Both sides' :math:`e_T` are on accurate
@@ -62,7 +63,7 @@ def worker(args: argparse.Namespace) -> None:
         def mesh_factory(c, level):
             return load_mesh(c, Path(args.mesh_dir) / f"kite_level{level}.npz")
 
-    blending = FEBlending() if args.blending == "fe" else SmoothBlending()
+    blending = FEBlending() if args.blending == "fe" else SmoothBlending(width=args.wb)
     convection_diffusion_study(
         "kite",
         args.k[0],
@@ -121,6 +122,13 @@ def main() -> None:
     parser.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2, 3])
     parser.add_argument("--ngs-python", default=NGS_PYTHON)
     parser.add_argument("--json", help="write all results here")
+    parser.add_argument(
+        "--wb",
+        type=float,
+        default=0.25,
+        help="w_b of our smooth blending (s = 4; default 0.25, the slow tier's for the kite;"
+        " the CLI's 0.1 gives 5.9e-5 at k = 3 level 3)",
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--blending", default="fe", help=argparse.SUPPRESS)
     parser.add_argument("--mesh-dir", default="", help=argparse.SUPPRESS)
@@ -161,6 +169,7 @@ def main() -> None:
                 out = os.path.join(tmp, f"ours_k{k}_{variant}.json")
                 cmd = [sys.executable, str(Path(__file__).resolve()), "--worker"]
                 cmd += ["--k", str(k), "--levels", *lv, "--blending", blending, "--out", out]
+                cmd += ["--wb", str(args.wb)]
                 if mesh_dir:
                     cmd += ["--mesh-dir", mesh_dir]
                 _run(cmd, env)
