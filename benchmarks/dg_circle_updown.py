@@ -47,6 +47,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ngs_venv import ensure_ngs_python
+
 HERE = Path(__file__).resolve().parent
 NGS_PYTHON = "/work/ngs-venv/bin/python"
 MESH_DIR = "/work/ngs-meshes"
@@ -140,6 +142,8 @@ def main() -> None:
     )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if not args.worker:
+        args.ngs_python = ensure_ngs_python(args.ngs_python)
     if args.worker:
         worker(
             argparse.Namespace(
@@ -154,7 +158,12 @@ def main() -> None:
     plan = {k: list(args.levels) for k in args.k}
     if args.plan:
         plan = {int(p.split(":")[0]): _levels(p.split(":")[1]) for p in args.plan}
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "PYTHONPATH": os.pathsep.join([str(HERE.parent), str(HERE)]),  # this tree's package
+    }
     mpiexec = Path(sys.executable).parent / "mpiexec"
     mpiexec_cmd = str(mpiexec) if mpiexec.exists() else shutil.which("mpiexec") or "mpiexec"
     results = {}

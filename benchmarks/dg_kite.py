@@ -40,6 +40,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ngs_venv import ensure_ngs_python
+
 HERE = Path(__file__).resolve().parent
 NGS_PYTHON = "/work/ngs-venv/bin/python"
 
@@ -134,6 +136,8 @@ def main() -> None:
     parser.add_argument("--mesh-dir", default="", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if not args.worker:
+        args.ngs_python = ensure_ngs_python(args.ngs_python)
     if args.worker:
         args.json = args.out
         worker(args)

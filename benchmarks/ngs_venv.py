@@ -1,0 +1,41 @@
+"""The ngsxfem interpreter of the side-by-side benchmarks, made where it is missing.
+
+ngsxfem (``xfem``, ``ngsolve``) has Python 3.11 wheels and needs no dolfinx, so it lives in a
+venv of its own: :func:`ensure_ngs_python` returns the interpreter at the given path and, if
+there is none, makes the venv with a Python 3.11 found on PATH or under pyenv and installs
+``xfem ngsolve`` into it (network needed once, a few minutes).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+
+def _python311() -> str:
+    found = shutil.which("python3.11")
+    if found:
+        return found
+    pyenv = shutil.which("pyenv")
+    if pyenv:
+        root = subprocess.run([pyenv, "root"], capture_output=True, text=True).stdout.strip()
+        candidates = sorted(Path(root, "versions").glob("3.11.*/bin/python3"))
+        if candidates:
+            return str(candidates[-1])
+    raise SystemExit("no Python 3.11 found for the ngsxfem venv: install one or pass --ngs-python")
+
+
+def ensure_ngs_python(python: str) -> str:
+    """``python`` if it runs ``import xfem``; else the venv around it, made and filled."""
+    exe = Path(python)
+    if (
+        exe.exists()
+        and subprocess.run([python, "-c", "import xfem"], capture_output=True).returncode == 0
+    ):
+        return python
+    venv = exe.parent.parent
+    print(f"[ngs] making the ngsxfem venv {venv} (python3.11 -m venv; pip install xfem ngsolve)")
+    subprocess.run([_python311(), "-m", "venv", str(venv)], check=True)
+    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "xfem", "ngsolve"], check=True)
+    return str(venv / "bin" / "python")
