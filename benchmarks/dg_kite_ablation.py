@@ -31,10 +31,8 @@ from mpi4py import MPI
 import numpy as np
 from dg_circle_updown import load_mesh
 
-from dolfinx_st.discretisation.convection_diffusion import (
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.app.cases import load_case
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs
@@ -61,7 +59,7 @@ def main() -> None:
     p.add_argument("--label", default="")
     a = p.parse_args()
     warnings.simplefilter("ignore", UserWarning)
-    case = load_dg_case("kite")
+    case = load_case("kite")
     comm = MPI.COMM_WORLD
     for level in a.levels:
         tic = time.perf_counter()

@@ -7,7 +7,7 @@ Needs ngsxfem (Python 3.11 wheels), not dolfinx; it runs in its own interpreter:
         --json ngs_kite_k2.json --export-mesh /tmp/kite-meshes
 
 It is ``benchmarks/ngsxfem_dg.py`` (ngsxfem 2.1's ``spacetimeDG_unfitted.py``) with the data
-of our DG case ``kite`` (:func:`dolfinx_st.discretisation.convection_diffusion.load_dg_case`):
+of our DG case ``kite`` (:func:`dolfinx_st.app.cases.load_case`):
 box [-1.6, 2.1] x [-1.6, 1.6], T = 0.5, ρ = (1 − y²) t, r = |(x − ρ, y)|, φ = r − 1,
 w = (1 − y², 0) (div w = 0, φ transported by w: w·n = V_n), α = 1, u = cos(π r) sin(π t)
 (∂_n u = 0 on r = 1: the natural zero-flux condition holds exactly), f manufactured,

@@ -21,17 +21,15 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
+from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.solve import case_mesh
-from dolfinx_st.discretisation.convection_diffusion import (
-    SpaceTimeConvectionDiffusion,
-    load_dg_case,
-)
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs
 
 
 def _kite_e_t(level: int, **options) -> float:
-    case = load_dg_case("kite")
+    case = load_case("kite")
     mesh = case_mesh(case, MPI.COMM_WORLD, level)
     mapping = SpaceTimeMapping(mesh, 2, 2, distance_limiter=0.5)
     solver = SpaceTimeConvectionDiffusion(mapping, case, 2, 2, solver="direct", **options)
