@@ -298,6 +298,7 @@ def solve_row(r: dict[str, Any]) -> str:
     # fallbacks that change the result are part of the row, not only of a log
     fallbacks = {
         "penalty affine points": r.get("penalty_affine_points", 0),
+        "penalty one-sided points": r.get("penalty_one_sided_points", 0),
         "clamped nodes": r.get("clamped_nodes", 0),
         "transfer failures": r.get("transfer_failures", 0),
         "slabs solved by MUMPS after the iterative solve failed": r.get("iterative_fallbacks", 0),

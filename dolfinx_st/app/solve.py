@@ -304,7 +304,7 @@ def _dg_level(
     ndofs = 0
     mismatch = 0.0
     failures = 0
-    affine_points = clamped = 0
+    affine_points = clamped = one_sided = 0
     mass_0 = float("nan")
     result = None
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
@@ -322,6 +322,7 @@ def _dg_level(
         mismatch = max(mismatch, result.slab_end_mismatch)
         failures += result.transfer_newton_failures
         affine_points += result.penalty_affine_points
+        one_sided += result.penalty_one_sided_points
         clamped += result.clamped_nodes
         iterations.append(solver.problem.iterations)
         used.add(solver.problem.solver_used)
@@ -348,6 +349,7 @@ def _dg_level(
         "slab_end_mismatch": mismatch,
         "transfer_failures": int(failures),
         "penalty_affine_points": int(affine_points),
+        "penalty_one_sided_points": int(one_sided),
         "clamped_nodes": int(clamped),
         "solver_used": sorted(used),
         "iterative_fallbacks": int(solver.problem.iterative_fallbacks),

@@ -410,7 +410,9 @@ def projection_study(
     summed over the slabs, one entry per rank) measure the partition balance.
     ``penalty_affine_points`` counts the ghost-penalty quadrature points where the
     deformed pull-back does not exist and the affine one was used (all slabs),
-    ``penalty_max_residual`` the largest :math:`|\Phi_o(\hat x) - y| / h` there.
+    ``penalty_max_residual`` the largest :math:`|\Phi_o(\hat x) - y| / h` there;
+    ``penalty_one_sided_points`` those without a pull-back whose half of the patch was left
+    out instead (the patch integrated over the neighbour only).
 
     Args:
         case: The case; it must define the solution :math:`u(x, t)`.
@@ -540,7 +542,7 @@ def _projection_level(
     iterations: list[int] = []
     err_q = 0.0
     max_dofs = 0
-    affine_points = 0
+    affine_points = one_sided = 0
     worst = 0.0  # largest residual / h of the affine pull-back where it is used
     local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
@@ -554,6 +556,7 @@ def _projection_level(
         err_q += result.error_squared
         max_dofs = max(max_dofs, result.num_dofs)
         affine_points += result.penalty_affine_points
+        one_sided += int(getattr(result, "penalty_one_sided_points", 0))
         clamped += mapping.geometry.num_clamped_nodes
         iterations.append(projection.problem.iterations)
         worst = max(worst, float(getattr(result, "penalty_max_residual", 0.0)))
@@ -586,6 +589,7 @@ def _projection_level(
         "active_cell_slabs_per_rank": band_per_rank,
         "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
         "penalty_affine_points": int(affine_points),
+        "penalty_one_sided_points": int(one_sided),
         "penalty_max_residual": worst,
         "clamped_nodes": int(clamped),
         "iterations": iteration_summary(iterations),

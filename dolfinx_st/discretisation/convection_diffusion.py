@@ -297,6 +297,10 @@ class SlabResult:
             deformed patch map :math:`\Phi_o` has no inverse and the affine pull-back was
             used: a fallback of coarse meshes whose mapping folds, where the penalty (and
             so :math:`u_h`) also depends on rounding, e.g. on the partition.
+        penalty_one_sided_points: Ghost-penalty points where :math:`\Phi_o` has no inverse
+            and the half of the patch on their cell was left out (the patch integrated over
+            the neighbour only; see
+            :func:`~dolfinx_st.discretisation.patch_matrices.compute_patch_matrices`).
         clamped_nodes: Nodes clamped by the mapping's distance limiter in this slab (all
             ranks; a study sums them over the slabs).
         seconds: Wall time per stage on this rank (``transfer``: the values of
@@ -312,6 +316,7 @@ class SlabResult:
     penalty_affine_points: int
     clamped_nodes: int
     seconds: dict[str, float]
+    penalty_one_sided_points: int = 0
 
 
 class SpaceTimeConvectionDiffusion:
@@ -544,6 +549,7 @@ class SpaceTimeConvectionDiffusion:
             slab_end_mismatch=mismatch,
             transfer_newton_failures=failures,
             penalty_affine_points=int(self.penalty.affine_points),
+            penalty_one_sided_points=int(self.penalty.one_sided_points),
             clamped_nodes=int(self.mapping.num_clamped_nodes),
             seconds=seconds,
         )

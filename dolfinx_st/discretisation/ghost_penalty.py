@@ -110,7 +110,15 @@ class PatchGhostPenalty:
     @property
     def affine_points(self) -> int:
         """Points of the last slab (all ranks, all time points) with the affine pull-back."""
-        return self.report.failed_points
+        return self.report.affine_points
+
+    @property
+    def one_sided_points(self) -> int:
+        """Points of the last slab (all ranks, all time points) left out with their half patch.
+
+        These have no pull-back; the patch is integrated over the other cell only.
+        """
+        return self.report.one_sided_points
 
     @property
     def max_residual(self) -> float:

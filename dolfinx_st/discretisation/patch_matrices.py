@@ -22,9 +22,11 @@ The factor :math:`\gamma` and the time integral are left to the caller.
 
 The pull-back :math:`\Phi_o^{-1}(\Phi_j(\hat x_q))` is found by Newton started at the affine
 pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuation from
-the affine map (:mod:`dolfinx_st._inverse_map`). Points where the neighbour's deformed
-map folds (no inverse connected to the affine one) keep the affine pull-back; they are
-counted in the :class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` that
+the affine map (:mod:`dolfinx_st._inverse_map`). Where the neighbour's deformed map folds
+(no inverse exists), the half of the patch on that cell is left out and the other half
+integrated alone (scaled to the patch); only where both halves fold the affine pull-back
+is used. Both are counted in the
+:class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` that
 :func:`compute_patch_matrices` returns with the matrices, never silent.
 
 Everything is vectorised over facets with NumPy; the local matrices are a dense
@@ -113,6 +115,7 @@ def _patch_matrices_chunk(
     reject_folded: bool = False,
     override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
     | None = None,
+    one_sided: npt.NDArray[np.intp] | None = None,
 ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
     r"""Local matrices of :math:`J_s` for one chunk of patches.
 
@@ -128,6 +131,9 @@ def _patch_matrices_chunk(
         reject_folded: Treat converged points on a folded sheet as failed.
         override: ``(sides, points, X)``: pull-back points that replace those of Newton
             (``sides`` indexes the flattened ``(n, 2)`` pairs of patch and cell).
+        one_sided: Sides ``2 p + j`` (flattened as ``override``'s) whose half
+            :math:`\Phi_j(T_j)` of the patch is left out: the other half is integrated alone,
+            scaled by :math:`|\omega_F| / |\Phi_o(T_o)|` (see :func:`compute_patch_matrices`).
 
     Returns:
         ``(matrices, failures, num_folded)``: matrices of shape ``(n, 2 ndofs, 2 ndofs)``,
@@ -159,6 +165,14 @@ def _patch_matrices_chunk(
         x = x + gtab[0] @ deformation
         grad = np.stack([gtab[1 + t] @ deformation for t in range(tdim)], axis=-1)
         w = weights[None, None, :] * np.abs(det_small(jac[:, :, None] + grad))
+    if one_sided is not None and one_sided.size:
+        # the half of T_j has no pull-back into T_o: integrate over Phi_o(T_o) only, scaled
+        # to the measure of the patch (the same scale as the two halves)
+        w = np.array(w)
+        p, j = one_sided // 2, one_sided % 2
+        volume = w.sum(axis=2)  # (n, 2)
+        w[p, 1 - j] *= ((volume[p, 0] + volume[p, 1]) / volume[p, 1 - j])[:, None]
+        w[p, j] = 0.0
 
     # Reference points of x in the other cell o = 1 - j (affine pull-back, then Newton).
     rel = x - origin[:, other, None, :]
@@ -230,6 +244,7 @@ def compute_patch_matrices(
     newton_tolerance: float = 1e-13,
     chunk_size: int | None = None,
     reject_folded: bool = False,
+    on_fold: Literal["one_sided", "affine"] = "one_sided",
 ) -> tuple[npt.NDArray[np.float64], PullBackReport]:
     r"""Local matrices of the direct ghost penalty :math:`J_s` on facet patches, and their report.
 
@@ -256,8 +271,25 @@ def compute_patch_matrices(
     the pull-back is continued from the affine map
     (:func:`~dolfinx_st._inverse_map.continued_pull_back`); the points where that fails
     too lie where :math:`\Phi_o` folds (:math:`\det D\Phi_o = 0` between the affine and
-    the deformed preimage), so :math:`\Phi_o^{-1}` does not exist there: they keep the
-    affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` and are counted in the report.
+    the deformed preimage), so :math:`\Phi_o^{-1}` does not exist there and
+    :math:`\mathcal{E}_o u` is not defined on that part of :math:`\Phi_j(T_j)`. They are
+    counted in the report (``failed_points``). With ``on_fold="one_sided"`` (default) the
+    half :math:`\Phi_j(T_j)` of such a patch is left out and the other half is integrated
+    alone, scaled to the measure of the patch:
+
+    .. math::
+        A_F = \frac{|\Phi_1(T_1)| + |\Phi_2(T_2)|}{|\Phi_o(T_o)|}
+        \int_{\Phi_o(T_o)} (\mathcal{E}_j u - u_o)(\mathcal{E}_j v - v_o),
+
+    which stays symmetric positive semi-definite, vanishes where :math:`u` is one function
+    on the deformed patch (constants included), and, as :math:`\mathcal{E}_j u - u_o` is one
+    polynomial on the (background) patch, controls it on all of :math:`\omega_F` by norm
+    equivalence. Only where the other half fails too (or with ``on_fold="affine"``) the
+    affine pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` is used. In 3D these folds occur
+    where :math:`T_j` is cut and :math:`T_o` lies in the neighbour layer of the FE
+    blending, whose zero extension gives :math:`D_o` gradients
+    :math:`\sim |D|/\varrho_{T_o}` (:math:`\varrho` the inradius): on thin (sliver)
+    cells the polynomial extension of :math:`\Phi_o` folds over :math:`T_j`.
 
     Args:
         element: basix P^k element of :math:`u` (e.g. ``V.element.basix_element``).
@@ -285,6 +317,9 @@ def compute_patch_matrices(
             the patch), treat the point as failed: continue from the affine map, else
             use the affine pull-back. Default ``False`` keeps today's values (such
             points are counted as ``folded_points``).
+        on_fold: Where no pull-back exists: ``"one_sided"`` (default) integrates the patch
+            over the other cell only (counted in ``one_sided_points``), ``"affine"`` uses
+            the affine pull-back (the former behaviour).
 
     Returns:
         ``(matrices, report)``: the local matrices, shape ``(n, 2 ndofs, 2 ndofs)``,
@@ -300,6 +335,9 @@ def compute_patch_matrices(
     data.set_rule(penalty_degree, quadrature_degree)
     data.tolerance, data.max_iterations = newton_tolerance, max_newton_iterations
     data.reject_folded = reject_folded
+    if on_fold not in ("one_sided", "affine"):
+        raise ValueError(f"on_fold must be 'one_sided' or 'affine', got {on_fold!r}")
+    data.one_sided = on_fold == "one_sided"
     if max_newton_iterations < 0 or not newton_tolerance > 0:
         raise ValueError("max_newton_iterations must be >= 0 and newton_tolerance > 0")
     n = data.vertices.shape[0]
@@ -317,13 +355,15 @@ def compute_patch_matrices(
         if chunk_failures:
             chunk_failures["sides"] = chunk_failures["sides"] + 2 * start  # patch-global
             failures.append(chunk_failures)
-    counts = np.array([0, 0, num_folded], dtype=np.int64)  # failed, recovered, folded
+    counts = np.array([0, 0, num_folded, 0], dtype=np.int64)  # failed, recovered, folded, 1-sided
     max_residual = 0.0
     failed: dict[str, npt.NDArray] = {}
     if failures:
         failed = {key: np.concatenate([f[key] for f in failures]) for key in failures[0]}
     if failed and failed["sides"].size:
-        counts[:2], max_residual = data.continue_failed(failed, chunks, matrices)
+        (counts[0], counts[1], counts[3]), max_residual = data.continue_failed(
+            failed, chunks, matrices
+        )
     if data.comm is not None:
         counts = data.comm.allreduce(counts, op=MPI.SUM)
         max_residual = data.comm.allreduce(max_residual, op=MPI.MAX)
@@ -332,6 +372,7 @@ def compute_patch_matrices(
         max_residual_over_h=float(max_residual),
         recovered_points=int(counts[1]),
         folded_points=int(counts[2]),
+        one_sided_points=int(counts[3]),
     )
     return matrices, report
 
@@ -350,6 +391,7 @@ class _PatchData:
     tolerance: float = 1e-13
     max_iterations: int = 20
     reject_folded: bool = False
+    one_sided: bool = True
 
     @classmethod
     def create(
@@ -423,6 +465,7 @@ class _PatchData:
         patches: slice | npt.NDArray[np.intp],
         override: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float64]]
         | None = None,
+        one_sided: npt.NDArray[np.intp] | None = None,
     ) -> tuple[npt.NDArray[np.float64], dict[str, npt.NDArray], int]:
         """:func:`_patch_matrices_chunk` of some of the patches."""
         return _patch_matrices_chunk(
@@ -436,6 +479,7 @@ class _PatchData:
             max_iterations=self.max_iterations,
             reject_folded=self.reject_folded,
             override=override,
+            one_sided=one_sided,
         )
 
     def continue_failed(
@@ -443,13 +487,16 @@ class _PatchData:
         failed: dict[str, npt.NDArray],
         chunks: list[tuple[int, int]],
         matrices: npt.NDArray[np.float64],
-    ) -> tuple[tuple[int, int], float]:
+    ) -> tuple[tuple[int, int, int], float]:
         """Continue the points where Newton failed (all at once); recompute their patches.
 
         Returns:
-            ``((failed, recovered), max_residual)`` on this rank: the points where the
-            continuation failed too (they keep the affine pull-back), those where it found
-            the pull-back, and the largest residual / h of the affine pull-back at the first.
+            ``((failed, recovered, one_sided), max_residual)`` on this rank: the points
+            where the continuation failed too (no pull-back exists), those where it found
+            the pull-back, those of the first whose half of the patch is left out
+            (:attr:`one_sided`, where the other half has a pull-back at every point; the
+            rest keep the affine pull-back), and the largest residual / h of the affine
+            pull-back at the failed points.
         """
         assert self.geometry_element is not None
         # Newton from the affine start failed: continue from the affine map, all at once
@@ -463,7 +510,15 @@ class _PatchData:
             tolerance=self.tolerance,
         )
         ok = state == 1
-        counts = (int(np.sum(~ok)), int(np.sum(ok)))
+        # sides (2 p + j) with a point without pull-back: left out where the other half of
+        # the patch has a pull-back everywhere
+        bad_sides = np.unique(failed["sides"][~ok])
+        if self.one_sided:
+            dropped = bad_sides[~np.isin(bad_sides ^ 1, bad_sides)]
+        else:
+            dropped = bad_sides[:0]
+        num_one_sided = int(np.isin(failed["sides"][~ok], dropped).sum())
+        counts = (int(np.sum(~ok)), int(np.sum(ok)), num_one_sided)
         # the residual |Phi_o(X) - y| / h of the affine pull-back where it stays: how far
         # the point used is from a preimage
         affine = failed["affine"][~ok]
@@ -476,12 +531,14 @@ class _PatchData:
         sides, qpoints, x_ok = failed["sides"][ok], failed["points"][ok], x_cont[ok]
         for start, stop in chunks:
             here = (sides >= 2 * start) & (sides < 2 * stop)
-            if not here.any():
+            drop = dropped[(dropped >= 2 * start) & (dropped < 2 * stop)]
+            if not here.any() and not drop.size:
                 continue
-            patches_here = np.unique(sides[here] // 2)
+            patches_here = np.union1d(sides[here] // 2, drop // 2)
             local = np.searchsorted(patches_here, sides[here] // 2)
             override = (2 * local + sides[here] % 2, qpoints[here], x_ok[here])
-            matrices[patches_here] = self.matrices(patches_here, override)[0]
+            one_sided = 2 * np.searchsorted(patches_here, drop // 2) + drop % 2
+            matrices[patches_here] = self.matrices(patches_here, override, one_sided)[0]
         return counts, max_residual
 
 

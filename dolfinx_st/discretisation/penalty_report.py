@@ -50,8 +50,9 @@ class PullBackReport:
     Counts over all ranks where the computation is collective (with a deformation).
 
     Attributes:
-        failed_points: Quadrature points where no pull-back was found and the affine one
-            :math:`F_o^{-1}(\Phi_j(\hat x_q))` was used.
+        failed_points: Quadrature points where no pull-back was found (the neighbour's map
+            folds): their half of the patch is left out (``one_sided_points``) or the affine
+            pull-back :math:`F_o^{-1}(\Phi_j(\hat x_q))` is used there.
         max_residual_over_h: Largest :math:`|\Phi_o(\hat x^{(o)}_q) - \Phi_j(\hat x_q)| /
             h_{T_o}` (dimensionless) at those points (0 when there are none).
         recovered_points: Points where Newton from the affine start failed and the
@@ -59,12 +60,21 @@ class PullBackReport:
         folded_points: Points where the converged pull-back lies where
             :math:`\det D\Phi_o` has the opposite sign of :math:`\det DF_o` (the neighbour's
             deformed map is folded there; the value is kept, but it is reported).
+        one_sided_points: Of the ``failed_points``, those whose half of the patch was left
+            out (the patch integrated over the other cell only, whose pull-back exists at
+            every point); the others use the affine pull-back (:attr:`affine_points`).
     """
 
     failed_points: int = 0
     max_residual_over_h: float = 0.0
     recovered_points: int = 0
     folded_points: int = 0
+    one_sided_points: int = 0
+
+    @property
+    def affine_points(self) -> int:
+        """Points where the affine pull-back was used: ``failed_points - one_sided_points``."""
+        return self.failed_points - self.one_sided_points
 
     def __add__(self, other: PullBackReport) -> PullBackReport:
         """The report of two computations (e.g. two time points): counts summed, residual max."""
@@ -73,6 +83,7 @@ class PullBackReport:
             max_residual_over_h=max(self.max_residual_over_h, other.max_residual_over_h),
             recovered_points=self.recovered_points + other.recovered_points,
             folded_points=self.folded_points + other.folded_points,
+            one_sided_points=self.one_sided_points + other.one_sided_points,
         )
 
     def as_dict(self) -> dict[str, float]:
@@ -82,6 +93,7 @@ class PullBackReport:
             "max_residual_over_h": self.max_residual_over_h,
             "recovered_points": self.recovered_points,
             "folded_points": self.folded_points,
+            "one_sided_points": self.one_sided_points,
         }
 
     def check(self, on_newton_failure: Literal["raise", "affine"], stacklevel: int = 2) -> None:
@@ -96,8 +108,10 @@ class PullBackReport:
         if self.failed_points > 0:
             warnings.warn(
                 f"deformed patch pull-back: the neighbour's deformed map has no inverse at "
-                f"{self.failed_points} quadrature point(s) (it folds there); the affine "
-                f"pull-back is used, with residual / h up to {self.max_residual_over_h:.2e}. "
+                f"{self.failed_points} quadrature point(s) (it folds there); at "
+                f"{self.one_sided_points} of them the patch is integrated over the other cell "
+                f"only, at {self.affine_points} the affine pull-back is used (residual / h up "
+                f"to {self.max_residual_over_h:.2e}). "
                 "Refine the mesh or reduce the deformation (e.g. a wider smooth blending).",
                 UserWarning,
                 stacklevel=stacklevel + 1,
@@ -142,6 +156,11 @@ class PenaltyMatrices(np.ndarray):
     def recovered_points(self) -> int:
         """:attr:`PullBackReport.recovered_points` of :attr:`report`."""
         return self.report.recovered_points
+
+    @property
+    def one_sided_points(self) -> int:
+        """:attr:`PullBackReport.one_sided_points` of :attr:`report`."""
+        return self.report.one_sided_points
 
     @property
     def folded_points(self) -> int:

@@ -62,6 +62,8 @@ class ProjectionResult:
         penalty_affine_points: Quadrature points (all ranks, all penalty time points) where
             the deformed-patch pull-back did not converge and the affine one was used.
         penalty_max_residual: Largest pull-back residual at those points.
+        penalty_one_sided_points: Points without a pull-back whose half of the patch was
+            left out (the patch integrated over the neighbour only).
         solution: :math:`u_h` on the slab.
     """
 
@@ -72,6 +74,7 @@ class ProjectionResult:
     penalty_affine_points: int = 0
     penalty_max_residual: float = 0.0
     solution: SpaceTimeFunction | None = None
+    penalty_one_sided_points: int = 0
 
 
 def solver_options(
@@ -309,5 +312,6 @@ class SpaceTimeL2Projection:
             seconds=seconds,
             penalty_affine_points=self.penalty.affine_points,
             penalty_max_residual=self.penalty.max_residual,
+            penalty_one_sided_points=self.penalty.one_sided_points,
             solution=self.problem.u,
         )

@@ -564,3 +564,89 @@ def test_newton_failure_raises_everywhere(comm) -> None:
         patch_penalty_matrices(
             element, space, pairs, deformation_values=D, on_newton_failure="ignore"
         )
+
+
+def _layer_fold_setup(comm, amplitude: float = 0.02):
+    """The 3D fold of the sphere3d runs in miniature: D a smooth field on the dofs of the
+    "active" cells (x < 1/2), zero on all other dofs (the FE blending's zero extension), so
+    that on the neighbour layer D_o is a bubble with gradient ~ |D| / inradius whose
+    polynomial extension folds over the active neighbour."""
+    space = BackgroundSpace(_mesh(comm, 3, 4), 2)
+    x = space.dof_coordinates
+    active = space.cell_vertices.mean(axis=1)[:, 0] < 0.5
+    on_active = np.zeros(space.num_dofs, dtype=np.bool_)
+    on_active[space.cell_dofs[active].ravel()] = True
+    D = np.where(on_active[:, None], amplitude * np.sin(9.0 * x[:, ::-1] + 1.0), 0.0)
+    everything = np.ones(space.num_cells, dtype=np.bool_)
+    _, pairs = band_facets(space.mesh, everything, everything)
+    return space, pairs, D
+
+
+def test_fold_in_the_layer_integrates_the_patch_one_sided(comm) -> None:
+    """Where the neighbour's deformed map folds (no pull-back), the patch is integrated
+    over the other cell only, scaled to the patch: A_F = (|T_1| + |T_2|) / |T_o| *
+    sum_q w_q |det DPhi_o| d d^T with d = N(x_q) - N(Phi_j^{-1}(Phi_o(x_q))). Checked
+    against that sum computed here; symmetric PSD, constants in the kernel; patches
+    without a fold are those of on_fold="affine"; no affine pull-back is used."""
+    from dolfinx_st._inverse_map import invert_deformed_maps
+    from dolfinx_st.discretisation.patch_matrices import _positive_quadrature
+
+    space, pairs, D = _layer_fold_setup(comm)
+    element = _element(3, 2)
+    A, report = compute_patch_matrices(element, space, pairs, deformation_values=D)
+    B, report_affine = compute_patch_matrices(
+        element, space, pairs, deformation_values=D, on_fold="affine"
+    )
+    assert report.failed_points == report_affine.failed_points > 0
+    assert report.one_sided_points == report.failed_points and report.affine_points == 0
+    assert report_affine.one_sided_points == 0
+    assert report_affine.affine_points == report_affine.failed_points
+    assert np.array_equal(A, A.transpose(0, 2, 1))
+    eigenvalues = np.linalg.eigvalsh(A)
+    assert np.all(eigenvalues[:, 0] >= -1e-12 * eigenvalues[:, -1])
+    ones = np.ones(2 * element.dim)
+    assert np.all(np.abs(A @ ones).max(axis=1) <= 1e-12 * eigenvalues[:, -1])
+    changed = np.flatnonzero(np.any(A != B, axis=(1, 2)))
+    assert comm.allreduce(changed.size, op=MPI.SUM) > 0
+    # the one-sided patches by hand: which half is kept is the one whose points all have
+    # a pull-back, so try both and require that one of them reproduces A_F
+    points, weights = _positive_quadrature(basix.CellType.tetrahedron, 2 * 2 + 3)
+    gtab = space.element.tabulate(1, points)[..., 0]
+    basis = element.tabulate(0, points)[0, :, :, 0]
+    rng = np.random.default_rng(3)
+    for p in changed[:6]:
+        cells = pairs[p]
+        maps = []
+        for c in cells:
+            dofs = D[space.cell_dofs[c]]
+            grad = np.stack([gtab[1 + t] @ dofs for t in range(3)], axis=-1)
+            jac = space.jacobians[c]
+            y = space.cell_vertices[c, 0] + points @ jac.T + gtab[0] @ dofs
+            maps.append((jac, dofs, y, weights * np.abs(np.linalg.det(jac + grad))))
+        u = rng.standard_normal(2 * element.dim)
+        halves = []
+        for o in (0, 1):  # the kept half: points of T_o pulled back into T_j
+            j = 1 - o
+            jac_j, dofs_j, _, _ = maps[j]
+            _, _, y_o, w_o = maps[o]
+            start = (y_o - space.cell_vertices[cells[j], 0]) @ np.linalg.inv(jac_j).T
+            X, done, _, _ = invert_deformed_maps(
+                space.element,
+                jac_j[None],
+                dofs_j[None],
+                (y_o - space.cell_vertices[cells[j], 0])[None],
+                start[None],
+                np.array([space.cell_diameters[cells[j]]]),
+                tolerance=1e-13,
+                max_iterations=40,
+            )
+            if not done.all():
+                halves.append(None)
+                continue
+            other = element.tabulate(0, X[0])[0, :, :, 0]
+            u_o, u_j = np.split(u, 2) if o == 0 else np.split(u, 2)[::-1]
+            diff = basis @ u_o - other @ u_j
+            scale = (maps[0][3].sum() + maps[1][3].sum()) / w_o.sum()
+            halves.append(scale * np.sum(w_o * diff**2))
+        value = u @ A[p] @ u
+        assert any(h is not None and h == pytest.approx(value, rel=1e-9) for h in halves)
