@@ -83,6 +83,13 @@ def _gmsh_box_model(lo: npt.NDArray[np.float64], up: npt.NDArray[np.float64], h:
     gmsh.option.setNumber("Mesh.ElementOrder", 1)
     gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay (2D and 3D surfaces)
     gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay (the default)
+    # Netgen's optimiser after gmsh's own (3D only): it removes the slivers of the Delaunay
+    # mesh (min inradius / h 0.048 -> 0.080 at h = 0.25 on the sphere3d box). On a sliver
+    # in the FE blending's neighbour layer the zero-extended D has gradients ~ |D| / inradius,
+    # and its polynomial extension folds over the cut neighbour: the ghost penalty's
+    # pull-back has no inverse there (sphere3d k = 2: 2975 / 2878 / 14 733 such points at
+    # levels 0 / 1 / 2 without, 2518 / 153 / 43 with it).
+    gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
     ext = up - lo
     if d == 2:
         tag = gmsh.model.occ.addRectangle(lo[0], lo[1], 0.0, ext[0], ext[1])
@@ -163,8 +170,8 @@ def create_box_mesh(
     - ``kind="unstructured"``: gmsh (OpenCASCADE rectangle / box) on rank 0 with
       ``Mesh.MeshSizeMin = Mesh.MeshSizeMax = h`` and no other size sources, fixed
       random seed and one thread (reproducible), Frontal-Delaunay in 2D and Delaunay in
-      3D; then distributed over ``comm``. Edges are close to ``h``; the longest edge is
-      typically 1.2-1.5 ``h``.
+      3D with Netgen's optimiser (no slivers); then distributed over ``comm``. Edges are
+      close to ``h``; the longest edge is typically 1.2-1.5 ``h``.
     - ``kind="structured"``: :func:`dolfinx.mesh.create_rectangle` (diagonal
       ``right``) or :func:`dolfinx.mesh.create_box` with
       ``n_j = ceil((upper_j - lower_j) / h)`` cells per direction. The legs of each

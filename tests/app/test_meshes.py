@@ -152,3 +152,26 @@ def test_check_simplex_rejects_curved_geometry() -> None:
     curved = dolfinx.fem.interpolate_geometry(mesh, p2)
     with pytest.raises(ValueError, match="degree 2"):
         check_simplex_affine(curved)
+
+
+@pytest.mark.parametrize("h", [0.5, 0.25])
+def test_unstructured_3d_mesh_has_no_slivers(h: float) -> None:
+    """Netgen's optimiser after gmsh's Delaunay: inradius / h_T >= 0.065 on every cell.
+
+    Without it the sphere3d box has slivers (min inradius / h_T 0.052 at h = 0.5, 0.048 at
+    0.25), whose zero-extended deformation in the FE blending's neighbour layer folds the
+    ghost penalty's deformed patches (benchmarks/penalty_folds.py); with it 0.070, 0.080.
+    """
+    mesh = create_box_mesh(MPI.COMM_WORLD, *BOXES[3], h)
+    num = mesh.topology.index_map(3).size_local
+    x = mesh.geometry.x[mesh.geometry.dofmaps[0][:num]]  # (num, 4, 3)
+    volume = np.abs(np.linalg.det(x[:, 1:] - x[:, :1])) / 6.0
+    faces = [(1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2)]
+    area = sum(
+        0.5 * np.linalg.norm(np.cross(x[:, b] - x[:, a], x[:, c] - x[:, a]), axis=1)
+        for a, b, c in faces
+    )
+    diameter = np.max(np.linalg.norm(x[:, :, None] - x[:, None], axis=-1), axis=(1, 2))
+    quality = 3.0 * volume / area / diameter
+    worst = MPI.COMM_WORLD.allreduce(float(quality.min(initial=1.0)), op=MPI.MIN)
+    assert worst >= 0.065
