@@ -117,7 +117,8 @@ def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
     """One level of the projection table.
 
     Its ``affine`` column counts the ghost-penalty points where the deformed pull-back
-    does not exist and the affine one is used.
+    does not exist and the affine one is used; those whose half of the patch was left out
+    instead (the patch integrated over the neighbour only) follow the row.
     """
     failed = failed_row(r)
     if failed is not None:
@@ -128,9 +129,16 @@ def projection_row(info: dict[str, Any], r: dict[str, Any]) -> str:
             f"{info['k']:>2} {r['level']:>2} {r['err_T']:>10.2e} {r['err_Q']:>10.2e} {rate:>6} "
             f"{r['ndofs']:>8} {r.get('penalty_affine_points', 0):>7} {r['seconds']['total']:>8.2f}"
         )
+        + _one_sided(r)
         + _clamped(r)
         + _krylov(r)
     )
+
+
+def _one_sided(r: dict[str, Any]) -> str:
+    """The penalty's note on a projection row: patches integrated over one cell."""
+    count = r.get("penalty_one_sided_points", 0)
+    return f"  [penalty one-sided points {count}]" if count else ""
 
 
 def stage_seconds(info: dict[str, Any]) -> str:
