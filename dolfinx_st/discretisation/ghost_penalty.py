@@ -45,7 +45,6 @@ __getattr__ = moved_names(
         "_affine_maps": "dolfinx_st.discretisation.patch_matrices",
         "_positive_quadrature": "dolfinx_st.discretisation.patch_matrices",
         "_patch_matrices_chunk": "dolfinx_st.discretisation.patch_matrices",
-        "_patch_matrix_reference": "dolfinx_st.discretisation.patch_matrices",
         "_det_small": "dolfinx_st._inverse_map:det_small",
         "_solve_small": "dolfinx_st._inverse_map:solve_small",
         "_values_and_gradients": "dolfinx_st._inverse_map:values_and_gradients",

@@ -25,9 +25,8 @@ pull-back :math:`F_o^{-1}(F_j(\hat x_q))`; where that Newton fails, by continuat
 the affine map (:mod:`dolfinx_st._inverse_map`). Where the neighbour's deformed map folds
 (no inverse exists), the half of the patch on that cell is left out and the other half
 integrated alone (scaled to the patch); only where both halves fold the affine pull-back
-is used. Both are counted in the
-:class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` that
-:func:`compute_patch_matrices` returns with the matrices, never silent.
+is used. Both are counted in the :class:`PullBackReport
+<dolfinx_st.discretisation.penalty_report.PullBackReport>` returned with the matrices.
 
 Everything is vectorised over facets with NumPy; the local matrices are a dense
 ``(n, 2 ndofs, 2 ndofs)`` array, added per dof pair by the caller
@@ -68,8 +67,7 @@ __all__ = [
     "patch_penalty_matrices",
 ]
 
-# Bound on the number of float64 entries of the per-chunk point/basis arrays
-# (facets x points x 2 ndofs); 2**22 entries = 32 MiB per array.
+# float64 entries of a chunk's point/basis arrays (facets x points x 2 ndofs): 32 MiB each
 _CHUNK_ENTRIES = 2**22
 
 
@@ -581,9 +579,7 @@ def patch_penalty_matrices(
             pull-back was found at some point of some rank (raised on every rank).
     """
     if on_newton_failure not in ("raise", "affine", "affine_quiet"):
-        raise ValueError(
-            f"on_newton_failure must be 'raise' or 'affine', got {on_newton_failure!r}"
-        )
+        raise ValueError(f"on_newton_failure must be 'raise' or 'affine': {on_newton_failure!r}")
     if on_newton_failure == "affine_quiet" or report is not None:
         warnings.warn(
             "patch_penalty_matrices(on_newton_failure='affine_quiet') and report= are "
@@ -600,38 +596,3 @@ def patch_penalty_matrices(
     if on_newton_failure != "affine_quiet":
         pull_back.check(on_newton_failure, stacklevel=2)
     return matrices
-
-
-def _patch_matrix_reference(
-    element: Element, vertices: npt.NDArray[np.float64]
-) -> npt.NDArray[np.float64]:
-    r"""Undeformed :math:`A_F` of one patch through transfer matrices (for testing only).
-
-    :math:`\mathcal{E}_2 u|_{T_1}` is a P^k polynomial on :math:`T_1`, so it equals the
-    interpolant with nodal values :math:`P u_2`, :math:`P_{ab} = N_b(F_2^{-1}F_1(\xi_a))`
-    (:math:`\xi_a` the reference nodes). With the reference mass matrix :math:`M`,
-    :math:`A_F = |\det J_1| [I, -P]^T M [I, -P] + |\det J_2| [Q, -I]^T M [Q, -I]`,
-    :math:`Q_{ab} = N_b(F_1^{-1}F_2(\xi_a))`.
-
-    Args:
-        element: basix P^k Lagrange element (its ``points`` are the nodes).
-        vertices: Shape ``(2, tdim + 1, gdim)``.
-
-    Returns:
-        Shape ``(2 ndofs, 2 ndofs)``.
-    """
-    nodes = np.asarray(element.points, dtype=np.float64)  # type: ignore[attr-defined]
-    nd = element.dim
-    q_points, q_weights = basix.make_quadrature(element.cell_type, 2 * element.degree)
-    basis = element.tabulate(0, np.asarray(q_points))[0, :, :, 0]
-    mass = basis.T @ (np.asarray(q_weights)[:, None] * basis)
-    origin, jac, inv_jac, det = _affine_maps(np.asarray(vertices, dtype=np.float64))
-    blocks = []
-    for j, o in ((0, 1), (1, 0)):
-        x = origin[j] + nodes @ jac[j].T
-        transfer = element.tabulate(0, (x - origin[o]) @ inv_jac[o].T)[0, :, :, 0]
-        b = np.zeros((nd, 2 * nd))
-        b[:, j * nd : (j + 1) * nd] = np.eye(nd) if j == 0 else -np.eye(nd)
-        b[:, o * nd : (o + 1) * nd] = -transfer if j == 0 else transfer
-        blocks.append(det[j] * b.T @ mass @ b)
-    return blocks[0] + blocks[1]

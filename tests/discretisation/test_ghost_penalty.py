@@ -20,7 +20,6 @@ from dolfinx_st.discretisation.patch_matrices import (
     PatchNewtonError,
     PenaltyMatrices,
     PullBackReport,
-    _patch_matrix_reference,
     compute_patch_matrices,
     patch_penalty_matrices,
 )
@@ -28,6 +27,44 @@ from dolfinx_st.geometry.space import BackgroundSpace
 
 EPS = np.finfo(np.float64).eps
 CELLS = {2: basix.CellType.triangle, 3: basix.CellType.tetrahedron}
+
+
+def patch_matrix_reference(element, vertices: np.ndarray) -> np.ndarray:
+    r"""Undeformed :math:`A_F` of one patch through transfer matrices (the test's reference).
+
+    :math:`\mathcal{E}_2 u|_{T_1}` is a P^k polynomial on :math:`T_1`, so it equals the
+    interpolant with nodal values :math:`P u_2`, :math:`P_{ab} = N_b(F_2^{-1}F_1(\xi_a))`
+    (:math:`\xi_a` the reference nodes). With the reference mass matrix :math:`M`,
+    :math:`A_F = |\det J_1| [I, -P]^T M [I, -P] + |\det J_2| [Q, -I]^T M [Q, -I]`,
+    :math:`Q_{ab} = N_b(F_1^{-1}F_2(\xi_a))`.
+
+    Args:
+        element: basix P^k Lagrange element (its ``points`` are the nodes).
+        vertices: Shape ``(2, tdim + 1, gdim)``.
+
+    Returns:
+        Shape ``(2 ndofs, 2 ndofs)``.
+    """
+    nodes = np.asarray(element.points, dtype=np.float64)  # type: ignore[attr-defined]
+    nd = element.dim
+    q_points, q_weights = basix.make_quadrature(element.cell_type, 2 * element.degree)
+    basis = element.tabulate(0, np.asarray(q_points))[0, :, :, 0]
+    mass = basis.T @ (np.asarray(q_weights)[:, None] * basis)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    origin = vertices[:, 0, :]
+    jac = np.swapaxes(vertices[:, 1:, :] - vertices[:, :1, :], -1, -2)
+    inv_jac, det = np.linalg.inv(jac), np.abs(np.linalg.det(jac))
+    blocks = []
+    for j, o in ((0, 1), (1, 0)):
+        x = origin[j] + nodes @ jac[j].T
+        transfer = element.tabulate(0, (x - origin[o]) @ inv_jac[o].T)[0, :, :, 0]
+        b = np.zeros((nd, 2 * nd))
+        b[:, j * nd : (j + 1) * nd] = np.eye(nd) if j == 0 else -np.eye(nd)
+        b[:, o * nd : (o + 1) * nd] = -transfer if j == 0 else transfer
+        blocks.append(det[j] * b.T @ mass @ b)
+    return blocks[0] + blocks[1]
+
+
 DIM_DEGREES = [(2, k) for k in (1, 2, 3, 4)] + [(3, k) for k in (1, 2, 3, 4)]
 
 
@@ -100,7 +137,7 @@ def test_matches_transfer_matrix_reference(dim: int, k: int) -> None:
     vertices, _, _ = _patches(1, dim)
     A = patch_penalty_matrices(element, vertices)
     for Af, vf in zip(A, vertices, strict=True):
-        ref = _patch_matrix_reference(element, vf)
+        ref = patch_matrix_reference(element, vf)
         assert np.max(np.abs(Af - ref)) <= 1e-12 * np.max(np.abs(ref))
 
 
