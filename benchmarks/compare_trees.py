@@ -6,7 +6,7 @@ out as a git worktree under ``build/compare-trees/``; both run with this venv's 
 package imported from their own tree (``PYTHONPATH``), with no thread variables set (as a
 user runs it). The runs alternate (base, new, base, new, ...), so that a change in the
 machine's speed hits both; the table gives the median wall time of each and the ratio
-new / base, and the results (every run) go to ``--json``.
+new / base (and the ratio of the fastest runs), and the results (every run) go to ``--json``.
 
     .venv/bin/python benchmarks/compare_trees.py --base a9e5b7f --repeat 3
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -46,11 +47,17 @@ def checkout(ref: str) -> Path:
     return target
 
 
-def run(tree: Path, args: list[str], out: Path) -> float:
-    """Seconds of one whole CLI process from ``tree`` (its JSON written to ``out``)."""
+def run(tree: Path, args: list[str], out: Path, threads: int | None) -> tuple[float, float]:
+    """Wall and CPU (user + system) seconds of one whole CLI process from ``tree``.
+
+    ``threads``: None as a user runs it (no thread variable), else OMP/OPENBLAS set to it.
+    """
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = env["OPENBLAS_NUM_THREADS"] = str(threads)
     env["PYTHONPATH"] = str(tree)
     code = "import sys; from dolfinx_st.app.cli import main; sys.exit(main(sys.argv[1:]))"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run(
         [sys.executable, "-c", code, *args, "--quiet", "--json", str(out)],
@@ -59,7 +66,10 @@ def run(tree: Path, args: list[str], out: Path) -> float:
         check=True,
         capture_output=True,
     )
-    return time.perf_counter() - start
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
 
 
 def main() -> None:
@@ -68,22 +78,35 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--only", nargs="+", choices=list(RUNS), help="a subset of the runs")
     parser.add_argument("--json", default="build/compare-trees/results.json")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        help="set OMP/OPENBLAS_NUM_THREADS (steadier figures; default: none set, as a user)",
+    )
     args = parser.parse_args()
     trees = {"base": checkout(args.base), "new": ROOT}
     scratch = ROOT / "build" / "compare-trees" / "out"
     scratch.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict[str, list[float]]] = {}
+    results: dict[str, dict[str, dict[str, list[float]]]] = {}
     for name in args.only or RUNS:
         times: dict[str, list[float]] = {"base": [], "new": []}
+        cpu: dict[str, list[float]] = {"base": [], "new": []}
         # one warm-up each (JIT caches), not counted
         for side, tree in trees.items():
-            run(tree, RUNS[name], scratch / f"{side}.json")
+            run(tree, RUNS[name], scratch / f"{side}.json", args.threads)
         for _ in range(args.repeat):
             for side, tree in trees.items():
-                times[side].append(run(tree, RUNS[name], scratch / f"{side}.json"))
-        results[name] = times
+                wall, seconds = run(tree, RUNS[name], scratch / f"{side}.json", args.threads)
+                times[side].append(wall)
+                cpu[side].append(seconds)
+        results[name] = {"wall": times, "cpu": cpu}  # type: ignore[dict-item]
         base, new = (statistics.median(times[s]) for s in ("base", "new"))
-        print(f"{name:28s} base {base:7.2f} s  new {new:7.2f} s  new/base {new / base:5.3f}")
+        fastest = min(times["new"]) / min(times["base"])
+        cpu_ratio = statistics.median(cpu["new"]) / statistics.median(cpu["base"])
+        print(
+            f"{name:28s} base {base:7.2f} s  new {new:7.2f} s  new/base {new / base:5.3f} "
+            f"(fastest runs {fastest:5.3f}; CPU seconds, medians {cpu_ratio:5.3f})"
+        )
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps({"base": args.base, "runs": results}, indent=1))
 
