@@ -3,7 +3,7 @@ r"""Side by side with ngsxfem: unfitted space-time DG on ``circle_updown``, the 
 For each ``k`` and level ``i`` this runs, in one go,
 
 - ngsxfem's demo (``benchmarks/ngsxfem_dg.py`` in the ngsxfem interpreter, default
-  ``/work/ngs-venv/bin/python``, one thread, JSON output), and
+  ``build/ngs-venv/bin/python``, made there if missing, one thread, JSON output), and
 - ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``,
   serially and, with ``--ranks 1 2``, under ``mpiexec -n 2``),
 
@@ -47,11 +47,11 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ngs_venv import ensure_ngs_python
+from ngs_venv import DEFAULT_MESH_DIR, DEFAULT_NGS_PYTHON, ensure_ngs_python
 
 HERE = Path(__file__).resolve().parent
-NGS_PYTHON = "/work/ngs-venv/bin/python"
-MESH_DIR = "/work/ngs-meshes"
+NGS_PYTHON = DEFAULT_NGS_PYTHON
+MESH_DIR = DEFAULT_MESH_DIR
 
 
 def _levels(text: str) -> list[int]:

@@ -3,8 +3,8 @@ r"""Side by side with ngsxfem: unfitted space-time DG on the kite, the same mesh
 For each ``k`` this runs, in one go,
 
 - ngsxfem's demo with our kite data (``benchmarks/ngsxfem_dg_kite.py`` in the ngsxfem
-  interpreter, ``--ngs-python``, default ``/work/ngs-venv/bin/python``; make it with
-  ``python3.11 -m venv /work/ngs-venv && /work/ngs-venv/bin/pip install xfem ngsolve``),
+  interpreter, ``--ngs-python``, default ``build/ngs-venv/bin/python``, which the script
+  makes where it is missing: ``python3.11 -m venv``, ``pip install xfem ngsolve``),
   which also writes its netgen meshes (``maxh = 0.9·2^-i``) to a temporary folder, and
 - ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``) on
   those meshes with FE blending and with smooth blending (``--wb``, default 0.25), and with
@@ -40,10 +40,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-from ngs_venv import ensure_ngs_python
+from ngs_venv import DEFAULT_NGS_PYTHON, ensure_ngs_python
 
 HERE = Path(__file__).resolve().parent
-NGS_PYTHON = "/work/ngs-venv/bin/python"
+NGS_PYTHON = DEFAULT_NGS_PYTHON
 
 
 def worker(args: argparse.Namespace) -> None:

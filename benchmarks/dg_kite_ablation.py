@@ -14,7 +14,7 @@ slab-end mismatch of Θ_h). The ngsxfem side of each row: ``ngsxfem_dg_kite.py``
 
 Example (run it with this tree first on the path)::
 
-    /work/ngs-venv/bin/python benchmarks/ngsxfem_dg_kite.py --k 2 --export-mesh /tmp/kite-meshes
+    build/ngs-venv/bin/python benchmarks/ngsxfem_dg_kite.py --k 2 --export-mesh /tmp/kite-meshes
     PYTHONPATH=$PWD OMP_NUM_THREADS=1 python benchmarks/dg_kite_ablation.py --k 2 --levels 2 3 \
         --mesh-dir /tmp/kite-meshes --gamma 0.1
 """

@@ -1,6 +1,6 @@
 """Slab-by-slab e(t_n) and the total mass of the space-time DG method on circle_updown.
 
-Runs on ngsxfem's own meshes (``/work/ngs-meshes/circle_updown_level{i}.npz``, written by
+Runs on ngsxfem's own meshes (``build/ngs-meshes/circle_updown_level{i}.npz`` by default, written by
 ``benchmarks/ngsxfem_dg.py --export-mesh``) or, with ``--gmsh``, on ours, with a chosen
 geometry order q_s and number of slabs, to compare with ngsxfem's slab-end errors (its
 ``slab_end_errors`` in the JSON). This is how the k = 1 difference was traced to the
@@ -26,6 +26,7 @@ from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDi
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dg_circle_updown import load_mesh
+from ngs_venv import DEFAULT_MESH_DIR
 
 
 def main() -> None:
@@ -34,7 +35,7 @@ def main() -> None:
     parser.add_argument("--level", type=int, default=3)
     parser.add_argument("--qs", type=int, default=None, help="geometry order (default k)")
     parser.add_argument("--slabs", type=int, default=None, help="default 2^level")
-    parser.add_argument("--mesh-dir", default="/work/ngs-meshes")
+    parser.add_argument("--mesh-dir", default=DEFAULT_MESH_DIR)
     parser.add_argument("--gmsh", action="store_true", help="our gmsh mesh instead")
     args = parser.parse_args()
     comm = MPI.COMM_WORLD
@@ -42,7 +43,13 @@ def main() -> None:
     if args.gmsh:
         mesh = case_mesh(case, comm, args.level)
     else:
-        mesh = load_mesh(comm, Path(args.mesh_dir) / f"circle_updown_level{args.level}.npz")
+        path = Path(args.mesh_dir) / f"circle_updown_level{args.level}.npz"
+        if not path.exists():
+            raise SystemExit(
+                f"{path} is missing: make the meshes with `python benchmarks/dg_circle_updown.py "
+                f"--k 2 --levels {args.level}` (or --mesh-dir DIR)"
+            )
+        mesh = load_mesh(comm, path)
     q_s = args.qs or args.k
     mapping = SpaceTimeMapping(mesh, q_s, args.k, blending=FEBlending(), distance_limiter=0.5)
     solver = SpaceTimeConvectionDiffusion(mapping, case, args.k, args.k)

@@ -12,6 +12,12 @@ import shutil
 import subprocess
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_NGS_PYTHON = str(ROOT / "build" / "ngs-venv" / "bin" / "python")
+"""Where the benchmarks make (and find) the ngsxfem venv unless told otherwise."""
+DEFAULT_MESH_DIR = str(ROOT / "build" / "ngs-meshes")
+"""Where ngsxfem's circle_updown meshes are exported for our side to load."""
+
 
 def _python311() -> str:
     found = shutil.which("python3.11")

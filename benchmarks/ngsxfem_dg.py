@@ -32,9 +32,9 @@ netgen order) so that another solver can run on the identical mesh.
 
 Example::
 
-    python3 -m venv /work/ngs-venv && /work/ngs-venv/bin/pip install xfem ngsolve
-    /work/ngs-venv/bin/python benchmarks/ngsxfem_dg.py --k 2 --levels 0 1 2 3 \\
-        --json ngs_dg_k2.json --export-mesh /work/ngs-meshes
+    python3 -m venv build/ngs-venv && build/ngs-venv/bin/pip install xfem ngsolve
+    build/ngs-venv/bin/python benchmarks/ngsxfem_dg.py --k 2 --levels 0 1 2 3 \\
+        --json ngs_dg_k2.json --export-mesh build/ngs-meshes
 """
 
 import os

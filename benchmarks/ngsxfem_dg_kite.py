@@ -2,8 +2,8 @@
 
 Needs ngsxfem (Python 3.11 wheels), not dolfinx; it runs in its own interpreter::
 
-    python3.11 -m venv /work/ngs-venv && /work/ngs-venv/bin/pip install xfem ngsolve
-    /work/ngs-venv/bin/python benchmarks/ngsxfem_dg_kite.py --k 2 --levels 0 1 2 3 \\
+    python3.11 -m venv build/ngs-venv && build/ngs-venv/bin/pip install xfem ngsolve
+    build/ngs-venv/bin/python benchmarks/ngsxfem_dg_kite.py --k 2 --levels 0 1 2 3 \\
         --json ngs_kite_k2.json --export-mesh /tmp/kite-meshes
 
 It is ``benchmarks/ngsxfem_dg.py`` (ngsxfem 2.1's ``spacetimeDG_unfitted.py``) with the data

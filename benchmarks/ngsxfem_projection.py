@@ -27,10 +27,10 @@ Seconds per stage: mesh, setup (spaces, forms), mapping (``CalcDeformation``), a
 
 Example::
 
-    python3 -m venv /work/ngs-venv && /work/ngs-venv/bin/pip install xfem ngsolve
-    /work/ngs-venv/bin/python benchmarks/ngsxfem_projection.py --k 2 --levels 0 1 2 3 4 \\
+    python3 -m venv build/ngs-venv && build/ngs-venv/bin/pip install xfem ngsolve
+    build/ngs-venv/bin/python benchmarks/ngsxfem_projection.py --k 2 --levels 0 1 2 3 4 \\
         --json ngs_proj_k2.json
-    /work/ngs-venv/bin/python benchmarks/ngsxfem_projection.py --k 2 --blending smooth --wb 0.1
+    build/ngs-venv/bin/python benchmarks/ngsxfem_projection.py --k 2 --blending smooth --wb 0.1
 """
 
 import os

@@ -21,6 +21,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from ngs_venv import DEFAULT_NGS_PYTHON, ensure_ngs_python
+
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = ("quadrature", "sparsity", "assembly", "ghost_penalty", "petsc_matrix")
 
@@ -40,9 +42,10 @@ def main() -> None:
     parser.add_argument("--blending", choices=("fe", "smooth"), default="fe")
     parser.add_argument("--wb", type=float, default=0.1)
     parser.add_argument("--ranks", type=int, nargs="+", default=[1])
-    parser.add_argument("--ngsxfem-python", default="/work/ngs-venv/bin/python")
+    parser.add_argument("--ngsxfem-python", default=DEFAULT_NGS_PYTHON)
     parser.add_argument("--json", help="write both results to this file")
     args = parser.parse_args()
+    args.ngsxfem_python = ensure_ngs_python(args.ngsxfem_python)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     levels = [str(i) for i in args.levels]
     common = ["--k", str(args.k), "--levels", *levels, "--blending", args.blending]
