@@ -459,10 +459,6 @@ class SlabQuadrature:
                 ),
             )
 
-    def has(self, measure: SpaceTimeMeasure) -> bool:
-        """Whether the measure's parts are set up."""
-        return (measure, measure.parts[0]) in self.parts
-
     def active_cells(self) -> npt.NDArray[np.int32]:
         """Owned cells that carry unknowns in this slab (cut or inside at some time)."""
         q = SpaceTimeMeasure("Q")
