@@ -106,6 +106,15 @@ def _parser() -> argparse.ArgumentParser:
             help="on several ranks: strips that share the moving domain at every time "
             "(balanced) or dolfinx's graph partition of the box (graph)",
         )
+    for p in (proj, dg):
+        p.add_argument(
+            "--error-functionals",
+            choices=["nonnegative", "fitted"],
+            default="nonnegative",
+            help="the reported errors: nonnegative on every slab (positive rules inside, the "
+            "L2 projection on each cut part; default) or on the fitted cut-cell rule "
+            "(partly negative weights)",
+        )
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     dg.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
     dg.add_argument("--qs", type=int, default=None, help="geometry order q_s (1: Theta_h = id)")
@@ -201,6 +210,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         rebalance=args.partition == "balanced",
         levelset_approximation=args.levelset,
         solver=args.solver,
+        error_functionals=args.error_functionals,
     )
     if comm.rank == 0:
         levels = [r for r in info["levels"] if not r.get("failed")]
@@ -283,6 +293,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             error_degree=args.error_degree,
             penalty_degree=args.penalty_degree,
             solver=args.solver,
+            error_functionals=args.error_functionals,
             rebalance=args.partition == "balanced",
             **common,
         )

@@ -125,6 +125,7 @@ def convection_diffusion_study(
     rebalance: bool = True,
     levelset_approximation: str = "interpolation",
     solver: str = "auto",
+    error_functionals: str = "nonnegative",
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
@@ -166,6 +167,10 @@ def convection_diffusion_study(
         levelset_approximation: :math:`\phi_{h,i}` by ``"interpolation"`` (the paper's,
             default) or ``"projection"`` (NGSolve's ``Set``, as ngsxfem's demo; see
             :class:`~dolfinx_st.geometry.levelset.SpaceTimeLevelSet`).
+        error_functionals: How :math:`e_T` and :math:`e_{H^1}` are integrated:
+            ``"nonnegative"`` (default, nonnegative on every slab, see
+            :class:`~dolfinx_st.discretisation.convection_diffusion.SpaceTimeConvectionDiffusion`)
+            or ``"fitted"``.
 
     Returns:
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
@@ -204,6 +209,7 @@ def convection_diffusion_study(
         "levelset_approximation": levelset_approximation,
         "petsc_options": petsc_options,
         "solver": solver,
+        "error_functionals": error_functionals,
         "ranks": comm.size,
         "has_solution": case.solution is not None,
     }
@@ -242,6 +248,7 @@ def convection_diffusion_study(
             rebalance,
             levelset_approximation,
             solver,
+            error_functionals,
         ),
         comm=comm,
         what="convection-diffusion study",
@@ -266,6 +273,7 @@ def _dg_level(
     rebalance: bool,
     levelset_approximation: str,
     solver_choice: str,
+    error_functionals: str,
 ) -> dict[str, Any]:
     """One level of :func:`convection_diffusion_study`: its row."""
     wall = time.perf_counter()
@@ -292,6 +300,7 @@ def _dg_level(
         gamma=gamma,
         petsc_options=petsc_options,
         solver=solver_choice,  # type: ignore[arg-type]
+        error_functionals=error_functionals,
     )
     iterations: list[int] = []
     used: set[str] = set()

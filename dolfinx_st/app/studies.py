@@ -254,6 +254,7 @@ def projection_study(
     previous: dict[str, Any] | None = None,
     rebalance: bool = True,
     distance_limiter: float | None = None,
+    error_functionals: Literal["nonnegative", "fitted"] = "nonnegative",
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
@@ -297,6 +298,9 @@ def projection_study(
         distance_limiter: :math:`\alpha_0` of the distance limiter
             (:func:`~dolfinx_st.app.levels.resolve_limiter`: None takes the case's own, 0
             none).
+        error_functionals: ``"nonnegative"`` (default: the errors by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab)
+            or ``"fitted"`` (the fitted cut-cell rule, partly negative weights).
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``; a level whose
@@ -319,6 +323,7 @@ def projection_study(
         "penalty_degree": penalty_degree,
         "solver": solver,
         "distance_limiter": level_loop.resolve_limiter(distance_limiter, case.distance_limiter),
+        "error_functionals": error_functionals,
     }
     info.update(level_loop.blending_parameters(blending))
     options: dict[str, Any] = {
@@ -326,6 +331,7 @@ def projection_study(
         "error_degree": error_degree,
         "penalty_degree": penalty_degree,
         "solver": solver,
+        "error_functionals": error_functionals,
         "rebalance": rebalance,
         "distance_limiter": info["distance_limiter"],
     }

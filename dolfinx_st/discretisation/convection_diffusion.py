@@ -204,16 +204,16 @@ class SpaceTimeConvectionDiffusion:
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.
-        error_functionals: ``"fitted"`` (default): :math:`e_T^2` and :math:`e_{H^1}^2` on
-            the fitted rule of the forms' degree on the cut cells (partly negative weights:
-            a slab's value can be negative); ``"nonnegative"``: by
-            :class:`~dolfinx_st.integration.norms.SquaredNorm` (positive rules inside, the
-            :math:`L^2` projection of the error on each cut part, integrated exactly:
-            nonnegative on every slab, the cut parts on the error degree and, for
-            :math:`e_{H^1}`, :math:`2k_t + 4` in time). circle_updown k = 2 level 2
-            against a rule of degree 12/14: e_H1 3e-5 relative off (fitted: 3e-4), e_T 2e-7
-            (fitted: 9e-7); it costs far more than the fitted rule (README, "Norms that
-            cannot come out negative").
+        error_functionals: ``"nonnegative"`` (default): :math:`e_T^2` and
+            :math:`e_{H^1}^2` by :class:`~dolfinx_st.integration.norms.SquaredNorm`
+            (positive rules inside, the :math:`L^2` projection of the error on each cut part
+            integrated exactly: nonnegative on every slab; the cut parts on the fitted rule
+            of the error degree and, for :math:`e_{H^1}`, :math:`2k_t + 4` in time);
+            ``"fitted"``: on the fitted rule of the forms' degree on the cut cells (partly
+            negative weights: a slab's value can be negative). circle_updown k = 2 against
+            a rule of degree 14 (16 in time): the nonnegative :math:`e_{H^1}^2` is 4e-6 /
+            5e-7 relative off at levels 2 / 3 and :math:`e_T^2` 3e-7 / 5e-9 (README, "Norms
+            that cannot come out negative", for the cost).
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems; they override
@@ -241,7 +241,7 @@ class SpaceTimeConvectionDiffusion:
         gamma: float = 0.05,
         quadrature_degree: int | None = None,
         error_quadrature_degree: int | None = None,
-        error_functionals: str = "fitted",
+        error_functionals: str = "nonnegative",
         time_points: int | None = None,
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
@@ -330,6 +330,13 @@ class SpaceTimeConvectionDiffusion:
             if error_quadrature_degree is None:
                 error_quadrature_degree = max(st.quadrature_degree, 2 * degree + 4)
             self.error_quadrature_degree = int(error_quadrature_degree)
+        if error_functionals not in ("nonnegative", "fitted"):
+            raise ValueError(
+                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
+            )
+        self.error_functionals = error_functionals
+        if exact is not None and error_functionals == "fitted":
+            assert self.error_quadrature_degree is not None
             self._functionals["error_end"] = CompiledSpaceTimeForm(
                 st, e**2 * st.dOmega_end, quadrature_degree=self.error_quadrature_degree
             )
@@ -339,14 +346,9 @@ class SpaceTimeConvectionDiffusion:
                 ufl.inner(grad_error, grad_error) * st.dQ,
                 quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
             )
-        if error_functionals not in ("nonnegative", "fitted"):
-            raise ValueError(
-                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
-            )
-        self.error_functionals = error_functionals
         if exact is not None and error_functionals == "nonnegative":
-            # the same errors, nonnegative on every slab (positive rules inside, the L2
-            # projection on each cut part integrated exactly: integration/norms.py)
+            # nonnegative on every slab (positive rules inside, the L2 projection on each
+            # cut part integrated exactly: integration/norms.py)
             assert self.error_quadrature_degree is not None
             self._nonnegative = {
                 "error_end": SquaredNorm(st, e, st.dOmega_end(degree=self.error_quadrature_degree)),

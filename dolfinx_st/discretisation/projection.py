@@ -126,12 +126,12 @@ class SpaceTimeL2Projection:
         penalty_degree: Spatial degree of the penalty's patch rule (default: the library's).
         error_degree: Spatial degree of the error integrals (default ``quadrature_degree``;
             the paper measured with :math:`2k`).
-        error_functionals: ``"fitted"`` (default): the errors on the fitted rule (partly
-            negative weights on the cut cells); ``"nonnegative"``: by
+        error_functionals: ``"nonnegative"`` (default): by
             :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab
-            (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time). Kite, FE
-            blending: the errors change by at most 9e-4 relative (k = 2, levels 1–3) and
-            5e-5 (k = 4, levels 1–2); the errors stage takes several times as long.
+            (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time); ``"fitted"``:
+            on the fitted rule (partly negative weights on the cut cells). Kite, FE
+            blending: the two differ by at most 9e-4 relative (k = 2, levels 1–3) and 5e-5
+            (k = 4, levels 1–2).
         solver: ``"mumps"`` (default; = ``"direct"``), ``"iterative"`` (CG with the
             nearest-Kronecker preconditioner, h-robust: 14–16 iterations), ``"auto"`` (per
             slab by the measured crossover,
@@ -161,7 +161,7 @@ class SpaceTimeL2Projection:
         penalty_time_points: int | None = None,
         penalty_degree: int | None = None,
         error_degree: int | None = None,
-        error_functionals: str = "fitted",
+        error_functionals: str = "nonnegative",
         solver: Literal["mumps", "direct", "iterative", "auto", "asm", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",

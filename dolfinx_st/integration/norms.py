@@ -31,10 +31,12 @@ from typing import Any
 
 from mpi4py import MPI
 
+import basix.ufl
 import numpy as np
 import ufl
 from dolfinx import fem
 
+from dolfinx_st.integration._cut_projection import projected_squares
 from dolfinx_st.integration.compiled import (
     CompiledSpaceTimeForm,
     FormFactory,
@@ -64,7 +66,13 @@ class SquaredNorm:
     cut contributions separately.
     """
 
-    def __init__(self, space: SpaceTimeFunctionSpace, w: Any, measure: SpaceTimeMeasure):
+    def __init__(
+        self,
+        space: SpaceTimeFunctionSpace,
+        w: Any,
+        measure: SpaceTimeMeasure,
+        degrees: tuple[int, int] | None = None,
+    ):
         """Compile the inside functional and the cut part's point-value forms once."""
         st = space
         self.space = st
@@ -82,30 +90,51 @@ class SquaredNorm:
         # the cut part: w_i and 1 times the measure's factors at the fitted rule's points,
         # as linear forms in a test function of the quadrature space (one entry per point)
         rules = st.rule_set(st.own_degree(measure))
-        psi = ufl.TestFunction(rules.spaces[Part.CUT])
-        forms = []
-        for e in [*components, ufl.as_ufl(1.0)]:
-            f = part_integral(st, measure, Part.CUT, e)
-            forms.append(ufl.replace(f, {rules.weight: psi}))
-        compiled = compile_forms(st.mesh.comm, forms)
-        self._factories = [FormFactory(c) for c in compiled]
-        used = set().union(*(set(f.coefficients()) for f in forms))
+        # one blocked quadrature space (a slot per component and one for J c_q): one
+        # assembly per time point gives every value, with the Jacobian factors once
+        entries = [*components, ufl.as_ufl(1.0)]
+        element = basix.ufl.quadrature_element(
+            st.mesh.basix_cell(),
+            value_shape=(len(entries),),
+            scheme="default",
+            degree=2 * rules.degree,
+        )
+        self._values_space = fem.functionspace(st.mesh, element)
+        psi = ufl.TestFunction(self._values_space)
+        integrals = [
+            ufl.replace(part_integral(st, measure, Part.CUT, e), {rules.weight: psi[i]})
+            for i, e in enumerate(entries)
+        ]
+        form: ufl.Form = integrals[0]
+        for integral in integrals[1:]:
+            form = form + integral
+        (compiled,) = compile_forms(st.mesh.comm, [form])
+        self._factory = FormFactory(compiled)
+        used = set(form.coefficients())
         self._coefficients = [
             c for c in st.coefficients if any(f in used for f in c.all_functions())
         ]
-        self._space_cut = rules.spaces[Part.CUT]
         points = rules.points[Part.CUT]
         self._reference_weights = rules.weights[Part.CUT]
         rule = st.rule_of(measure)
-        p = rule.degree // 2
+        self._time_points = 1 if base in ("start", "end") else rule.cut
+        bounds = (rule.degree // 2, (self._time_points - 1) // 2)
+        if degrees is None:
+            degrees = bounds
+        if not all(0 <= d <= b for d, b in zip(degrees, bounds, strict=True)):
+            raise ValueError(
+                f"the projection's degrees {degrees} must lie in [0, {bounds}] (the rule of "
+                f"the measure integrates the Gram matrix exactly up to there): raise the "
+                "measure's degree or time_degree, or lower the degrees"
+            )
+        p = int(degrees[0])
         alphas = moment_exponents(st.space.tdim, p)
         # a basis orthonormal on the whole reference cell (its plain rule): G = I there
         values = monomials(points, alphas)
         weights = rules.weights[Part.CUT]
         _, r = np.linalg.qr(np.sqrt(weights)[:, None] * values)
         self._space_basis = np.linalg.solve(r.T, values.T).T  # (n_q, N_p)
-        self._time_points = 1 if base in ("start", "end") else rule.cut
-        self.degrees = (p, (self._time_points - 1) // 2)
+        self.degrees = (p, int(degrees[1]))
         """The projection's degrees :math:`(p, r)` in :math:`\\hat x` and :math:`\\tau`."""
 
     def _time_measure(self) -> float:
@@ -140,22 +169,22 @@ class SquaredNorm:
         quadrature = st.quadrature
         pq = quadrature[self.measure, Part.CUT]
         cells = pq.cells
-        forms = [f(st.mesh, {int(Part.CUT): cells}) for f in self._factories]
+        form = self._factory(st.mesh, {int(Part.CUT): cells})
         samples = quadrature.sample(pq, self._coefficients)
         if cells.size == 0:
             return 0.0
-        dofs = pq.quadrature_dofs
         nq = self._reference_weights.size
-        size = self._space_cut.dofmap.index_map.size_local
-        size += self._space_cut.dofmap.index_map.num_ghosts
-        times = range(pq.table.t.size)
-        values = np.zeros((len(forms), len(times), cells.size, nq))
-        for j in times:
+        space = self._values_space
+        blocks = space.dofmap.list[cells].ravel()
+        n_values = space.dofmap.index_map_bs
+        size = space.dofmap.index_map.size_local + space.dofmap.index_map.num_ghosts
+        vector = np.zeros(size * n_values)
+        values = np.empty((n_values, pq.table.t.size, cells.size, nq))
+        for j in range(pq.table.t.size):
             quadrature.prepare(pq, j, self._coefficients, samples)
-            for i, form in enumerate(forms):
-                vector = np.zeros(size)
-                fem.assemble_vector(vector, form)  # type: ignore[arg-type]
-                values[i, j] = vector[dofs].reshape(cells.size, nq)
+            vector[:] = 0.0
+            fem.assemble_vector(vector, form)  # type: ignore[arg-type]
+            values[:, j] = vector.reshape(-1, n_values)[blocks].T.reshape(n_values, cells.size, nq)
         ones = values[-1]  # J * c_q, with c_q = w_q |det J_T| (and the time scale 1)
         measure = (
             self._reference_weights[None, :]
@@ -169,22 +198,15 @@ class SquaredNorm:
         assert weights is not None
         # the L2(cut part) projection onto P^p x P^r: Gram matrix G and right-hand sides b
         # by the fitted rule (exact for G), value b^T G^+ b = int (Pi v)^2 >= 0
-        time_basis = np.polynomial.legendre.legvander(2 * tau - 1, self.degrees[1]) * np.sqrt(
-            2 * np.arange(self.degrees[1] + 1) + 1
+        time_basis = np.asarray(
+            np.polynomial.legendre.legvander(2 * tau - 1, self.degrees[1])
+            * np.sqrt(2 * np.arange(self.degrees[1] + 1) + 1),
+            dtype=np.float64,
         )  # (t, R), orthonormal on [0, 1]
-        phi = np.einsum("sa,tb->tsab", self._space_basis, time_basis).reshape(
-            tau.size, nq, -1
-        )  # (t, s, N)
-        mu = (weights * measure[None]).transpose(1, 0, 2).reshape(cells.size, -1)  # (c, m)
-        phi = phi.reshape(-1, phi.shape[-1])  # (m, N), m = (t, s)
-        gram = np.matmul(phi.T[None] * mu[:, None, :], phi)  # (c, N, N)
-        weighted = v.transpose(2, 0, 1, 3).reshape(cells.size, v.shape[0], -1) * mu[:, None]
-        rhs = np.matmul(weighted, phi)  # (c, comp, N)
-        lam, vecs = np.linalg.eigh(gram)
+        mu = weights * measure[None]  # (t, c, s)
         # the full cell's Gram matrix is |det J_T| |I_n| I: drop directions of the cut part
         # below CUTOFF of it (functions that live outside the cut part)
         scale = np.abs(np.linalg.det(st.space.jacobians[cells])) * self._time_measure()
-        keep = lam > CUTOFF * scale[:, None]
-        coords = np.einsum("cak,cia->cik", vecs, rhs)  # (c, comp, N): b in the eigenbasis
-        inverse = np.where(keep, 1.0 / np.where(keep, lam, 1.0), 0.0)  # (c, N)
-        return float(np.einsum("cia,ca->", coords**2, inverse))
+        return float(
+            np.sum(projected_squares(mu, v, self._space_basis, time_basis, CUTOFF * scale))
+        )

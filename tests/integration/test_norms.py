@@ -138,3 +138,55 @@ def test_projection_nonnegative_error_functionals():
     for fitted, nonnegative in zip(totals["fitted"], totals["nonnegative"], strict=True):
         assert nonnegative == pytest.approx(fitted, rel=4e-3)
         assert nonnegative != fitted
+
+
+def _pseudo_inverse_value(mu, v, space_basis, time_basis, cutoff):
+    """b^T G^+ b by eigh, the definition the compiled kernel must reproduce."""
+    phi = np.einsum("sa,tb->tsba", space_basis, time_basis).reshape(
+        -1, space_basis.shape[1] * time_basis.shape[1]
+    )
+    out = []
+    for c in range(mu.shape[1]):
+        weights = mu[:, c, :].ravel()
+        gram = phi.T @ (weights[:, None] * phi)
+        rhs = np.stack([phi.T @ (weights * v[i, :, c, :].ravel()) for i in range(v.shape[0])])
+        lam, vecs = np.linalg.eigh(gram)
+        keep = lam > cutoff[c]
+        coords = rhs @ vecs[:, keep]
+        out.append(np.sum(coords**2 / lam[keep]))
+    return np.array(out)
+
+
+def test_compiled_cut_projection_is_the_pseudo_inverse_value():
+    r"""The pivoted-Cholesky kernel gives :math:`b^T G^+ b` of the eigen-decomposition: to
+    1e-12 on full-rank Gram matrices, and on rank-deficient ones (points with zero weight,
+    a function of the basis that vanishes on all weighted points) where the cut-off drops
+    the null directions; the value never exceeds :math:`\sum \mu v^2` (Bessel)."""
+    from dolfinx_st.integration._cut_projection import projected_squares
+
+    rng = np.random.default_rng(3)
+    n_t, n_c, n_s, n_p, n_r = 5, 7, 12, 6, 3
+    space_basis = rng.standard_normal((n_s, n_p))
+    time_basis = rng.standard_normal((n_t, n_r))
+    mu = rng.uniform(0.1, 1.0, (n_t, n_c, n_s))
+    v = rng.standard_normal((2, n_t, n_c, n_s))
+    cutoff = np.full(n_c, 1e-10)
+    value = projected_squares(mu, v, space_basis, time_basis, cutoff)
+    assert np.allclose(
+        value, _pseudo_inverse_value(mu, v, space_basis, time_basis, cutoff), rtol=1e-12
+    )
+    assert np.all(value <= np.einsum("tcs,itcs->c", mu, v**2) * (1 + 1e-12))
+    # rank-deficient: only 4 of 12 points weighted -> rank <= 4 * 5 < 18
+    mu[:, :, 4:] = 0.0
+    value = projected_squares(mu, v, space_basis, time_basis, cutoff)
+    reference = _pseudo_inverse_value(mu, v, space_basis, time_basis, cutoff)
+    assert np.allclose(value, reference, rtol=1e-8)
+    assert np.all(value <= np.einsum("tcs,itcs->c", mu, v**2) * (1 + 1e-10))
+
+
+def test_squared_norm_degrees_are_bounded_by_the_rule(space):
+    st = space
+    norm = SquaredNorm(st, st.x[0], st.dQ, degrees=(1, 0))
+    assert norm.degrees == (1, 0)
+    with pytest.raises(ValueError, match="projection's degrees"):
+        SquaredNorm(st, st.x[0], st.dQ, degrees=(st.quadrature_degree, 0))
