@@ -20,7 +20,7 @@ from dolfinx_st.geometry.distance import (
     raise_on_failure,
     solve_line_polynomials,
 )
-from dolfinx_st.geometry.extension import extend_into_neighbour_layer
+from dolfinx_st.geometry.extension import extend_into_neighbour_layer, vertex_hessians
 from dolfinx_st.geometry.levelset import SpaceTimeLevelSet
 from dolfinx_st.geometry.space import BackgroundSpace
 
@@ -121,12 +121,16 @@ def averaged_displacement(
     owned_active: npt.NDArray[np.int32],
     active: npt.NDArray[np.bool_],
     fe_blending: bool,
+    *,
+    matched: bool = True,
 ) -> npt.NDArray[np.float64]:
     r"""The nodal :math:`D_i = \Theta_{h,i} - \mathrm{id}` from the per-cell :math:`d_{h,i}G_{h,i}`.
 
     The Oswald average :math:`P_h^\Gamma` (``eq:def:ThehG``) over the owned active cells;
     for FE blending extended into the neighbour layer (``eq:intro_Psi_FE_blend``,
-    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer`), zero beyond.
+    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer`), zero beyond; at
+    :math:`q_s = 2` curvature matched unless ``matched=False`` (see
+    :mod:`dolfinx_st.geometry.extension`).
 
     Args:
         space: The background space P^{q_s}.
@@ -134,6 +138,8 @@ def averaged_displacement(
         owned_active: The ``nc`` cells, ``(nc,)``.
         active: Active flag of every local cell.
         fe_blending: Whether to extend into the neighbour layer.
+        matched: The curvature-matched extension at :math:`q_s = 2` (default), else the
+            hierarchical one alone.
 
     Returns:
         Read-only dof values ``(q_t + 1, num_dofs, gdim)``.
@@ -142,7 +148,10 @@ def averaged_displacement(
     stacked = displacement.transpose(1, 2, 0, 3).reshape(nc, nn, nt * gdim)
     averaged, count = oswald_average(space.dof_index_map, space.cell_dofs[owned_active], stacked)
     if fe_blending:
-        averaged = extend_into_neighbour_layer(space, averaged, count > 0, active)
+        hessians = None
+        if matched and space.degree == 2:
+            hessians = vertex_hessians(space, averaged, owned_active)
+        averaged = extend_into_neighbour_layer(space, averaged, count > 0, active, hessians)
     values = np.ascontiguousarray(averaged.reshape(-1, nt, gdim).transpose(1, 0, 2))
     values.flags.writeable = False
     return values

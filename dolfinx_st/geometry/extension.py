@@ -9,6 +9,27 @@ extension :math:`\mathcal{E}^{\partial\mathcal{O}^\Gamma}` of the paper (lemma
 ``ext_bnd_lemma``). Setting the other *Lagrange* dofs to zero instead would make the
 :math:`m`-th derivatives grow like :math:`h^{2-m}` for :math:`q_s \ge 3` and cost
 approximation order (for :math:`q_s \le 2` the two coincide).
+
+At :math:`q_s = 2` the extension is curvature matched (``matched=True``, the default of
+:class:`~dolfinx_st.geometry.mapping.SpaceTimeMapping`): the midpoint of a layer edge
+:math:`e = (a, b)` with a fixed vertex (an edge of no active cell) takes, beside the linear
+part :math:`(D_a + D_b)/2`, the curvature :math:`-e^T \bar H e / 8` of :math:`D` along
+:math:`e`, with :math:`\bar H` the mean Hessian of :math:`D` at the fixed vertices over the
+active cells (:func:`vertex_hessians`). On a layer cell :math:`T_o` whose face :math:`F`
+alone is fixed, shared with the active cell :math:`T_j`, this is
+:math:`D_o = D_j - D_j(v)\lambda_v` (for :math:`\bar H = \nabla^2 D_j`): :math:`T_j`'s
+polynomial continued, less its value at the opposite vertex :math:`v` times the barycentric
+coordinate :math:`\lambda_v`. The homogeneous extension has the quadratic modes
+:math:`c_e\lambda_a\lambda_b` of the face edges instead, with Hessian
+:math:`\sim c_e/\varrho_{T_o}^2` on a thin cell and the factor
+:math:`(1 - \lambda_v)^2 \approx (h/\varrho)^2` on :math:`T_j`: the polynomial
+extension of :math:`\Theta_h|_{T_o}` that the deformed-patch ghost penalty inverts folds
+over :math:`T_j` there. Matched, :math:`I + \nabla D_o = I + \nabla D_j -
+D_j(v)\nabla\lambda_v^T` on :math:`T_j` is a rank-one change of :math:`T_j`'s own
+:math:`I + \nabla D_j`, the same change as on :math:`T_o`. The values on active dofs and
+the zero beyond the layer are unchanged; the correction is :math:`O(h^2|\nabla^2 D|)`
+with :math:`m`-th derivatives :math:`O(h^{2-m}|\nabla^2 D|)`, as lemma ``ext_bnd_lemma``
+allows. For :math:`q_s \ge 3` the hierarchical extension is used as it is.
 """
 
 from __future__ import annotations
@@ -17,9 +38,10 @@ import basix
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st.geometry.averaging import oswald_average
 from dolfinx_st.geometry.space import BackgroundSpace
 
-__all__ = ["extend_into_neighbour_layer", "extension_operator"]
+__all__ = ["extend_into_neighbour_layer", "extension_operator", "vertex_hessians"]
 
 
 def _entity_basis(
@@ -87,11 +109,93 @@ def extension_operator(
     return operator
 
 
+def vertex_hessians(
+    space: BackgroundSpace,
+    values: npt.NDArray[np.float64],
+    owned_active: npt.NDArray[np.int32],
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    r"""Mean physical Hessian :math:`\bar H` of a P2 field at the vertices of the active cells.
+
+    :math:`\bar H_a = \frac{1}{n_a}\sum_{T \ni a} \nabla_x^2 D|_T` over the :math:`n_a`
+    active cells containing the vertex :math:`a`, over all ranks (Oswald average, so ghost
+    vertices carry the same values as their owners); it feeds the curvature-matched
+    extension of :func:`extend_into_neighbour_layer`.
+
+    Args:
+        space: Background space of degree :math:`q_s = 2`.
+        values: Dof values of :math:`D`, shape ``(num_dofs, m)`` (``m`` stacked fields,
+            e.g. time nodes times components), up to date on the active cells' dofs.
+        owned_active: The owned active cells, shape ``(n,)``.
+
+    Returns:
+        ``(hessians, count)``: shape ``(num_dofs, m, gdim, gdim)`` (zero off the active
+        cells' vertices) and the number of active cells per dof, ``(num_dofs,)``.
+
+    Raises:
+        ValueError: ``space.degree != 2`` (the Hessian of P2 is constant per cell).
+    """
+    if space.degree != 2:
+        raise ValueError(f"vertex_hessians needs q_s = 2, got {space.degree}")
+    tdim, gdim = space.tdim, space.gdim
+    tab = np.asarray(space.element.tabulate(2, np.zeros((1, tdim))))[:, 0, :, 0]  # (derivs, nn)
+    second = np.empty((tdim, tdim, tab.shape[1]))
+    for k in range(tdim):
+        for m in range(tdim):
+            alpha = [0] * tdim
+            alpha[k] += 1
+            alpha[m] += 1
+            second[k, m] = tab[basix.index(*alpha)]
+    cells = np.asarray(owned_active)
+    reference = np.einsum("kln,cnf->cfkl", second, values[space.cell_dofs[cells]])
+    inverse = space.inverse_jacobians[cells]  # (n, tdim, gdim): d X_k / d x_i
+    physical = np.einsum("cki,cfkl,clj->cfij", inverse, reference, inverse)
+    width = physical.shape[1] * gdim * gdim
+    stacked = np.repeat(physical.reshape(cells.size, 1, width), tdim + 1, axis=1)
+    averaged, count = oswald_average(
+        space.dof_index_map, space.cell_dofs[cells][:, : tdim + 1], stacked
+    )
+    return averaged.reshape(-1, values.shape[1], gdim, gdim), count
+
+
+def _midpoint_curvature(
+    space: BackgroundSpace,
+    cells: npt.NDArray[np.int64],
+    pattern: npt.NDArray[np.bool_],
+    hessians: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]],
+) -> npt.NDArray[np.float64]:
+    r"""The curvature :math:`-e^T \bar H e / 8` at the free edge midpoints of some layer cells.
+
+    For each edge :math:`e = (a, b)` of the cells whose midpoint is free (``~pattern``) and
+    with a fixed vertex, :math:`\bar H` is the mean of :func:`vertex_hessians` over the
+    edge's fixed vertices: a function of the edge alone, so every cell and rank sharing the
+    edge adds the same value. Shape ``(n, num_nodes, m)``, zero at the other nodes.
+    """
+    hessian, count = hessians
+    topology = basix.topology(space.element.cell_type)
+    dofs = space.cell_dofs[cells]
+    correction = np.zeros((cells.size, pattern.size, hessian.shape[1]))
+    for e, nodes in enumerate(space.element.entity_dofs[1]):
+        a, b = topology[1][e]
+        if pattern[nodes[0]] or not (pattern[a] or pattern[b]):
+            continue
+        edge = space.dof_coordinates[dofs[:, b]] - space.dof_coordinates[dofs[:, a]]
+        total = np.zeros((cells.size, hessian.shape[1]))
+        number = np.zeros(cells.size)
+        for vertex in (a, b):
+            has = count[dofs[:, vertex]] > 0
+            along = np.einsum("ci,cfij,cj->cf", edge, hessian[dofs[:, vertex]], edge)
+            total += np.where(has[:, None], along, 0.0)
+            number += has
+        correction[:, nodes[0]] = -0.125 * total / np.maximum(number, 1.0)[:, None]
+    return correction
+
+
 def extend_into_neighbour_layer(
     space: BackgroundSpace,
     values: npt.NDArray[np.float64],
     fixed_dofs: npt.NDArray[np.bool_],
     active_cells: npt.NDArray[np.bool_],
+    hessians: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None,
 ) -> npt.NDArray[np.float64]:
     r"""Apply :math:`\mathcal{E}_1` on all local cells next to the active ones.
 
@@ -101,6 +205,9 @@ def extend_into_neighbour_layer(
             included) and zero elsewhere.
         fixed_dofs: Dofs touched by an active cell on any rank, shape ``(num_dofs,)``.
         active_cells: Active-cell mask over local cells.
+        hessians: :func:`vertex_hessians` of ``values`` for the curvature-matched
+            extension at :math:`q_s = 2` (see the module docstring); None: the
+            hierarchical extension alone.
 
     Returns:
         The extended values, shape ``(num_dofs, m)`` (ghosts included; every rank computes
@@ -119,6 +226,8 @@ def extend_into_neighbour_layer(
             continue
         dofs = space.cell_dofs[cells]  # (n, nn)
         extended = np.einsum("ij,cjm->cim", operator, values[dofs])
+        if hessians is not None and space.degree == 2:
+            extended += _midpoint_curvature(space, cells, pattern, hessians)
         free = ~pattern
         out[dofs[:, free]] = extended[:, free]
     return out

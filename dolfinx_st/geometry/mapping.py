@@ -131,8 +131,9 @@ class SpaceTimeMapping:
     (``eq:def:ThehG``); and the extension (``E2_intro_eq``, ``eq:intro_Psi_FE_blend``): the
     displacement :math:`D_i = \Theta_{h,i} - \mathrm{id}` keeps its values on dofs of active
     cells; for FE blending it is extended into the neighbour layer by
-    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer` (Bernstein–Bézier
-    coefficients off the shared sub-simplices set to zero) and is zero beyond. Each
+    :func:`~dolfinx_st.geometry.extension.extend_into_neighbour_layer` (hierarchically from
+    the shared sub-simplices; at :math:`q_s = 2` curvature matched, see
+    :mod:`dolfinx_st.geometry.extension`) and is zero beyond. Each
     :math:`D_i` is a vector P^{q_s} dolfinx Function.
 
     :meth:`update` stores everything of one slab in one frozen :class:`SlabGeometry`
@@ -165,6 +166,12 @@ class SpaceTimeMapping:
             (``"interpolation"``, the paper's, default) or the averaged element-wise
             :math:`L^2` projection (``"projection"``, NGSolve's ``Set`` as in ngsxfem; a
             callable level set only), see :class:`SpaceTimeLevelSet`.
+        layer_extension: FE blending's extension into the neighbour layer at
+            :math:`q_s = 2`: ``"matched"`` (default: the free layer-edge midpoints carry
+            the mean Hessian of :math:`D` at the edge's active vertices, so that the
+            polynomial extension of :math:`\Theta_h` on a thin layer cell does not fold
+            over its cut neighbour) or ``"hierarchical"`` (the former one, linear along
+            those edges). No effect for :math:`q_s \ne 2` or smooth blending.
 
     Example:
         >>> mapping = SpaceTimeMapping(mesh, 2, 2, blending=SmoothBlending(0.1, 4))
@@ -185,6 +192,7 @@ class SpaceTimeMapping:
         distance_limiter: float | None = None,
         outside_box: Literal["warn", "raise", "ignore"] = "warn",
         levelset_approximation: Literal["interpolation", "projection"] = "interpolation",
+        layer_extension: Literal["matched", "hierarchical"] = "matched",
     ):
         """Set up the spaces; call :meth:`update` for each slab."""
         self.levelset_approximation = check_levelset_approximation(
@@ -200,6 +208,11 @@ class SpaceTimeMapping:
             raise ValueError(f"max_distance_ratio must be > 0, got {max_distance_ratio}")
         if distance_limiter is not None and not distance_limiter > 0:
             raise ValueError(f"distance_limiter alpha_0 must be > 0, got {distance_limiter}")
+        if layer_extension not in ("matched", "hierarchical"):
+            raise ValueError(
+                f"layer_extension must be 'matched' or 'hierarchical', got {layer_extension!r}"
+            )
+        self.layer_extension = layer_extension
         if outside_box not in ("warn", "raise", "ignore"):
             raise ValueError(
                 f"outside_box must be 'warn', 'raise' or 'ignore', got {outside_box!r}"
@@ -365,7 +378,12 @@ class SpaceTimeMapping:
 
         with _seconds("averaging") as timer:
             values = averaged_displacement(
-                space, displacement, owned_active, active, isinstance(self.blending, FEBlending)
+                space,
+                displacement,
+                owned_active,
+                active,
+                isinstance(self.blending, FEBlending),
+                matched=self.layer_extension == "matched",
             )
             nt = values.shape[0]
             deformation = []
