@@ -11,6 +11,7 @@ pull-back / all sides" per bin.
     .venv/bin/python benchmarks/penalty_folds.py --case sphere3d --k 2 --level 2
     .venv/bin/python benchmarks/penalty_folds.py --case sphere3d --k 2 --level 2 --mesh structured
     .venv/bin/python benchmarks/penalty_folds.py ... --no-netgen   # gmsh Delaunay as before
+    .venv/bin/python benchmarks/penalty_folds.py ... --layer-extension hierarchical  # before
 
 Measured (sphere3d k = 2, slab 9 of 16 at level 2): gmsh Delaunay 90 of 25 044 sides fail
 (893 points), all with T_j cut and T_o in the neighbour layer; the failure rate is 4.7 % for
@@ -29,9 +30,9 @@ import basix
 import numpy as np
 
 from dolfinx_st._inverse_map import continued_pull_back, det_small
+from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.solve import case_mesh
-from dolfinx_st.discretisation.convection_diffusion import load_dg_case
 from dolfinx_st.discretisation.ghost_penalty import band_facets
 from dolfinx_st.discretisation.patch_matrices import _PatchData
 from dolfinx_st.geometry.blending import FEBlending
@@ -62,8 +63,15 @@ def main() -> None:
     parser.add_argument("--slab", type=int, default=None)
     parser.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
     parser.add_argument("--no-netgen", action="store_true", help="gmsh without Netgen's optimiser")
+    parser.add_argument(
+        "--layer-extension",
+        choices=["matched", "hierarchical"],
+        default="matched",
+        help="FE blending's extension into the neighbour layer at q_s = 2 (the former: "
+        "hierarchical)",
+    )
     args = parser.parse_args()
-    case = load_dg_case(args.case)
+    case = load_case(args.case)
     comm = MPI.COMM_SELF
     if args.no_netgen:
         import gmsh
@@ -81,7 +89,12 @@ def main() -> None:
         mesh = case_mesh(case, comm, args.level)
     k = args.k
     mapping = SpaceTimeMapping(
-        mesh, k, k, blending=FEBlending(), distance_limiter=case.distance_limiter
+        mesh,
+        k,
+        k,
+        blending=FEBlending(),
+        distance_limiter=case.distance_limiter,
+        layer_extension=args.layer_extension,
     )
     space = mapping.space
     tdim, ge = space.tdim, space.element

@@ -120,3 +120,144 @@ def test_face_extension_restricted_to_other_faces_depends_on_shared_edge_only(de
         missing = next(v for v in range(4) if v not in vertices)
         on_face = np.abs(bary[:, missing]) < 1e-14
         assert np.allclose(full[on_face], from_edge[on_face], atol=1e-12)
+
+
+def _quadratic(x: np.ndarray) -> np.ndarray:
+    """A vector quadratic field P(x), shape (n, gdim), with a full Hessian."""
+    gdim = x.shape[1]
+    rng = np.random.default_rng(7)
+    hessian = rng.standard_normal((gdim, gdim, gdim))
+    hessian = hessian + hessian.transpose(0, 2, 1)
+    gradient = rng.standard_normal((gdim, gdim))
+    return 0.1 * (0.5 * np.einsum("ni,cij,nj->nc", x, hessian, x) + x @ gradient.T + 0.3)
+
+
+@pytest.mark.parametrize("tdim", [2, 3])
+def test_matched_extension_continues_the_active_polynomial(tdim) -> None:
+    """At q_s = 2, with D = P quadratic on the active cells: vertex_hessians is grad^2 P at
+    their vertices, and on a layer cell whose fixed nodes are one facet F (shared with an
+    active cell) the matched extension is P - P(v) lambda_v (v the vertex opposite F), while
+    the hierarchical one is not (it has the Hessian of the homogeneous modes)."""
+    from dolfinx_st.geometry.extension import extend_into_neighbour_layer, vertex_hessians
+
+    if tdim == 2:
+        m = dmesh.create_unit_square(MPI.COMM_SELF, 4, 4)
+    else:
+        m = dmesh.create_unit_cube(MPI.COMM_SELF, 3, 3, 3)
+    space = BackgroundSpace(m, 2)
+    x = space.dof_coordinates
+    active = space.cell_vertices.mean(axis=1).sum(axis=1) < 0.45 * tdim
+    owned_active = np.flatnonzero(active).astype(np.int32)
+    fixed = np.zeros(space.num_dofs, dtype=np.bool_)
+    fixed[space.cell_dofs[active].ravel()] = True
+    P = _quadratic(x)
+    values = np.where(fixed[:, None], P, 0.0)
+    hessians, count = vertex_hessians(space, values, owned_active)
+    vertices = np.unique(space.vertex_dofs[active])
+    # the Hessian of P in physical coordinates: P is quadratic, finite differences are exact
+    probe = np.zeros((1, tdim))
+    second = np.empty((tdim, tdim, tdim))
+    step = 0.5
+    for i in range(tdim):
+        for j in range(tdim):
+            ei, ej = np.eye(tdim)[i] * step, np.eye(tdim)[j] * step
+            second[:, i, j] = (
+                _quadratic(probe + ei + ej)
+                - _quadratic(probe + ei)
+                - _quadratic(probe + ej)
+                + _quadratic(probe)
+            )[0] / step**2
+    assert np.all(count[vertices] > 0)
+    assert np.allclose(hessians[vertices], second[None], atol=1e-10)
+    matched = extend_into_neighbour_layer(space, values, fixed, active, (hessians, count))
+    hierarchical = extend_into_neighbour_layer(space, values, fixed, active)
+    bary = space.node_barycentric
+    checked = 0
+    for c in np.flatnonzero(~active):
+        pattern = fixed[space.cell_dofs[c]]
+        free_vertices = np.flatnonzero(~pattern[: tdim + 1])
+        if free_vertices.size != 1:
+            continue
+        v = free_vertices[0]
+        on_facet = np.abs(bary[:, v]) < 1e-14
+        if not np.array_equal(pattern, on_facet):
+            continue  # more than the facet opposite v is fixed
+        dofs = space.cell_dofs[c]
+        expected = P[dofs] - P[dofs[v]][None, :] * bary[:, v][:, None]
+        assert np.allclose(matched[dofs], expected, atol=1e-12)
+        assert not np.allclose(hierarchical[dofs], expected, atol=1e-6)
+        checked += 1
+    assert checked > 0
+    # active dofs unchanged, and nothing beyond the layer
+    assert np.array_equal(matched[fixed], values[fixed])
+    layer = ~active & fixed[space.cell_dofs].any(axis=1)
+    beyond = np.ones(space.num_dofs, dtype=np.bool_)
+    beyond[space.cell_dofs[layer | active].ravel()] = False
+    assert np.all(matched[beyond] == 0.0)
+
+
+def _sliver_pair() -> BackgroundSpace:
+    """Two tetrahedra sharing the face F = (0, e_x, e_y): T_j below F, regular, and T_o a
+    sliver above it (inradius / h = 0.011), its apex at height 0.05 beside F."""
+    from basix.ufl import element
+
+    x = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.3, 0.3, -0.8], [0.8, 0.8, 0.05]])
+    cells = np.array([[0, 1, 2, 3], [0, 1, 2, 4]], dtype=np.int64)
+    coordinates = element("Lagrange", "tetrahedron", 1, shape=(3,))
+    return BackgroundSpace(dmesh.create_mesh(MPI.COMM_SELF, cells, coordinates, x.astype(float)), 2)
+
+
+def test_matched_extension_does_not_fold_over_the_cut_neighbour() -> None:
+    """The sphere3d fold in miniature: D quadratic on the active T_j, extended into the
+    sliver T_o. Theta_h is valid on T_o with both extensions (det(I + grad D_o) > 1), but the
+    polynomial extension of the hierarchical D_o folds over T_j (det < 0 there): the ghost
+    penalty's pull-back Phi_o^{-1}(Phi_j(x_q)) has no solution at some points. The matched
+    D_o = D_j - D_j(v) lambda_v differs from D_j by a linear term: no fold, every point has
+    its pull-back."""
+    from dolfinx_st._inverse_map import det_small
+    from dolfinx_st.discretisation.patch_matrices import compute_patch_matrices
+    from dolfinx_st.geometry.extension import extend_into_neighbour_layer, vertex_hessians
+
+    space = _sliver_pair()
+    j = int(np.argmin(space.cell_vertices[:, :, 2].min(axis=1)))  # the cell below F
+    o = 1 - j
+    active = np.arange(2) == j
+    fixed = np.zeros(space.num_dofs, dtype=np.bool_)
+    fixed[space.cell_dofs[j]] = True
+    x = space.dof_coordinates
+    P = -0.01 * np.stack(
+        [
+            0.3 * x[:, 0] * x[:, 1],
+            -0.2 * x[:, 1] ** 2,
+            x[:, 0] ** 2 + x[:, 1] ** 2 + 0.5 * x[:, 0] * x[:, 2],
+        ],
+        axis=1,
+    )
+    values = np.where(fixed[:, None], P, 0.0)
+    hessians = vertex_hessians(space, values, np.array([j], dtype=np.int32))
+    points = np.asarray(basix.make_quadrature(basix.CellType.tetrahedron, 6)[0])
+    on_j = space.cell_vertices[j, 0] + points @ space.jacobians[j].T
+    element = basix.create_element(
+        basix.ElementFamily.P, basix.CellType.tetrahedron, 2, basix.LagrangeVariant.gll_warped
+    )
+    minimum = {}
+    failed = {}
+    for name, extra in (("hierarchical", None), ("matched", hessians)):
+        D = extend_into_neighbour_layer(space, values, fixed, active, extra)
+        dofs_o = D[space.cell_dofs[o]]
+        for where, physical in (("T_o", None), ("T_j", on_j)):
+            X = (
+                points
+                if physical is None
+                else ((physical - space.cell_vertices[o, 0]) @ space.inverse_jacobians[o].T)
+            )
+            tab = space.element.tabulate(1, X)[1:, :, :, 0]
+            grad = np.einsum("tqn,ng->qgt", tab, dofs_o) @ space.inverse_jacobians[o]
+            minimum[name, where] = det_small(np.eye(3) + grad).min()
+        pairs = np.array([[0, 1]], dtype=np.int32)
+        _, report = compute_patch_matrices(element, space, pairs, deformation_values=D)
+        failed[name] = report.failed_points
+    assert minimum["hierarchical", "T_o"] > 1.0 and minimum["matched", "T_o"] > 1.0
+    assert minimum["hierarchical", "T_j"] < 0.0 < 1.0 < minimum["matched", "T_j"]
+    assert failed["hierarchical"] > 0
+    assert failed["matched"] == 0
