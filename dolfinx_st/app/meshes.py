@@ -106,7 +106,8 @@ def _gmsh_box_model(lo: npt.NDArray[np.float64], up: npt.NDArray[np.float64], h:
     # in the FE blending's neighbour layer the zero-extended D has gradients ~ |D| / inradius,
     # and its polynomial extension folds over the cut neighbour: the ghost penalty's
     # pull-back has no inverse there (sphere3d k = 2: 2975 / 2878 / 14 733 such points at
-    # levels 0 / 1 / 2 without, 2518 / 153 / 43 with it).
+    # levels 0 / 1 / 2 without, 2518 / 153 / 43 with it, 2518 / 6 / 0 with it and the
+    # curvature-matched layer extension of geometry/extension.py).
     gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
     ext = up - lo
     if d == 2:

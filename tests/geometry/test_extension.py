@@ -261,3 +261,43 @@ def test_matched_extension_does_not_fold_over_the_cut_neighbour() -> None:
     assert minimum["hierarchical", "T_j"] < 0.0 < 1.0 < minimum["matched", "T_j"]
     assert failed["hierarchical"] > 0
     assert failed["matched"] == 0
+
+
+@pytest.mark.parametrize(
+    ("extension", "expect_folds"), [("hierarchical", True), ("matched", False)]
+)
+def test_sphere3d_slab_has_no_fold_points_with_the_matched_extension(
+    comm, extension, expect_folds
+) -> None:
+    """sphere3d k = 2, level 1, structured mesh, slab 7 of 8: the deformed-patch penalty's
+    pull-back has no solution at 48 points (penalty time points summed) with the
+    hierarchical layer extension and at none with the matched one (all slabs: 131 -> 0;
+    the counts are global, the same on any number of ranks)."""
+    from dolfinx_st.app.cases import load_case
+    from dolfinx_st.app.meshes import create_box_mesh
+    from dolfinx_st.discretisation.ghost_penalty import band_facets
+    from dolfinx_st.discretisation.patch_matrices import compute_patch_matrices
+    from dolfinx_st.geometry.mapping import SpaceTimeMapping
+    from dolfinx_st.geometry.slab import gauss_legendre, time_slabs
+
+    case = load_case("sphere3d")
+    mesh = create_box_mesh(comm, *case.box, case.mesh_size(1), kind="structured")
+    mapping = SpaceTimeMapping(mesh, 2, 2, blending="fe", layer_extension=extension)
+    slab = list(time_slabs(case.t_end, case.num_slabs(1, exact=False), 2))[6]
+    mapping.update(case.phi, slab)
+    space = mapping.space
+    _, pairs = band_facets(mesh, mapping.cut_cells, mapping.cut_cells | mapping.inside_cells)
+    element = basix.create_element(
+        basix.ElementFamily.P, basix.CellType.tetrahedron, 2, basix.LagrangeVariant.gll_warped
+    )
+    deformation = mapping.geometry.deformation_values
+    times, _ = gauss_legendre(3)
+    failed = 0
+    for weights in slab.basis(times).T:
+        d = np.einsum("t,tdg->dg", weights, deformation)
+        _, report = compute_patch_matrices(element, space, pairs, deformation_values=d)
+        failed += report.failed_points
+    if expect_folds:
+        assert failed == 48
+    else:
+        assert failed == 0
