@@ -7,7 +7,8 @@ For each ``k`` this runs, in one go,
   makes where it is missing: ``python3.11 -m venv``, ``pip install xfem ngsolve``),
   which also writes its netgen meshes (``maxh = 0.9·2^-i``) to a temporary folder, and
 - ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``) on
-  those meshes with FE blending and with smooth blending (``--wb``, default 0.25), and with
+  those meshes with FE blending and with smooth blending (``--wb``, default the kite's own
+  :attr:`~dolfinx_st.app.cases.Case.blending_width`, 0.25), and with
   FE blending on our own gmsh mesh (``case_mesh``, what ``dolfinx-st solve --case kite``
   runs).
 
@@ -92,26 +93,30 @@ def _eoc(rows: list[dict], key: str) -> list[float | None]:
     return out
 
 
-def _print_table(k: int, ngs: dict, ours: dict[str, dict]) -> None:
+def _print_table(k: int, ngs: dict, ours: dict[str, dict], wb: float) -> None:
     g = ngs["levels"]
     fe, smooth, own = (ours[v]["levels"] for v in ("fe", "smooth", "own"))
     print(
         f"\nkite, k = k_s = k_t = q_s = q_t = {k}, gamma = 0.05, threshold 0.5; e_T on accurate"
-        " rules (ngs demo: ngsxfem's default order); same netgen mesh unless 'own mesh'"
+        f" rules (ngs demo: ngsxfem's default order); ngsxfem: FE blending; smooth: w_b = {wb},"
+        " s = 4; same netgen mesh unless 'own mesh'"
     )
     print(
         f"{'lvl':>3} {'cells':>6} {'dofs ours/ngs':>13} {'ours FE':>10} {'ngsxfem':>10}"
-        f" {'ratio':>6} {'ours smooth':>11} {'ngs demo':>10} {'own mesh':>10} {'cells':>6}"
-        f" {'eoc FE':>6} {'eoc ngs':>7}"
+        f" {'ratio':>6} {'ours smooth':>11} {'ratio':>6} {'ngs demo':>10} {'own mesh':>10}"
+        f" {'cells':>6} {'eoc FE':>6} {'eoc sm':>6} {'eoc ngs':>7}"
     )
-    eoc_fe, eoc_ngs = _eoc(fe, "e_T"), _eoc(g, "e_T")
+    eocs = [_eoc(rows, "e_T") for rows in (fe, smooth, g)]
+
+    def fmt(value: float | None, width: int) -> str:
+        return f"{'' if value is None else f'{value:.2f}':>{width}}"
+
     for i, (r, n, s, o) in enumerate(zip(fe, g, smooth, own, strict=True)):
-        e1, e2 = eoc_fe[i], eoc_ngs[i]
         print(
             f"{r['level']:>3} {r['n_cells']:>6} {r['ndofs']:>6}/{n['ndofs_max_slab']:<6}"
             f" {r['e_T']:10.3e} {n['e_T']:10.3e} {r['e_T'] / n['e_T']:6.3f} {s['e_T']:11.3e}"
-            f" {n['e_T_demo_order']:10.3e} {o['e_T']:10.3e} {o['n_cells']:>6}"
-            f" {'' if e1 is None else f'{e1:6.2f}':>6} {'' if e2 is None else f'{e2:7.2f}':>7}"
+            f" {s['e_T'] / n['e_T']:6.3f} {n['e_T_demo_order']:10.3e} {o['e_T']:10.3e}"
+            f" {o['n_cells']:>6} {fmt(eocs[0][i], 6)} {fmt(eocs[1][i], 6)} {fmt(eocs[2][i], 7)}"
         )
     sys.stdout.flush()
 
@@ -127,15 +132,20 @@ def main() -> None:
     parser.add_argument(
         "--wb",
         type=float,
-        default=0.25,
-        help="w_b of our smooth blending (s = 4; default 0.25, the slow tier's for the kite;"
-        " the CLI's 0.1 gives 5.9e-5 at k = 3 level 3)",
+        default=None,
+        help="w_b of our smooth blending (s = 4; default: the kite's own, 0.25, what"
+        " `dolfinx-st solve --case kite --blending smooth` uses; the paper's 0.1 gives"
+        " 5.6e-5 at k = 3 level 3, 7.9x FE's)",
     )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--blending", default="fe", help=argparse.SUPPRESS)
     parser.add_argument("--mesh-dir", default="", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.wb is None:
+        from dolfinx_st.app.cases import load_case
+
+        args.wb = load_case("kite").blending_width
     if not args.worker:
         args.ngs_python = ensure_ngs_python(args.ngs_python)
     if args.worker:
@@ -179,7 +189,7 @@ def main() -> None:
                 _run(cmd, env)
                 ours[variant] = json.load(open(out))
             results[k] = {"ngsxfem": ngs, "ours": ours}
-            _print_table(k, ngs, ours)
+            _print_table(k, ngs, ours, args.wb)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({str(k): v for k, v in results.items()}, f, indent=1)

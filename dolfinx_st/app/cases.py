@@ -143,6 +143,14 @@ class Case:
         distance_limiter: The case's own :math:`\alpha_0` of the distance limiter
             :math:`|d_{h,i} G_{h,i}| \le \alpha_0 h_T` (``def_dhi``), used by the studies
             and the CLI unless the user passes one; None: no limiter.
+        blending_width: The case's own width :math:`w_b` of the smooth blending
+            (eq. ``eq:def_b_example``) for ``dolfinx-st solve`` when ``--wb`` is not given;
+            None: the paper's 0.1. :math:`w_b` must be :math:`O(1)` (not :math:`\propto h`),
+            at least the mesh size of the levels one studies (so that :math:`b = 0` on the cut
+            cells, assumption ``ass:blending``) and with the band :math:`|\phi| < 2w_b`
+            inside the region where :math:`\phi` is smooth (kite: 0.25, a quarter of the
+            distance from the interface to the kink of :math:`\phi = r - 1` at
+            :math:`r = 0`; README, "Kite: smooth blending").
         velocity: Convection–diffusion only: :math:`w(x, t, m)`, ``gdim`` components with
             :math:`w \cdot n = V_n` on :math:`\partial\Omega(t)`; None: not a
             convection–diffusion case.
@@ -164,6 +172,7 @@ class Case:
     h0: float
     dt0: float
     distance_limiter: float | None = None
+    blending_width: float | None = None
     velocity: Callable[..., Any] | None = None
     alpha: float | None = None
     source: Callable[..., Any] | None = None
@@ -182,6 +191,9 @@ class Case:
             object.__setattr__(self, field, _positive(value, f"Case {self.name!r}: {field}"))
         object.__setattr__(
             self, "distance_limiter", check_limiter(self.distance_limiter, self.name)
+        )
+        object.__setattr__(
+            self, "blending_width", check_blending_width(self.blending_width, self.name)
         )
         if not callable(self.levelset):
             raise TypeError(f"Case {self.name!r}: levelset must be callable phi(x, t).")
@@ -282,6 +294,18 @@ def check_limiter(value: Any, name: str) -> float | None:
     return float(value)
 
 
+def check_blending_width(value: Any, name: str) -> float | None:
+    r"""Validate a case's smooth-blending width :math:`w_b`: None or a finite number > 0."""
+    if value is None:
+        return None
+    if not _is_real(value) or not (math.isfinite(value) and value > 0):
+        raise ValueError(
+            f"Case {name!r}: the smooth blending width w_b (BLENDING_WIDTH) must be a finite "
+            f"number > 0 or None; got {value!r}."
+        )
+    return float(value)
+
+
 def _check_level(level: int) -> int:
     if isinstance(level, (bool, np.bool_)) or not isinstance(level, (int, np.integer)):
         raise TypeError(f"level must be an int; got {type(level).__name__}.")
@@ -324,6 +348,7 @@ _BUILTIN_CASES: dict[str, Case] = {
             solution=case_functions.kite_u,
             h0=0.9,
             dt0=0.125,
+            blending_width=0.25,  # w_b >= h from level 2 on, |phi| < 2 w_b away from r = 0
             velocity=case_functions.kite_w,
             alpha=1.0,
         ),
@@ -479,6 +504,7 @@ def _case_from_module(module: Any, path: Path) -> Case:
             h0=getattr(module, "H0", h0),
             dt0=getattr(module, "DT0", dt0),
             distance_limiter=getattr(module, "LIMITER", None),
+            blending_width=getattr(module, "BLENDING_WIDTH", None),
             velocity=velocity,
             alpha=getattr(module, "ALPHA", None),
             source=getattr(module, "f", None),

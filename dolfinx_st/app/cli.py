@@ -44,6 +44,11 @@ from dolfinx_st.app.studies import geometry_study, projection_study
 __all__ = ["format_geometry_table", "format_projection_table", "main", "plot_projection"]
 
 
+PAPER_BLENDING_WIDTH = 0.1
+"""w_b of the paper's geometry figure and projection table: the default of ``geometry`` and
+``project``, and of ``solve`` for a case without its own ``blending_width``."""
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dolfinx-st", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -59,7 +64,13 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--k", type=int, required=True, help=f"order {order}")
         p.add_argument("--levels", type=int, nargs="+", required=True)
         p.add_argument("--blending", choices=["fe", "smooth"], default="fe")
-        p.add_argument("--wb", type=float, default=0.1, help="smooth blending width w_b")
+        p.add_argument(
+            "--wb",
+            type=float,
+            default=None,
+            help="smooth blending width w_b; default: solve the case's own (kite 0.25), "
+            "else 0.1 (geometry, project: the paper's)",
+        )
         p.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
         p.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
         p.add_argument("--json", help="write the results to this JSON file (after each level)")
@@ -182,7 +193,8 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
     from dolfinx_st.discretisation.convection_diffusion import ITERATIVE_PETSC_OPTIONS
 
     case = load_case(args.case)
-    blending = make_blending(args.blending, args.wb, args.s)
+    width = args.wb if args.wb is not None else case.blending_width or PAPER_BLENDING_WIDTH
+    blending = make_blending(args.blending, width, args.s)
     options = dict(ITERATIVE_PETSC_OPTIONS) if args.iterative else None
     on_level = _LevelPrinter(comm, args.json, solve_header, lambda info, row: solve_row(row))
 
@@ -251,7 +263,9 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
     if args.command == "solve":
         return _solve(args, comm)
     case = load_case(args.case)
-    blending = make_blending(args.blending, args.wb, args.s)
+    blending = make_blending(
+        args.blending, PAPER_BLENDING_WIDTH if args.wb is None else args.wb, args.s
+    )
     previous = _previous(comm, args)
     geometry = args.command == "geometry"
     on_level = (
