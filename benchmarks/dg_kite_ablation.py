@@ -7,7 +7,9 @@ library's defaults, except for the switches: ``--gamma``, ``--q`` (spatial degre
 forms' rules), ``--eq`` and ``--errf nonnegative`` (the e_T rule: degree inside; the cut
 parts' L² projection integrated exactly), ``--time-points`` / ``--cut-time-points`` (time
 rules of dQ), ``--pen-time-points`` (the penalty's time rule), ``--levelset projection``,
-``--blending smooth --wb W``, ``--limiter 0``. One JSON line per level (e_T, dofs, the
+``--blending smooth --wb W [--s S]``, ``--limiter 0``, ``--on-fold affine`` (the penalty's
+former fallback where the neighbour's deformed map folds), ``--flat-penalty`` (the penalty on
+the undeformed patches). One JSON line per level (e_T, dofs, the
 slab-end mismatch of Θ_h). The ngsxfem side of each row: ``ngsxfem_dg_kite.py`` with
 ``--gamma``, ``--time-order``, ``--penalty-time-order``, ``--penalty-h diameter``,
 ``--transfer-order``, ``--error-order``.
@@ -47,6 +49,9 @@ def main() -> None:
     p.add_argument("--mesh-dir", required=True)
     p.add_argument("--blending", choices=("fe", "smooth"), default="fe")
     p.add_argument("--wb", type=float, default=0.1)
+    p.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
+    p.add_argument("--on-fold", choices=("one_sided", "affine"), default="one_sided")
+    p.add_argument("--flat-penalty", action="store_true", help="penalty on undeformed patches")
     p.add_argument("--gamma", type=float, default=0.05)
     p.add_argument("--q", type=int, default=None)
     p.add_argument("--eq", type=int, default=None)
@@ -64,7 +69,7 @@ def main() -> None:
     for level in a.levels:
         tic = time.perf_counter()
         mesh = load_mesh(comm, f"{a.mesh_dir}/kite_level{level}.npz")
-        blending = FEBlending() if a.blending == "fe" else SmoothBlending(width=a.wb)
+        blending = FEBlending() if a.blending == "fe" else SmoothBlending(a.wb, a.s)
         mapping = SpaceTimeMapping(
             mesh,
             a.k,
@@ -86,6 +91,8 @@ def main() -> None:
             cut_time_points=a.cut_time_points,
             solver="direct",
         )
+        solver.penalty.on_fold = a.on_fold
+        solver.penalty.deformed = not a.flat_penalty
         if a.pen_time_points:
             solver.penalty.time_points = a.pen_time_points
         mismatch, ndofs = 0.0, 0

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 import weakref
-from typing import Any
+from typing import Any, Literal
 
 from mpi4py import MPI
 
@@ -69,6 +69,9 @@ class PatchGhostPenalty:
             :math:`\psi_j\psi_l` on a fixed patch; each costs one patch assembly).
         deformed: Integrate on the deformed patch (default) or on the background patch.
         penalty_degree: Spatial degree of the patch rule (default: the library's rule).
+        on_fold: Where the neighbour's deformed map folds: ``"one_sided"`` (default) or
+            ``"affine"`` (the former affine pull-back; see
+            :func:`~dolfinx_st.discretisation.patch_matrices.compute_patch_matrices`).
     """
 
     def __init__(
@@ -81,6 +84,7 @@ class PatchGhostPenalty:
         time_points: int | None = None,
         deformed: bool = True,
         penalty_degree: int | None = None,
+        on_fold: Literal["one_sided", "affine"] = "one_sided",
     ):
         """Store the parameters; :meth:`blocks` computes the patch matrices per slab."""
         if not gamma > 0:
@@ -92,6 +96,9 @@ class PatchGhostPenalty:
         self.time_points = int(time_points or space.time_degree + 1)
         self.deformed = deformed
         self.penalty_degree = penalty_degree
+        if on_fold not in ("one_sided", "affine"):
+            raise ValueError(f"on_fold must be 'one_sided' or 'affine', got {on_fold!r}")
+        self.on_fold: Literal["one_sided", "affine"] = on_fold
         self.report = PullBackReport()
         """The :class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` of the last
         :meth:`factored_blocks`, summed over the time points (all ranks)."""
@@ -159,7 +166,7 @@ class PatchGhostPenalty:
         gw = gw * slab.dt
         psi, _ = time_basis(st.time_degree, g)
         element = st.space.element
-        options: dict[str, Any] = {}
+        options: dict[str, Any] = {"on_fold": self.on_fold}
         if self.penalty_degree is not None:
             options["penalty_degree"] = self.penalty_degree
         report = PullBackReport()

@@ -15,7 +15,7 @@ import pytest
 from dolfinx import fem
 
 from dolfinx_st.app.meshes import create_box_mesh
-from dolfinx_st.discretisation.ghost_penalty import band_facets
+from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty, band_facets
 from dolfinx_st.discretisation.patch_matrices import (
     PatchNewtonError,
     PenaltyMatrices,
@@ -687,3 +687,9 @@ def test_fold_in_the_layer_integrates_the_patch_one_sided(comm) -> None:
             halves.append(scale * np.sum(w_o * diff**2))
         value = u @ A[p] @ u
         assert any(h is not None and h == pytest.approx(value, rel=1e-9) for h in halves)
+
+
+def test_penalty_on_fold_is_validated() -> None:
+    """``PatchGhostPenalty(on_fold=...)`` takes the two fold rules of the patch matrices only."""
+    with pytest.raises(ValueError, match="on_fold"):
+        PatchGhostPenalty(None, 0.05, on_fold="nearest")  # type: ignore[arg-type]
