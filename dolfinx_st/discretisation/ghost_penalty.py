@@ -89,6 +89,8 @@ class PatchGhostPenalty:
         """Store the parameters; :meth:`blocks` computes the patch matrices per slab."""
         if not gamma > 0:
             raise ValueError(f"ghost-penalty gamma must be > 0, got {gamma}")
+        if on_fold not in ("one_sided", "affine"):
+            raise ValueError(f"on_fold must be 'one_sided' or 'affine', got {on_fold!r}")
         self.space = space
         self.gamma = float(gamma)
         self.h_power = float(h_power)
@@ -96,8 +98,6 @@ class PatchGhostPenalty:
         self.time_points = int(time_points or space.time_degree + 1)
         self.deformed = deformed
         self.penalty_degree = penalty_degree
-        if on_fold not in ("one_sided", "affine"):
-            raise ValueError(f"on_fold must be 'one_sided' or 'affine', got {on_fold!r}")
         self.on_fold: Literal["one_sided", "affine"] = on_fold
         self.report = PullBackReport()
         """The :class:`~dolfinx_st.discretisation.penalty_report.PullBackReport` of the last
