@@ -126,6 +126,14 @@ def _parser() -> argparse.ArgumentParser:
             "L2 projection on each cut part; default) or on the fitted cut-cell rule "
             "(partly negative weights)",
         )
+        p.add_argument(
+            "--layer-extension",
+            choices=["matched", "hierarchical"],
+            default="hierarchical" if p is proj else "matched",
+            help="FE blending's extension into the neighbour layer at q_s = 2: matched (does "
+            "not fold over thin layer cells; default of solve) or hierarchical (the paper's "
+            "E_1; default of project, which reproduces the paper's table)",
+        )
     proj.add_argument("--plot", help="write a convergence plot (PNG) to this path")
     dg.add_argument("--gamma", type=float, default=0.05, help="ghost-penalty parameter")
     dg.add_argument("--qs", type=int, default=None, help="geometry order q_s (1: Theta_h = id)")
@@ -223,6 +231,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         levelset_approximation=args.levelset,
         solver=args.solver,
         error_functionals=args.error_functionals,
+        layer_extension=args.layer_extension,
     )
     if comm.rank == 0:
         levels = [r for r in info["levels"] if not r.get("failed")]
@@ -308,6 +317,7 @@ def _run(args: argparse.Namespace, comm: MPI.Comm) -> int:
             penalty_degree=args.penalty_degree,
             solver=args.solver,
             error_functionals=args.error_functionals,
+            layer_extension=args.layer_extension,
             rebalance=args.partition == "balanced",
             **common,
         )

@@ -126,6 +126,7 @@ def convection_diffusion_study(
     levelset_approximation: str = "interpolation",
     solver: str = "auto",
     error_functionals: str = "nonnegative",
+    layer_extension: str = "matched",
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
 
@@ -171,6 +172,9 @@ def convection_diffusion_study(
             ``"nonnegative"`` (default, nonnegative on every slab, see
             :class:`~dolfinx_st.discretisation.convection_diffusion.SpaceTimeConvectionDiffusion`)
             or ``"fitted"``.
+        layer_extension: FE blending's extension into the neighbour layer at :math:`q_s = 2`
+            (:class:`~dolfinx_st.geometry.mapping.SpaceTimeMapping`): ``"matched"``
+            (default) or ``"hierarchical"`` (the paper's :math:`E_1`).
 
     Returns:
         ``{"case", "k", "k_s", "k_t", "q_s", "q_t", "blending", "gamma", ..., "levels": [row,
@@ -210,6 +214,7 @@ def convection_diffusion_study(
         "petsc_options": petsc_options,
         "solver": solver,
         "error_functionals": error_functionals,
+        "layer_extension": layer_extension,
         "ranks": comm.size,
         "has_solution": case.solution is not None,
     }
@@ -249,6 +254,7 @@ def convection_diffusion_study(
             levelset_approximation,
             solver,
             error_functionals,
+            layer_extension,
         ),
         comm=comm,
         what="convection-diffusion study",
@@ -274,6 +280,7 @@ def _dg_level(
     levelset_approximation: str,
     solver_choice: str,
     error_functionals: str,
+    layer_extension: str,
 ) -> dict[str, Any]:
     """One level of :func:`convection_diffusion_study`: its row."""
     wall = time.perf_counter()
@@ -291,6 +298,7 @@ def _dg_level(
         blending=blending,
         distance_limiter=distance_limiter,
         levelset_approximation=levelset_approximation,  # type: ignore[arg-type]
+        layer_extension=layer_extension,  # type: ignore[arg-type]
     )
     solver = SpaceTimeConvectionDiffusion(
         mapping,

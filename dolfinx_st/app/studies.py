@@ -255,6 +255,7 @@ def projection_study(
     rebalance: bool = True,
     distance_limiter: float | None = None,
     error_functionals: Literal["nonnegative", "fitted"] = "nonnegative",
+    layer_extension: Literal["matched", "hierarchical"] = "hierarchical",
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
 
@@ -301,6 +302,12 @@ def projection_study(
         error_functionals: ``"nonnegative"`` (default: the errors by
             :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab)
             or ``"fitted"`` (the fitted cut-cell rule, partly negative weights).
+        layer_extension: FE blending's extension into the neighbour layer
+            (:class:`~dolfinx_st.geometry.mapping.SpaceTimeMapping`): ``"hierarchical"``
+            (default here: the paper's :math:`E_1`, zero on the layer's free dofs at
+            :math:`q_s \le 2`, which the paper's table was made with) or ``"matched"``
+            (the library's default elsewhere: does not fold over thin layer cells; at
+            k = 2 it lowers the kite's errors by 10–20 % from level 2 on).
 
     Returns:
         A JSON-ready dict ``{"case", "k", "blending", "levels": [...]}``; a level whose
@@ -324,6 +331,7 @@ def projection_study(
         "solver": solver,
         "distance_limiter": level_loop.resolve_limiter(distance_limiter, case.distance_limiter),
         "error_functionals": error_functionals,
+        "layer_extension": layer_extension,
     }
     info.update(level_loop.blending_parameters(blending))
     options: dict[str, Any] = {
@@ -332,6 +340,7 @@ def projection_study(
         "penalty_degree": penalty_degree,
         "solver": solver,
         "error_functionals": error_functionals,
+        "layer_extension": layer_extension,
         "rebalance": rebalance,
         "distance_limiter": info["distance_limiter"],
     }
@@ -376,7 +385,12 @@ def _projection_level(
         mesh, balance = rebalance_mesh(mesh, case.levelset, 0.0, case.t_end)
     seconds["mesh"] = time.perf_counter() - wall
     mapping = SpaceTimeMapping(
-        mesh, degree, degree, blending=blending, distance_limiter=options["distance_limiter"]
+        mesh,
+        degree,
+        degree,
+        blending=blending,
+        distance_limiter=options["distance_limiter"],
+        layer_extension=options["layer_extension"],
     )
     projection = SpaceTimeL2Projection(
         mapping,
@@ -386,7 +400,7 @@ def _projection_level(
         **{
             key: value
             for key, value in options.items()
-            if key not in ("rebalance", "distance_limiter")
+            if key not in ("rebalance", "distance_limiter", "layer_extension")
         },
     )
     clamped = 0

@@ -17,6 +17,8 @@ no dolfinx objects, no state.
 
 from __future__ import annotations
 
+import functools
+
 from mpi4py import MPI
 
 import numpy as np
@@ -95,13 +97,38 @@ def weights_from_moments(
     Returns:
         Shape ``(n_t, n, n_q)`` (``n_t = 1`` for a spatial rule).
     """
-    fixed_p = monomials(points, alphas) * reference_weights[:, None]
-    left = np.linalg.pinv(fixed_p.T)  # (n_q, N_a)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    left = _space_inverse(
+        points.tobytes(),
+        np.ascontiguousarray(reference_weights, dtype=np.float64).tobytes(),
+        np.ascontiguousarray(alphas, dtype=np.int64).tobytes(),
+        points.shape,
+    )
     if tau is None:
-        return np.einsum("sa,ca->cs", left, moments[:, :, 0])[None]
-    fixed_q = np.polynomial.legendre.legvander(2 * tau - 1, tau.size - 1)  # (n_t, N_b)
-    right = np.linalg.pinv(fixed_q)  # (N_b, n_t)
-    return np.einsum("sa,cab,bt->tcs", left, moments, right, optimize=True)
+        return (moments[:, :, 0] @ left.T)[None]
+    right = _time_inverse(np.ascontiguousarray(tau, dtype=np.float64).tobytes())  # (N_b, n_t)
+    # W_tcs = sum_ab left_sa M_cab right_bt, as two matrix products
+    return np.einsum("cat,sa->tcs", moments @ right, left)
+
+
+@functools.lru_cache(maxsize=64)
+def _space_inverse(
+    points: bytes, weights: bytes, alphas: bytes, shape: tuple[int, ...]
+) -> npt.NDArray[np.float64]:
+    """The pseudo-inverse of the fixed rule's weighted Vandermonde, ``(n_q, N_a)`` (per rule)."""
+    x = np.frombuffer(points, dtype=np.float64).reshape(shape)
+    w = np.frombuffer(weights, dtype=np.float64)
+    a = np.frombuffer(alphas, dtype=np.int64).reshape(-1, shape[1])
+    return np.linalg.pinv((monomials(x, a) * w[:, None]).T)
+
+
+@functools.lru_cache(maxsize=64)
+def _time_inverse(tau: bytes) -> npt.NDArray[np.float64]:
+    """The inverse of the Legendre Vandermonde at the fixed times, ``(N_b, n_t)``."""
+    t = np.frombuffer(tau, dtype=np.float64)
+    return np.asarray(
+        np.linalg.pinv(np.polynomial.legendre.legvander(2 * t - 1, t.size - 1)), dtype=np.float64
+    )
 
 
 def fit_weights_to_rule(
