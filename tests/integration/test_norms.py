@@ -11,8 +11,9 @@ integrals):
   :math:`\lambda = 5` it is within 1e-4 of the value;
 - the DG solver's ``error_functionals="nonnegative"`` gives the fitted errors (at
   circle_updown k = 2 levels 3 and 4 both are within 1e-8 of a rule of degree 12-14, the
-  fitted ones 6e-7 (e_T) and 3e-5 (e_H1) off; 20.4 s against 1.5 s for the 16 slabs of
-  level 4).
+  fitted ones 6e-7 (e_T) and 3e-5 (e_H1) off);
+- the compiled cut-part kernel equals the eigen-decomposition's :math:`b^T G^+ b`, also on
+  rank-deficient Gram matrices.
 """
 
 from __future__ import annotations
