@@ -120,11 +120,11 @@ def _parser() -> argparse.ArgumentParser:
     for p in (proj, dg):
         p.add_argument(
             "--error-functionals",
-            choices=["nonnegative", "fitted"],
-            default="nonnegative",
+            choices=["auto", "nonnegative", "fitted"],
+            default="auto",
             help="the reported errors: nonnegative on every slab (positive rules inside, the "
-            "L2 projection on each cut part; default) or on the fitted cut-cell rule "
-            "(partly negative weights)",
+            "L2 projection on each cut part) or on the fitted cut-cell rule (partly negative "
+            "weights); auto (default): nonnegative in 2D, fitted in 3D (cost)",
         )
         p.add_argument(
             "--layer-extension",

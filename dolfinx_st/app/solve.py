@@ -52,6 +52,7 @@ from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.partition import rebalance_mesh
 from dolfinx_st.geometry.slab import time_slabs
 from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
+from dolfinx_st.integration.norms import resolve_error_functionals
 
 __all__ = [
     "MeshFactory",
@@ -125,7 +126,7 @@ def convection_diffusion_study(
     rebalance: bool = True,
     levelset_approximation: str = "interpolation",
     solver: str = "auto",
-    error_functionals: str = "nonnegative",
+    error_functionals: str = "auto",
     layer_extension: str = "matched",
 ) -> dict[str, Any]:
     r"""Errors, mass, dofs and timings of the space-time DG method at each level.
@@ -168,8 +169,10 @@ def convection_diffusion_study(
         levelset_approximation: :math:`\phi_{h,i}` by ``"interpolation"`` (the paper's,
             default) or ``"projection"`` (NGSolve's ``Set``, as ngsxfem's demo; see
             :class:`~dolfinx_st.geometry.levelset.SpaceTimeLevelSet`).
-        error_functionals: How :math:`e_T` and :math:`e_{H^1}` are integrated:
-            ``"nonnegative"`` (default, nonnegative on every slab, see
+        error_functionals: How :math:`e_T` and :math:`e_{H^1}` are integrated: ``"auto"``
+            (default: by the dimension,
+            :func:`~dolfinx_st.integration.norms.resolve_error_functionals`; the info
+            records the route taken), ``"nonnegative"`` (nonnegative on every slab, see
             :class:`~dolfinx_st.discretisation.convection_diffusion.SpaceTimeConvectionDiffusion`)
             or ``"fitted"``.
         layer_extension: FE blending's extension into the neighbour layer at :math:`q_s = 2`
@@ -213,7 +216,7 @@ def convection_diffusion_study(
         "levelset_approximation": levelset_approximation,
         "petsc_options": petsc_options,
         "solver": solver,
-        "error_functionals": error_functionals,
+        "error_functionals": resolve_error_functionals(error_functionals, case.gdim),
         "layer_extension": layer_extension,
         "ranks": comm.size,
         "has_solution": case.solution is not None,

@@ -44,6 +44,7 @@ from dolfinx_st.integration.measures import (
     interface_measure_at,
     spacetime_volume,
 )
+from dolfinx_st.integration.norms import resolve_error_functionals
 
 __all__ = ["geometry_study", "projection_study"]
 
@@ -254,7 +255,7 @@ def projection_study(
     previous: dict[str, Any] | None = None,
     rebalance: bool = True,
     distance_limiter: float | None = None,
-    error_functionals: Literal["nonnegative", "fitted"] = "nonnegative",
+    error_functionals: Literal["auto", "nonnegative", "fitted"] = "auto",
     layer_extension: Literal["matched", "hierarchical"] = "hierarchical",
 ) -> dict[str, Any]:
     r"""Stabilised space-time L² projection study (paper table ``num_res2``).
@@ -299,7 +300,9 @@ def projection_study(
         distance_limiter: :math:`\alpha_0` of the distance limiter
             (:func:`~dolfinx_st.app.levels.resolve_limiter`: None takes the case's own, 0
             none).
-        error_functionals: ``"nonnegative"`` (default: the errors by
+        error_functionals: ``"auto"`` (default: by the dimension,
+            :func:`~dolfinx_st.integration.norms.resolve_error_functionals`; the info
+            records the route taken), ``"nonnegative"`` (the errors by
             :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab)
             or ``"fitted"`` (the fitted cut-cell rule, partly negative weights).
         layer_extension: FE blending's extension into the neighbour layer
@@ -330,7 +333,7 @@ def projection_study(
         "penalty_degree": penalty_degree,
         "solver": solver,
         "distance_limiter": level_loop.resolve_limiter(distance_limiter, case.distance_limiter),
-        "error_functionals": error_functionals,
+        "error_functionals": resolve_error_functionals(error_functionals, len(case.box[0])),
         "layer_extension": layer_extension,
     }
     info.update(level_loop.blending_parameters(blending))

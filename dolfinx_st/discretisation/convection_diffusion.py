@@ -64,7 +64,7 @@ from dolfinx_st.integration.compiled import (
     assemble_scalar,
     check_quadrature_degree,
 )
-from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.norms import SquaredNorm, resolve_error_functionals
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
 __all__ = [
@@ -204,7 +204,9 @@ class SpaceTimeConvectionDiffusion:
             :math:`2k_s + 2` at leading order, so the rule of the forms (:math:`2k_s`)
             would under-integrate it: at circle_updown k = 2 level 4 it reads
             4.4e-05 where the converged value is 5.0e-05.
-        error_functionals: ``"nonnegative"`` (default): :math:`e_T^2` and
+        error_functionals: ``"auto"`` (default: ``"nonnegative"`` in 2D, ``"fitted"`` in 3D,
+            :func:`~dolfinx_st.integration.norms.resolve_error_functionals`);
+            ``"nonnegative"``: :math:`e_T^2` and
             :math:`e_{H^1}^2` by :class:`~dolfinx_st.integration.norms.SquaredNorm`
             (positive rules inside, the :math:`L^2` projection of the error on each cut part
             integrated exactly: nonnegative on every slab; the cut parts on the fitted rule
@@ -241,7 +243,7 @@ class SpaceTimeConvectionDiffusion:
         gamma: float = 0.05,
         quadrature_degree: int | None = None,
         error_quadrature_degree: int | None = None,
-        error_functionals: str = "nonnegative",
+        error_functionals: str = "auto",
         time_points: int | None = None,
         cut_time_points: int | None = None,
         petsc_options: dict[str, Any] | None = None,
@@ -330,11 +332,9 @@ class SpaceTimeConvectionDiffusion:
             if error_quadrature_degree is None:
                 error_quadrature_degree = max(st.quadrature_degree, 2 * degree + 4)
             self.error_quadrature_degree = int(error_quadrature_degree)
-        if error_functionals not in ("nonnegative", "fitted"):
-            raise ValueError(
-                f"error_functionals must be 'nonnegative' or 'fitted', got {error_functionals!r}"
-            )
+        error_functionals = resolve_error_functionals(error_functionals, mapping.mesh.topology.dim)
         self.error_functionals = error_functionals
+        """The route of the errors, ``"nonnegative"`` or ``"fitted"`` (``"auto"`` resolved)."""
         if exact is not None and error_functionals == "fitted":
             assert self.error_quadrature_degree is not None
             self._functionals["error_end"] = CompiledSpaceTimeForm(

@@ -44,7 +44,7 @@ from dolfinx_st.discretisation.solvers import (
 )
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
-from dolfinx_st.integration.norms import SquaredNorm
+from dolfinx_st.integration.norms import SquaredNorm, resolve_error_functionals
 from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
@@ -126,7 +126,9 @@ class SpaceTimeL2Projection:
         penalty_degree: Spatial degree of the penalty's patch rule (default: the library's).
         error_degree: Spatial degree of the error integrals (default ``quadrature_degree``;
             the paper measured with :math:`2k`).
-        error_functionals: ``"nonnegative"`` (default): by
+        error_functionals: ``"auto"`` (default: ``"nonnegative"`` in 2D, ``"fitted"`` in 3D,
+            :func:`~dolfinx_st.integration.norms.resolve_error_functionals`);
+            ``"nonnegative"``: by
             :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab
             (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time); ``"fitted"``:
             on the fitted rule (partly negative weights on the cut cells). Kite, FE
@@ -161,7 +163,7 @@ class SpaceTimeL2Projection:
         penalty_time_points: int | None = None,
         penalty_degree: int | None = None,
         error_degree: int | None = None,
-        error_functionals: str = "nonnegative",
+        error_functionals: str = "auto",
         solver: Literal["mumps", "direct", "iterative", "auto", "asm", "cg"] = "mumps",
         solver_rtol: float = 1e-13,
         mumps_ordering: str = "auto",
@@ -236,11 +238,9 @@ class SpaceTimeL2Projection:
         self.error_space = es
         uh = ufl.dot(es.time_basis_values, self.problem.u.coefficients)
         fe = es.coefficient(self._evaluate_target)
-        if error_functionals not in ("fitted", "nonnegative"):
-            raise ValueError(
-                f"error_functionals must be 'fitted' or 'nonnegative', got {error_functionals!r}"
-            )
+        error_functionals = resolve_error_functionals(error_functionals, mapping.mesh.topology.dim)
         self.error_functionals = error_functionals
+        """The route of the errors, ``"nonnegative"`` or ``"fitted"`` (``"auto"`` resolved)."""
         self._errors: dict[str, Any] = {}
         if error_functionals == "nonnegative":
             self._errors = {

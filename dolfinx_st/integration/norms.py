@@ -47,7 +47,30 @@ from dolfinx_st.integration.fitted_weights import moment_exponents, monomials
 from dolfinx_st.integration.forms import Part, SpaceTimeMeasure
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
-__all__ = ["SquaredNorm"]
+__all__ = ["ERROR_FUNCTIONALS", "SquaredNorm", "resolve_error_functionals"]
+
+ERROR_FUNCTIONALS = ("auto", "nonnegative", "fitted")
+"""The error-functional routes of the solvers and studies (:func:`resolve_error_functionals`)."""
+
+
+def resolve_error_functionals(choice: str, tdim: int) -> str:
+    r"""The route of the reported error functionals: ``"nonnegative"`` or ``"fitted"``.
+
+    ``"auto"`` is ``"nonnegative"`` (:class:`SquaredNorm`: nonnegative on every slab) in 2D
+    and ``"fitted"`` (the fitted cut-cell rule, partly negative weights) in 3D, where the
+    cut parts' projection costs as much as the solve: at sphere3d k = 2 level 2 on 2 ranks
+    the errors stage took 52.8 s of a 110 s level (the Gram matrices have N = 100 functions
+    per cut cell for :math:`e_{H^1}`, on rules of 140 and more points).
+
+    Raises:
+        ValueError: An unknown choice.
+    """
+    if choice not in ERROR_FUNCTIONALS:
+        raise ValueError(f"error_functionals must be one of {ERROR_FUNCTIONALS}, got {choice!r}")
+    if choice == "auto":
+        return "nonnegative" if tdim <= 2 else "fitted"
+    return choice
+
 
 CUTOFF = 1e-6
 """Relative eigenvalue cut-off of the cut cells' Gram matrices (see :class:`SquaredNorm`)."""

@@ -191,3 +191,15 @@ def test_squared_norm_degrees_are_bounded_by_the_rule(space):
     assert norm.degrees == (1, 0)
     with pytest.raises(ValueError, match="projection's degrees"):
         SquaredNorm(st, st.x[0], st.dQ, degrees=(st.quadrature_degree, 0))
+
+
+def test_error_functionals_route_by_dimension():
+    """``"auto"``: the nonnegative route in 2D, the fitted one in 3D (cost); explicit wins."""
+    from dolfinx_st.integration.norms import resolve_error_functionals
+
+    assert resolve_error_functionals("auto", 2) == "nonnegative"
+    assert resolve_error_functionals("auto", 3) == "fitted"
+    assert resolve_error_functionals("nonnegative", 3) == "nonnegative"
+    assert resolve_error_functionals("fitted", 2) == "fitted"
+    with pytest.raises(ValueError, match="error_functionals"):
+        resolve_error_functionals("positive", 2)
