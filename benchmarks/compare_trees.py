@@ -9,6 +9,7 @@ machine's speed hits both; the table gives the median wall time of each and the 
 new / base (and the ratio of the fastest runs), and the results (every run) go to ``--json``.
 
     .venv/bin/python benchmarks/compare_trees.py --base a9e5b7f --repeat 3
+    .venv/bin/python benchmarks/compare_trees.py --base-tree ../other-checkout --only "dg ..."
 
 Run it alone: another job on the 2 cores shifts the figures.
 """
@@ -56,11 +57,11 @@ def run(tree: Path, args: list[str], out: Path, threads: int | None) -> tuple[fl
     if threads is not None:
         env["OMP_NUM_THREADS"] = env["OPENBLAS_NUM_THREADS"] = str(threads)
     env["PYTHONPATH"] = str(tree)
-    code = "import sys; from dolfinx_st.app.cli import main; sys.exit(main(sys.argv[1:]))"
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-c", code, *args, "--quiet", "--json", str(out)],
+        # as that tree's console script runs it (its __main__: main, and its way to exit)
+        [sys.executable, "-m", "dolfinx_st.app.cli", *args, "--quiet", "--json", str(out)],
         cwd=tree,
         env=env,
         check=True,
@@ -74,7 +75,9 @@ def run(tree: Path, args: list[str], out: Path, threads: int | None) -> tuple[fl
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--base", required=True, help="the commit to compare against")
+    base = parser.add_mutually_exclusive_group(required=True)
+    base.add_argument("--base", help="the commit to compare against (a worktree under build/)")
+    base.add_argument("--base-tree", help="or a checkout to compare against, as it is")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--only", nargs="+", choices=list(RUNS), help="a subset of the runs")
     parser.add_argument("--json", default="build/compare-trees/results.json")
@@ -84,7 +87,7 @@ def main() -> None:
         help="set OMP/OPENBLAS_NUM_THREADS (steadier figures; default: none set, as a user)",
     )
     args = parser.parse_args()
-    trees = {"base": checkout(args.base), "new": ROOT}
+    trees = {"base": Path(args.base_tree) if args.base_tree else checkout(args.base), "new": ROOT}
     scratch = ROOT / "build" / "compare-trees" / "out"
     scratch.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, dict[str, list[float]]]] = {}
@@ -108,7 +111,9 @@ def main() -> None:
             f"(fastest runs {fastest:5.3f}; CPU seconds, medians {cpu_ratio:5.3f})"
         )
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"base": args.base, "runs": results}, indent=1))
+    Path(args.json).write_text(
+        json.dumps({"base": args.base or args.base_tree, "runs": results}, indent=1)
+    )
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ every rank after each level (:func:`~dolfinx_st.app.levels.collective`), and
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import os
 import sys
 import time
 import traceback
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 from mpi4py import MPI
 
@@ -41,7 +42,14 @@ from dolfinx_st.app.studies import geometry_study, projection_study
 
 # format_geometry_table, format_projection_table and plot_projection live in
 # dolfinx_st.app.report; they stay importable from here for existing scripts
-__all__ = ["format_geometry_table", "format_projection_table", "main", "plot_projection"]
+__all__ = [
+    "end_process",
+    "format_geometry_table",
+    "format_projection_table",
+    "main",
+    "plot_projection",
+    "run",
+]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -332,5 +340,47 @@ def main(argv: list[str] | None = None) -> int:
         return 1  # not reached
 
 
+def end_process(status: int) -> NoReturn:
+    """End the process with ``status``, without the interpreter's teardown of its modules.
+
+    What a normal exit does that matters is kept, in its usual order: stdout and stderr
+    are flushed, the ``atexit`` handlers run (``logging.shutdown``, coverage, ...), then
+    ``PetscFinalize`` (``-log_view`` and the like still print) and ``MPI_Finalize``, which
+    petsc4py and mpi4py would call from the interpreter's C-level exit. Skipped is only
+    the teardown of the module objects of numba, llvmlite, dolfinx, ufl, scipy, ...:
+    measured 0.3 CPU seconds after ``import dolfinx_st`` alone and 0.5 s after a ``solve``
+    level (issue 22; ``benchmarks/cli_startup.py``, stage ``exit``). Where a hook is missing
+    (not CPython, another petsc4py) it exits the ordinary way.
+
+    Args:
+        status: The exit status of the process.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    run_handlers = getattr(atexit, "_run_exitfuncs", None)
+    petsc = sys.modules.get("petsc4py.PETSc")
+    petsc_finalize = getattr(petsc, "_finalize", None) if petsc is not None else None
+    if run_handlers is None or (petsc is not None and petsc_finalize is None):
+        sys.exit(status)
+    run_handlers()
+    if petsc_finalize is not None and petsc is not None:
+        if petsc.Sys.isInitialized() and not petsc.Sys.isFinalized():
+            petsc_finalize()
+    if MPI.Is_initialized() and not MPI.Is_finalized():
+        MPI.Finalize()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
+def run() -> NoReturn:
+    """The ``dolfinx-st`` console script: :func:`main` on ``sys.argv``, then :func:`end_process`.
+
+    :func:`main` returns its status to a caller (scripts, tests); this ends the process
+    with it. An exception (or ``SystemExit``, e.g. from argparse) leaves as usual.
+    """
+    end_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
