@@ -8,8 +8,9 @@ the ghost-penalty stage took about 2.5 times as long as with ``OMP_NUM_THREADS=1
 :func:`limit_threads_under_mpi` is called by ``import dolfinx_st`` before anything loads a
 BLAS. When the process was started by an MPI launcher with more than one rank and the user
 has set none of :data:`THREAD_VARIABLES`, it sets them all to ``"1"`` and asks every OpenBLAS
-that is already loaded (numpy, basix and PETSc each bring one) for one thread: a script may
-import numpy first. A user who sets any of them has taken control, and nothing is changed:
+and OpenMP runtime that is already loaded (numpy, basix and PETSc each bring an OpenBLAS,
+PETSc's libraries libgomp) for one thread: a script may import numpy first. A user who
+sets any of them has taken control, and nothing is changed:
 an explicit setting wins.
 :func:`thread_pools` reports what a rank runs with; the studies' JSON records it.
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import sys
 from typing import Any
 
 __all__ = ["THREAD_VARIABLES", "launched_ranks", "limit_threads_under_mpi", "thread_pools"]
@@ -60,11 +62,31 @@ def launched_ranks(environ: dict[str, str] | os._Environ[str] | None = None) -> 
     return 1
 
 
+_OPENMP_SYMBOLS = (("omp_get_max_threads", "omp_set_num_threads"),)
+_OPENMP_NAMES = ("libgomp", "libomp", "libiomp")
+
+
 def _loaded_openblas() -> list[tuple[str, Any, Any]]:
     """``(path, get, set)`` of every OpenBLAS mapped into this process (Linux)."""
+    return _loaded_pools(("openblas",), _BLAS_SYMBOLS)
+
+
+def _loaded_openmp() -> list[tuple[str, Any, Any]]:
+    """``(path, omp_get_max_threads, omp_set_num_threads)`` of every OpenMP runtime loaded."""
+    return _loaded_pools(_OPENMP_NAMES, _OPENMP_SYMBOLS)
+
+
+def _loaded_pools(
+    names: tuple[str, ...], symbols: tuple[tuple[str, str], ...]
+) -> list[tuple[str, Any, Any]]:
+    """``(path, get, set)`` of the mapped libraries whose file name has one of ``names``."""
     try:
         with open("/proc/self/maps") as maps:
-            paths = {line.split()[-1] for line in maps if "openblas" in line.lower()}
+            paths = {
+                line.split()[-1]
+                for line in maps
+                if any(n in os.path.basename(line.split()[-1]).lower() for n in names)
+            }
     except OSError:
         return []
     found = []
@@ -73,7 +95,7 @@ def _loaded_openblas() -> list[tuple[str, Any, Any]]:
             lib = ctypes.CDLL(path, mode=getattr(os, "RTLD_NOLOAD", 0) | os.RTLD_LOCAL)
         except OSError:
             continue
-        for get_name, set_name in _BLAS_SYMBOLS:
+        for get_name, set_name in symbols:
             getter = getattr(lib, get_name, None)
             setter = getattr(lib, set_name, None)
             if getter is not None and setter is not None:
@@ -88,9 +110,9 @@ def limit_threads_under_mpi(environ: dict[str, str] | os._Environ[str] | None = 
     """Limit BLAS, OpenMP and numba to one thread per rank when several ranks run.
 
     With more than one launched rank (:func:`launched_ranks`) and none of
-    :data:`THREAD_VARIABLES` set, each of them gets ``"1"`` and every loaded OpenBLAS is
-    asked for one thread. Serial runs, and runs where the user set any of them, are left
-    alone.
+    :data:`THREAD_VARIABLES` set, each of them gets ``"1"`` and every loaded OpenBLAS and
+    OpenMP runtime is asked for one thread. Serial runs, and runs where the user set any
+    of them, are left alone.
 
     Args:
         environ: The environment to read and change (default ``os.environ``).
@@ -106,8 +128,8 @@ def limit_threads_under_mpi(environ: dict[str, str] | os._Environ[str] | None = 
         env[name] = "1"
     if environ is None:  # this process: record it, and limit the BLAS already loaded
         _DONE.update(ranks=ranks, set=changed, user=user)
-        if changed:
-            for _, _, setter in _loaded_openblas():
+        if changed:  # the pools of libraries loaded before this call read no variable now
+            for _, _, setter in _loaded_openblas() + _loaded_openmp():
                 setter(1)
     return changed
 
@@ -116,15 +138,21 @@ def thread_pools() -> dict[str, Any]:
     """The thread pools of this rank, for a study's JSON.
 
     Returns:
-        ``{"launched_ranks", "set_by_dolfinx_st", "set_by_user", "variables", "openblas"}``:
-        the variables this module set and those the user had set, the current value of
-        each of :data:`THREAD_VARIABLES` (None: unset), and the threads of each loaded
-        OpenBLAS, keyed by its file name.
+        ``{"launched_ranks", "set_by_dolfinx_st", "set_by_user", "variables", "openblas",
+        "openmp", "numba"}``: the variables this module set and those the user had set, the
+        current value of each of :data:`THREAD_VARIABLES` (None: unset), the threads of
+        each loaded OpenBLAS and the ``omp_get_max_threads()`` of each loaded OpenMP
+        runtime (keyed by file name), and the size of numba's pool
+        (``numba.config.NUMBA_NUM_THREADS``; None before numba is imported).
     """
+    numba = sys.modules.get("numba")
+    numba_threads = getattr(getattr(numba, "config", None), "NUMBA_NUM_THREADS", None)
     return {
         "launched_ranks": _DONE["ranks"],
         "set_by_dolfinx_st": list(_DONE["set"]),
         "set_by_user": list(_DONE["user"]),
         "variables": {name: os.environ.get(name) for name in THREAD_VARIABLES},
         "openblas": {os.path.basename(p): int(get()) for p, get, _ in _loaded_openblas()},
+        "openmp": {os.path.basename(p): int(get()) for p, get, _ in _loaded_openmp()},
+        "numba": None if numba_threads is None else int(numba_threads),
     }

@@ -196,10 +196,11 @@ def _cli_threads(tmp_path, env_extra: dict[str, str]) -> dict:
 
 
 @pytest.mark.skip_in_parallel
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="a pool of 2 threads needs 2 cores")
 def test_cli_on_two_ranks_runs_one_thread_per_rank(tmp_path) -> None:
-    """With no thread variable set, a 2-rank job limits every BLAS and OpenMP pool to one
-    thread per rank (numpy's OpenBLAS would start one thread per core, 2 here); a user's
-    explicit setting wins."""
+    """With no thread variable set, a 2-rank job limits every BLAS, OpenMP and numba pool
+    to one thread per rank (each would start one thread per core, 2 here); a user's
+    explicit setting wins, and the variables the user left unset stay unset."""
     from dolfinx_st._threads import THREAD_VARIABLES
 
     default = _cli_threads(tmp_path, {})
@@ -207,12 +208,16 @@ def test_cli_on_two_ranks_runs_one_thread_per_rank(tmp_path) -> None:
     assert default["set_by_dolfinx_st"] == list(THREAD_VARIABLES)
     assert all(value == "1" for value in default["variables"].values())
     assert default["openblas"] and set(default["openblas"].values()) == {1}
-    explicit = _cli_threads(tmp_path, {"OPENBLAS_NUM_THREADS": "2"})
-    assert explicit["set_by_dolfinx_st"] == [] and explicit["set_by_user"] == [
-        "OPENBLAS_NUM_THREADS"
-    ]
-    assert explicit["variables"]["OMP_NUM_THREADS"] is None
+    assert set(default["openmp"].values()) <= {1}  # PETSc's libgomp here, where loaded
+    assert default["numba"] == 1
+    user = {"OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2", "NUMBA_NUM_THREADS": "2"}
+    explicit = _cli_threads(tmp_path, user)
+    assert explicit["set_by_dolfinx_st"] == []
+    assert explicit["set_by_user"] == [name for name in THREAD_VARIABLES if name in user]
+    assert explicit["variables"]["MKL_NUM_THREADS"] is None  # not filled in
     assert max(explicit["openblas"].values()) == 2  # numpy's OpenBLAS keeps the user's 2
+    assert set(explicit["openmp"].values()) <= {2}
+    assert explicit["numba"] == 2
 
 
 def test_thread_limit_only_under_a_launcher_and_only_unset() -> None:
