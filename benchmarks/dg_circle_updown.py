@@ -8,8 +8,9 @@ For each ``k`` and level ``i`` this runs, in one go,
   serially and, with ``--ranks 1 2``, under ``mpiexec -n 2``),
 
 on the SAME background meshes: netgen's ``maxh = 0.5`` mesh refined ``i`` times, read from
-``{mesh_dir}/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3); write
-them with ``ngsxfem_dg.py --export-mesh DIR``). Settings as ngsxfem's demo:
+``{mesh_dir}/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3);
+default ``build/ngs-meshes``), which the ngsxfem run writes first (``ngsxfem_dg.py
+--export-mesh DIR``). Settings as ngsxfem's demo:
 :math:`k_s = k_t = q_s = q_t = k`, FE blending, :math:`\gamma_J = 0.05`, :math:`2^i` slabs of
 :math:`[0, 0.5]`, distance limiter :math:`0.5h` (ngsxfem's threshold), and our
 :math:`\phi_h` by the averaged element-wise :math:`L^2` projection that NGSolve's ``Set``
@@ -31,6 +32,20 @@ With ``--repeat N`` both sides run N times, alternately (ngsxfem, ours on each r
 ngsxfem, ...), and each side's fastest run per level is kept: the load of this machine
 varies by up to 3x within minutes, and alternating runs see the same load.
 
+Beside these in-process figures, each level also runs as a user runs it, one whole process
+per side (``--no-process`` skips it): ``dolfinx-st solve --case circle_updown --k K --levels
+L`` (``python -m dolfinx_st.app.cli``: our gmsh mesh and the CLI's defaults, phi_h by
+interpolation) and ngsxfem's demo script (``ngsxfem_dg.py --no-h1 --no-accurate``: its
+netgen mesh, the demo's work only), wall and CPU seconds of each process, the fastest of the
+repeats. The two meshes differ: at the same nominal h = 0.5 / 2^i, gmsh's (edges of length
+about h) has 1.78 times the cells of netgen's ``maxh = 0.5`` refined i times (8 192 against
+4 608 at level 4; 15 612 against 11 379 unknowns per slab at k = 2), so the CLI's level
+wall is that of a larger system than the in-process columns' (issue 22: "the CLI is slower
+than the benchmark says").
+
+The ngsxfem interpreter is ``--ngs-python`` (default ``build/ngs-venv/bin/python``, made there
+by :mod:`ngs_venv` when missing; pass an existing venv's python to reuse it).
+
 Example::
 
     python benchmarks/dg_circle_updown.py --plan 2:0-4 3:0-3 --ranks 1 2 --json dg_bench.json
@@ -41,10 +56,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 from ngs_venv import DEFAULT_MESH_DIR, DEFAULT_NGS_PYTHON, ensure_ngs_python
@@ -101,7 +118,8 @@ def worker(args: argparse.Namespace) -> None:
         mesh_factory=mesh_factory,
         levelset_approximation=args.levelset,
     )
-    convection_diffusion_study("circle_updown", args.k, [0], **common)  # warm-up (JIT)
+    warm = {key: value for key, value in common.items() if key != "mesh_factory"}
+    convection_diffusion_study("circle_updown", args.k, [0], **warm)  # warm-up (JIT)
     info = convection_diffusion_study(
         "circle_updown", args.k, args.levels, json_path=args.json, **common
     )
@@ -140,6 +158,12 @@ def main() -> None:
         default="projection",
         help="our phi_h: projection (NGSolve's Set, as the demo; default) or interpolation",
     )
+    parser.add_argument(
+        "--no-process",
+        dest="process",
+        action="store_false",
+        help="skip the whole-process runs (`dolfinx-st solve` and the ngsxfem demo script)",
+    )
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if not args.worker:
@@ -167,6 +191,7 @@ def main() -> None:
     mpiexec = Path(sys.executable).parent / "mpiexec"
     mpiexec_cmd = str(mpiexec) if mpiexec.exists() else shutil.which("mpiexec") or "mpiexec"
     results = {}
+    processes: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         for k, levels in plan.items():
             lv = [str(i) for i in levels]
@@ -183,6 +208,8 @@ def main() -> None:
                         *lv,
                         "--json",
                         ngs_json,
+                        "--export-mesh",  # the meshes our side loads: made here
+                        args.mesh_dir,
                     ],
                     env,
                 )
@@ -210,12 +237,92 @@ def main() -> None:
                     _run(cmd, env)
                     ours[ranks] = json.load(open(out))
                 runs.append((ngs, ours))
+                if args.process:
+                    for level in levels:
+                        processes.append(_processes(k, level, args.ngs_python, env, tmp))
             ngs, ours = _fastest(runs)
             results[k] = {"ngsxfem": ngs, "ours": ours, "repeats": args.repeat}
             _print_table(k, ngs, ours, args.levelset)
+            if args.process:
+                whole = _fastest_processes([p for p in processes if p["k"] == k])
+                results[k]["processes"] = whole
+                _print_processes(k, whole)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({str(k): v for k, v in results.items()}, f, indent=1)
+
+
+def _timed(cmd: list[str], env: dict[str, str]) -> tuple[float, float]:
+    """Wall and CPU (user + system) seconds of the whole process ``cmd``."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    _run(cmd, env)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _processes(k: int, level: int, ngs_python: str, env: dict[str, str], tmp: str) -> dict:
+    """One level as a user runs it, each side a whole process: wall and CPU seconds.
+
+    Ours: ``dolfinx-st solve --case circle_updown --k K --levels L`` (``python -m
+    dolfinx_st.app.cli``, the console script's code), on its own gmsh mesh with the CLI's
+    defaults (limiter 0.5, phi_h by interpolation). ngsxfem: its demo script
+    (``ngsxfem_dg.py --no-h1 --no-accurate``: the demo's work, its netgen mesh). Both with
+    the benchmark's environment (one thread).
+    """
+    out = os.path.join(tmp, f"cli_k{k}_l{level}.json")
+    cli = [sys.executable, "-m", "dolfinx_st.app.cli", "solve", "--case", "circle_updown"]
+    cli += ["--k", str(k), "--levels", str(level), "--quiet", "--json", out]
+    ours_wall, ours_cpu = _timed(cli, env)
+    row = json.load(open(out))["levels"][0]
+    ngs_out = os.path.join(tmp, f"ngs_process_k{k}_l{level}.json")
+    demo = [ngs_python, str(HERE / "ngsxfem_dg.py"), "--k", str(k), "--levels", str(level)]
+    demo += ["--no-h1", "--no-accurate", "--json", ngs_out]
+    ngs_wall, ngs_cpu = _timed(demo, env)
+    ngs_row = json.load(open(ngs_out))["levels"][0]
+    return {
+        "k": k,
+        "level": level,
+        "ours": {"wall": ours_wall, "cpu": ours_cpu, "level_wall": row["wall"]},
+        "ours_cells": row["n_cells"],
+        "ours_dofs": row["ndofs"],
+        "ngsxfem": {"wall": ngs_wall, "cpu": ngs_cpu, "level_wall": ngs_row["seconds"]["total"]},
+        "ngs_cells": ngs_row["n_cells"],
+        "ngs_dofs": ngs_row["ndofs_max_slab"],
+    }
+
+
+def _fastest_processes(rows: list[dict]) -> list[dict]:
+    """Per level the fastest whole process of each side over the repeats."""
+    best: dict[int, dict] = {}
+    for row in rows:
+        old = best.setdefault(row["level"], row)
+        for side in ("ours", "ngsxfem"):
+            if row[side]["wall"] < old[side]["wall"]:
+                old[side] = row[side]
+    return [best[level] for level in sorted(best)]
+
+
+def _print_processes(k: int, rows: list[dict]) -> None:
+    print(
+        f"\nwhole processes, k = {k}: `dolfinx-st solve --case circle_updown --k {k} --levels L`"
+        " (our gmsh mesh, CLI defaults) and ngsxfem's demo script (its netgen mesh); wall s"
+    )
+    print(
+        f"{'lvl':>3} {'cells ours':>10} {'cells ngs':>9} {'dofs ours':>9} {'dofs ngs':>8}"
+        f" {'level ours':>10} {'level ngs':>9} {'proc ours':>9} {'proc ngs':>8} {'ratio':>6}"
+        f" {'cpu ours':>8} {'cpu ngs':>7}"
+    )
+    for r in rows:
+        o, g = r["ours"], r["ngsxfem"]
+        print(
+            f"{r['level']:>3} {r['ours_cells']:>10} {r['ngs_cells']:>9} {r['ours_dofs']:>9}"
+            f" {r['ngs_dofs']:>8} {o['level_wall']:10.2f} {g['level_wall']:9.2f}"
+            f" {o['wall']:9.2f} {g['wall']:8.2f} {o['wall'] / g['wall']:6.3f}"
+            f" {o['cpu']:8.2f} {g['cpu']:7.2f}"
+        )
+    sys.stdout.flush()
 
 
 def _fastest(runs: list[tuple[dict, dict]]) -> tuple[dict, dict]:

@@ -243,13 +243,18 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
         seconds["errors"] += time.perf_counter() - tic
         # untimed: the errors on the rules of degree 2k + 4
         untimed = time.perf_counter()
-        accurate["e_T"] = (
-            max(float(Integrate((u_exact - u_last) ** 2 * d_new_accurate, mesh)), 0.0) ** 0.5
-        )
-        accurate["e_max"] = max(accurate["e_max"], accurate["e_T"])
-        if args.h1:
-            diff = grad_exact - grad(gfu)
-            accurate["e_H1_sq"] += float(Integrate(InnerProduct(diff, diff) * dQ_accurate, mesh))
+        if not args.accurate:  # the demo's work only (a whole-process time)
+            accurate = {"e_T": float("nan"), "e_max": float("nan"), "e_H1_sq": float("nan")}
+        else:
+            accurate["e_T"] = (
+                max(float(Integrate((u_exact - u_last) ** 2 * d_new_accurate, mesh)), 0.0) ** 0.5
+            )
+            accurate["e_max"] = max(accurate["e_max"], accurate["e_T"])
+            if args.h1:
+                diff = grad_exact - grad(gfu)
+                accurate["e_H1_sq"] += float(
+                    Integrate(InnerProduct(diff, diff) * dQ_accurate, mesh)
+                )
         wall += time.perf_counter() - untimed  # not part of the demo's time
         n_free = free.NumSet()
         max_dofs = max(max_dofs, n_free)
@@ -302,6 +307,12 @@ def main() -> None:
     )
     parser.add_argument("--inverse", default="", help="ngsolve sparse inverse ('': umfpack)")
     parser.add_argument("--no-h1", dest="h1", action="store_false", help="skip e_H1")
+    parser.add_argument(
+        "--no-accurate",
+        dest="accurate",
+        action="store_false",
+        help="skip the untimed errors of order 2k + 4 (the demo's work only: process times)",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--export-mesh", metavar="DIR", help="write each level's mesh (.npz)")
     parser.add_argument("--json", help="write the results to this JSON file")
