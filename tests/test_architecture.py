@@ -62,8 +62,9 @@ def test_the_check_sees_an_app_import(tmp_path) -> None:
     assert _imported_modules(source) == [(5, "dolfinx_st.app")]  # the shim is left out
 
 
-# private names of other libraries that are their documented way in (dolfinx's C++ objects)
-FOREIGN_PRIVATE = {"_cpp_object", "_Environ"}
+# private names of other libraries that are their documented way in (dolfinx's C++ objects;
+# os._exit, the documented exit without the interpreter's teardown: app.cli.end_process)
+FOREIGN_PRIVATE = {"_cpp_object", "_Environ", "_exit"}
 
 
 def _private_reads(path: Path) -> list[str]:

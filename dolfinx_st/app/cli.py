@@ -349,8 +349,10 @@ def end_process(status: int) -> NoReturn:
     petsc4py and mpi4py would call from the interpreter's C-level exit. Skipped is only
     the teardown of the module objects of numba, llvmlite, dolfinx, ufl, scipy, ...:
     measured 0.3 CPU seconds after ``import dolfinx_st`` alone and 0.5 s after a ``solve``
-    level (issue 22; ``benchmarks/cli_startup.py``, stage ``exit``). Where a hook is missing
-    (not CPython, another petsc4py) it exits the ordinary way.
+    level (issue 22; ``benchmarks/cli_startup.py``, stage ``exit``). It uses CPython's
+    ``atexit._run_exitfuncs`` (what the interpreter's exit runs) and petsc4py's
+    ``PETSc._finalize`` (its ``PetscFinalize``); where one is missing (not CPython, another
+    petsc4py) it exits the ordinary way.
 
     Args:
         status: The exit status of the process.
