@@ -8,7 +8,8 @@ tree's ``PYTHONPATH``), stamps it from inside, and prints one column per tree:
 
 - ``interpreter``: from the parent's ``Popen`` to the child's first line (Python, ``site``);
 - ``import <module>``: the import of each heavy package in the order ``import dolfinx_st``
-  meets them (``mpi4py.MPI`` includes ``MPI_Init``), then ``dolfinx_st`` itself and the CLI;
+  meets them (``mpi4py.MPI`` includes ``MPI_Init``), then ``dolfinx_st`` itself and the CLI
+  (:data:`IMPORTS`);
 - ``study: ...`` inside the study: the forms compiled by ffcx (``compile_forms`` /
   ``compile_expressions``: cache hits still hash the forms and load the modules), numba's
   first calls (``Dispatcher._compile_for_args``: the target context's set-up and each cached
@@ -50,7 +51,7 @@ IMPORTS = (
     "mpi4py.MPI",
     "petsc4py.PETSc",
     "numba",
-    "scipy.sparse",
+    "scipy",
     "ufl",
     "basix",
     "ffcx",
@@ -60,7 +61,11 @@ IMPORTS = (
     "dolfinx_st",
     "dolfinx_st.app.cli",
 )
-"""The imports stamped one by one, in this order (each includes what it imports first)."""
+"""The imports stamped one by one, in this order (each includes what it imports first).
+
+Only modules that ``dolfinx-st solve`` imports anyway (``scipy.sparse`` is not one, and
+``scipy.linalg`` comes with numba's first compile or cache load), so that the stamps do not
+add work to the process."""
 
 
 class _Stamps:
