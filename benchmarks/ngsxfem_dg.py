@@ -26,9 +26,11 @@ twice: with the demo's default order (timed, as the demo does) and, untimed, on 
 spatial order 2k + 4 (``--error-order``; ``e_T_accurate`` etc. in the JSON). The demo's
 default under-integrates (u − u_h)², a polynomial of degree 2k + 2 at leading order: at
 k = 2, level 4 it reads 3.51e-05 where orders 8, 12 and 16 all give 5.076e-05.
-``--json PATH`` records also the mesh hierarchy; ``--export-mesh DIR`` writes each level's mesh to
-``DIR/circle_updown_level{i}.npz`` (``vertices`` (nv, 2), ``triangles`` (nt, 3), 0-based
-netgen order) so that another solver can run on the identical mesh.
+``--no-accurate`` skips the untimed errors (the demo's work only, for a whole-process time as
+``dg_circle_updown.py`` measures it). ``--json PATH`` records also the mesh hierarchy;
+``--export-mesh DIR`` writes each level's mesh to ``DIR/circle_updown_level{i}.npz``
+(``vertices`` (nv, 2), ``triangles`` (nt, 3), 0-based netgen order) so that another solver
+can run on the identical mesh.
 
 Example::
 
