@@ -282,28 +282,25 @@ def _positive(value: Any, what: str) -> float:
     return float(value)
 
 
-def check_limiter(value: Any, name: str) -> float | None:
-    r"""Validate a case's distance limiter :math:`\alpha_0`: None or a finite number > 0."""
+def _optional_positive(value: Any, name: str, what: str) -> float | None:
+    """None, or ``value`` as a float if it is a finite number > 0; else ValueError."""
     if value is None:
         return None
     if not _is_real(value) or not (math.isfinite(value) and value > 0):
         raise ValueError(
-            f"Case {name!r}: the distance limiter alpha_0 (LIMITER) must be a finite number "
-            f"> 0 or None; got {value!r}."
+            f"Case {name!r}: {what} must be a finite number > 0 or None; got {value!r}."
         )
     return float(value)
+
+
+def check_limiter(value: Any, name: str) -> float | None:
+    r"""Validate a case's distance limiter :math:`\alpha_0`: None or a finite number > 0."""
+    return _optional_positive(value, name, "the distance limiter alpha_0 (LIMITER)")
 
 
 def check_blending_width(value: Any, name: str) -> float | None:
     r"""Validate a case's smooth-blending width :math:`w_b`: None or a finite number > 0."""
-    if value is None:
-        return None
-    if not _is_real(value) or not (math.isfinite(value) and value > 0):
-        raise ValueError(
-            f"Case {name!r}: the smooth blending width w_b (BLENDING_WIDTH) must be a finite "
-            f"number > 0 or None; got {value!r}."
-        )
-    return float(value)
+    return _optional_positive(value, name, "the smooth blending width w_b (BLENDING_WIDTH)")
 
 
 def _check_level(level: int) -> int:
