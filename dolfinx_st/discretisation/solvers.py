@@ -41,6 +41,8 @@ from petsc4py import PETSc
 import numpy as np
 import numpy.typing as npt
 
+from dolfinx_st.discretisation.time_points import owned_blocks
+
 __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
     "MUMPS_ORDERINGS",
@@ -130,16 +132,19 @@ measured (up to 15 000 unknowns), so 2D stays direct."""
 
 
 def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
-    r"""``petsc_options`` of the iterative slab solve with :class:`KroneckerPreconditioner`.
+    r"""``petsc_options`` of the iterative slab solve.
 
     Args:
-        symmetric: CG (symmetric positive definite :math:`A`, e.g. the projection's mass +
-            penalty) or GMRES(200) (the DG slabs).
+        symmetric: CG with :class:`KroneckerPreconditioner` (symmetric positive definite
+            :math:`A`, the projection's mass + penalty), or GMRES(200) with
+            :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (the DG
+            slabs: block Gauss-Seidel over the Gauss points in time).
         rtol: Relative tolerance of the true residual (1e-11 gives e_T of the direct solve
-            to 4e-8 or better on the DG kite k = 3, to 1e-12 on the projection).
+            to 1e-8 or better on the DG rows of ``benchmarks/slab_solvers.py``, to 1e-12 on
+            the projection).
 
     Returns:
-        The options (``pc_type python`` with this module's preconditioner).
+        The options (``pc_type python`` with one of the two preconditioners).
     """
     # the true residual decides convergence (GMRES preconditioned from the right, CG on
     # the unpreconditioned norm): a preconditioned residual of 1e-10 left the DG kite
@@ -152,6 +157,11 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
             "ksp_pc_side": "right",
         }
     )
+    preconditioner = (
+        f"{__name__}.KroneckerPreconditioner"
+        if symmetric
+        else "dolfinx_st.discretisation.time_points.TimePointGaussSeidel"
+    )
     return {
         "ksp_type": "cg" if symmetric else "gmres",
         **side,
@@ -160,7 +170,7 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
         "ksp_max_it": 2000,
         "ksp_initial_guess_nonzero": False,
         "pc_type": "python",
-        "pc_python_type": f"{__name__}.KroneckerPreconditioner",
+        "pc_python_type": preconditioner,
     }
 
 
@@ -340,27 +350,6 @@ def nearest_kronecker(
     return np.einsum("kab,ab->k", blocks, T) / np.sum(T * T), T
 
 
-def _owned_blocks(
-    A: PETSc.Mat, nt: int
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    r"""Owned node rows, global node columns and the :math:`n_t \times n_t` blocks of ``A``."""
-    source = A
-    if A.getType().endswith("sbaij"):  # rows hold the upper triangle only: take the full matrix
-        source = A.convert("aij", PETSc.Mat())
-    indptr, indices, data = source.getValuesCSR()
-    rstart, rend = source.getOwnershipRange()
-    rows = np.repeat(np.arange(rstart, rend, dtype=np.int64), np.diff(indptr))
-    columns = np.asarray(indices, dtype=np.int64)
-    num_nodes = source.getSize()[1] // nt
-    key = (rows // nt) * num_nodes + columns // nt
-    pairs, where = np.unique(key, return_inverse=True)
-    blocks = np.zeros((pairs.size, nt, nt))
-    np.add.at(blocks, (where, rows % nt, columns % nt), data)
-    if source is not A:
-        source.destroy()
-    return pairs // num_nodes, pairs % num_nodes, blocks
-
-
 class KroneckerPreconditioner:
     r"""PETSc Python preconditioner :math:`P^{-1} = S^{-1} \otimes T^{-1}` (module docstring).
 
@@ -387,7 +376,7 @@ class KroneckerPreconditioner:
         symmetric = A.getType().endswith("sbaij") or bool(
             A.isSymmetricKnown()[0] and A.isSymmetricKnown()[1]
         )
-        rows, columns, blocks = _owned_blocks(A, nt)
+        rows, columns, blocks = owned_blocks(A, nt)
         s, T = nearest_kronecker(blocks, comm)
         misfit = comm.allreduce(float(np.sum((blocks - s[:, None, None] * T) ** 2)), op=MPI.SUM)
         total = comm.allreduce(float(np.sum(blocks**2)), op=MPI.SUM)
