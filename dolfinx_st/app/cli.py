@@ -121,7 +121,7 @@ def _parser() -> argparse.ArgumentParser:
         choices=["auto", "direct", "iterative"],
         default="auto",
         help="slab solver: auto (by the measured crossover: direct in 2D), direct (MUMPS LU), "
-        "iterative (GMRES with the nearest-Kronecker preconditioner)",
+        "iterative (GMRES with the time-point block Gauss-Seidel preconditioner)",
     )
     dg.add_argument(
         "--iterative",

@@ -99,7 +99,9 @@ class SpaceTimeLinearProblem:
             preset of ``solver``).
         petsc_options_prefix: Options prefix (default: a unique ``dolfinx_st_problem_N_``).
         solver: ``"direct"`` (MUMPS LU, or Cholesky where ``symmetric``), ``"iterative"``
-            (GMRES, or CG where ``symmetric``, with the nearest-Kronecker preconditioner
+            (GMRES with the time-point block Gauss-Seidel
+            :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`, or CG where
+            ``symmetric`` with the nearest-Kronecker preconditioner
             :class:`~dolfinx_st.discretisation.solvers.KroneckerPreconditioner`) or
             ``"auto"`` (default): per slab, by the measured crossover in unknowns and
             dimension (:func:`~dolfinx_st.discretisation.solvers.choose_solver`; direct in

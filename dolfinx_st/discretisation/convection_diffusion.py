@@ -223,7 +223,8 @@ class SpaceTimeConvectionDiffusion:
         solver: ``"direct"`` (MUMPS LU,
             :func:`~dolfinx_st.discretisation.solvers.direct_options`: QAMD in 2D, METIS in
             3D, 25 % faster than MUMPS's default on circle_updown k = 2 level 4),
-            ``"iterative"`` (GMRES with the nearest-Kronecker preconditioner) or ``"auto"``
+            ``"iterative"`` (GMRES with the time-point block Gauss-Seidel,
+            :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`) or ``"auto"``
             (default: by the measured crossover,
             :func:`~dolfinx_st.discretisation.solvers.choose_solver`).
 

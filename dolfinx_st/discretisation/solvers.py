@@ -16,10 +16,13 @@ squares over the blocks) and applies
 with one sparse factorisation of the spatial :math:`S` (MUMPS; :math:`n_x = n / n_t`
 unknowns, so a 3D factorisation costs about :math:`n_t^2` times less than that of
 :math:`A`) and :math:`n_t` solves with it per application. Its Krylov iteration counts,
-measured by ``benchmarks/slab_solvers.py``: 14–16 for the projection at every level (kite,
-sphere3d), 40–70 for the DG slabs whose domain moves slowly (kite, sphere3d, growing
-by 1.2× a level); on DG slabs where the domain crosses more than a cell per slab
-(circle_updown's first and last slabs at speed 2) it is no good, and the direct solver stays.
+measured by ``benchmarks/slab_solvers.py``: 14–20 for the projection at every level (kite,
+sphere3d): the projection's iterative solve. On the DG slabs it took 40–70 where the domain
+moves slowly and 300–420 where it crosses more than a cell per slab (circle_updown's first
+and last slabs at speed 2): one :math:`T` cannot follow nodes that are inside for part of
+the slab only. The DG slabs' iterative solve is therefore GMRES with
+:class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (block Gauss–Seidel
+over the Gauss points in time, one spatial factorisation per time point).
 
 The presets, all of the library's here: :func:`direct_options` (MUMPS LU or Cholesky, on
 :func:`mumps_options`), :func:`iterative_options` (GMRES or CG with

@@ -1,18 +1,24 @@
-"""The slab solvers: the nearest-Kronecker preconditioner gives the direct solution, its
-iterations do not grow with refinement or with small cuts, and ``"auto"`` follows the
-measured crossover (discretisation/solvers.py)."""
+"""The slab solvers: the nearest-Kronecker preconditioner (the projection) and the
+time-point block Gauss-Seidel (the DG slabs) give the direct solution, their iterations do
+not grow with refinement, with small cuts or with a fast-moving domain, and ``"auto"``
+follows the measured crossover (discretisation/solvers.py, discretisation/time_points.py)."""
 
 from __future__ import annotations
 
 import warnings
 
+from mpi4py import MPI
+from petsc4py import PETSc
+
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
-from dolfinx_st.app.cases import load_case
+from dolfinx_st.app.cases import Case, load_case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.app.studies import projection_study
+from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 from dolfinx_st.discretisation.solvers import (
     choose_solver,
@@ -20,6 +26,7 @@ from dolfinx_st.discretisation.solvers import (
     iterative_options,
     nearest_kronecker,
 )
+from dolfinx_st.discretisation.time_points import owned_blocks, time_point_basis
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs
 
@@ -135,3 +142,153 @@ def test_sphere3d_dg_rate_with_the_iterative_solver(comm) -> None:
     assert rate >= 2.7, (rate, e)
     assert rows[2]["iterations"]["max"] <= 1.5 * rows[1]["iterations"]["max"]
     assert rows[1]["e_T"] == pytest.approx(direct["levels"][0]["e_T"], rel=1e-8)
+
+
+def _block_matrix(blocks_of_pairs, num_nodes: int, nt: int) -> PETSc.Mat:
+    """A serial AIJ matrix of block size nt from {(i, j): n_t x n_t block}."""
+    dense = np.zeros((num_nodes * nt, num_nodes * nt))
+    for (i, j), block in blocks_of_pairs.items():
+        dense[i * nt : (i + 1) * nt, j * nt : (j + 1) * nt] = block
+    csr = sp.csr_matrix(dense)
+    csr.eliminate_zeros()
+    A = PETSc.Mat().createAIJ(
+        size=dense.shape, csr=(csr.indptr, csr.indices, csr.data), comm=MPI.COMM_SELF
+    )
+    A.setBlockSize(nt)
+    A.assemble()
+    return A
+
+
+def _gmres_iterations(A: PETSc.Mat, options: dict) -> tuple[int, float]:
+    """GMRES iterations of A x = b (b random) and the relative error against numpy's solve."""
+    prefix = "test_time_points_"
+    opts = PETSc.Options()
+    for key, value in options.items():
+        opts[prefix + key] = value
+    ksp = PETSc.KSP().create(MPI.COMM_SELF)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setFromOptions()
+    ksp.setOperators(A)
+    b = A.createVecLeft()
+    b.array[:] = np.random.default_rng(0).standard_normal(b.getLocalSize())
+    x = A.createVecRight()
+    ksp.solve(b, x)
+    exact = np.linalg.solve(A.convert("dense").getDenseArray(), b.array)
+    for key in options:
+        opts.delValue(prefix + key)
+    return ksp.getIterationNumber(), float(np.linalg.norm(x.array - exact) / np.linalg.norm(exact))
+
+
+@pytest.mark.skip_in_parallel
+@pytest.mark.parametrize("nt", [1, 2, 3, 4])
+def test_time_point_gauss_seidel_is_exact_on_lower_triangular_time_coupling(nt) -> None:
+    """Blocks Psi (D_ij + L_ij) Psi^T (D diagonal, L strictly lower: the time points couple
+    only forwards) are what P = (I (x) Psi)(D + L)(I (x) Psi^T) inverts exactly: GMRES stops
+    after one iteration; an upper coupling costs iterations (the test can fail)."""
+    rng = np.random.default_rng(nt)
+    Psi = time_point_basis(nt)
+    num_nodes = 30
+    pairs = {(i, i): np.diag(4.0 + rng.random(nt)) for i in range(num_nodes)}
+    for i in range(num_nodes - 1):
+        for i_, j_ in ((i, i + 1), (i + 1, i)):
+            pairs[i_, j_] = np.diag(-rng.random(nt)) + np.tril(rng.random((nt, nt)), -1)
+    lower = {key: Psi @ block @ Psi.T for key, block in pairs.items()}
+    options = {**iterative_options(False), "ksp_rtol": 1e-12}
+    iterations, error = _gmres_iterations(_block_matrix(lower, num_nodes, nt), options)
+    assert iterations == 1 and error < 1e-10
+    if nt > 1:
+        upper = {
+            k: Psi @ (b + 0.5 * np.triu(rng.random((nt, nt)), 1)) @ Psi.T for k, b in pairs.items()
+        }
+        iterations, error = _gmres_iterations(_block_matrix(upper, num_nodes, nt), options)
+        assert iterations > 2 and error < 1e-9
+
+
+@pytest.mark.skip_in_parallel
+def test_owned_blocks_reads_whole_and_partial_blocks() -> None:
+    """The sort-free path (whole blocks) and the general one (a block with a dropped zero)
+    give the same blocks: A[i n_t + a, j n_t + b] = blocks[k, a, b]."""
+    rng = np.random.default_rng(3)
+    nt, num_nodes = 3, 12
+    pairs = {
+        (i, j): rng.standard_normal((nt, nt))
+        for i in range(num_nodes)
+        for j in range(num_nodes)
+        if abs(i - j) <= 2
+    }
+    pairs[0, 1][1, 2] = 0.0  # AIJ drops it: no longer a whole block
+    for whole in (True, False):
+        if whole:
+            pairs[0, 1][1, 2] = 1.0
+        else:
+            pairs[0, 1][1, 2] = 0.0
+        rows, columns, blocks = owned_blocks(_block_matrix(pairs, num_nodes, nt), nt)
+        assert len(rows) == len(pairs)
+        for i, j, block in zip(rows, columns, blocks, strict=True):
+            np.testing.assert_array_equal(block, pairs[int(i), int(j)])
+
+
+def test_fast_moving_slab_keeps_the_iterations_bounded(comm) -> None:
+    """circle_updown k = 2, level 2 (the disc moves at speed 2, two cells per slab on the
+    first and last slabs): GMRES + time-point Gauss-Seidel takes at most 40 iterations per
+    slab (measured 30, middle slabs 15) and gives the direct e_T to 1e-8; the nearest
+    Kronecker product S (x) T takes over 200 on the first slab (measured 309-312)."""
+    rows = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for solver in ("direct", "iterative"):
+            info = convection_diffusion_study("circle_updown", 2, [2], comm=comm, solver=solver)
+            rows[solver] = info["levels"][0]
+        kronecker = {
+            **iterative_options(False),
+            "pc_python_type": "dolfinx_st.discretisation.solvers.KroneckerPreconditioner",
+        }
+        old = convection_diffusion_study(
+            "circle_updown", 2, [2], comm=comm, petsc_options=kronecker
+        )["levels"][0]
+    assert rows["iterative"]["solver_used"] == ["iterative"]
+    assert rows["iterative"]["iterative_fallbacks"] == 0
+    assert 10 <= rows["iterative"]["iterations"]["max"] <= 40
+    assert old["iterations"]["max"] > 200
+    for key in ("e_T", "e_H1", "mass_T"):
+        assert rows["iterative"][key] == pytest.approx(rows["direct"][key], rel=1e-8)
+
+
+def _dg_sliver_iterations(comm, offset: float, gamma: float) -> tuple[list[int], float]:
+    """GMRES + time-point Gauss-Seidel iterations per DG slab (k = 2) behind a front that
+    leaves slivers of relative width ``offset`` at t = 0 in the cells of a structured mesh,
+    and the largest error of u_h = u = 1 + t (u lies in V_h: exact to the tolerance)."""
+    h = 0.125
+    front = 0.25 + offset * h
+    case = Case(
+        name="sliver_front",
+        gdim=2,
+        box=((0.0, 0.0), (1.0, 1.0)),
+        t_end=0.25,
+        levelset=lambda x, t, m: x[0] - front - 0.25 * t,
+        velocity=lambda x, t, m: (0.25 + m.zero(x), m.zero(x)),  # w . n = V_n
+        alpha=1.0,
+        solution=lambda x, t, m: 1.0 + t + m.zero(x),
+        h0=h,
+        dt0=0.125,
+    )
+    mesh = create_box_mesh(comm, *case.box, h, kind="structured")
+    mapping = SpaceTimeMapping(mesh, 2, 2, outside_box="ignore")
+    dg = SpaceTimeConvectionDiffusion(mapping, case, 2, 2, gamma=gamma, solver="iterative")
+    iterations, error = [], 0.0
+    for slab in time_slabs(case.t_end, 2, 2):
+        result = dg.step(slab)
+        iterations.append(dg.problem.iterations)
+        error = max(error, float(np.sqrt(result.error_end_squared)))
+    return iterations, error
+
+
+@pytest.mark.parametrize("offset", [1e-2, 1e-4, 1e-6])
+def test_dg_tiny_cuts_keep_the_iterations_bounded(comm, offset) -> None:
+    """DG slabs with slivers of relative width 1e-2, 1e-4, 1e-6 (gamma = 0.05): at most 12
+    GMRES iterations per slab (measured 8; 13-14 with gamma = 1e-10, so here the exact
+    spatial solves at the time points carry most of the robustness), and u_h = 1 + t to
+    1e-8 (measured 8e-14)."""
+    iterations, error = _dg_sliver_iterations(comm, offset, 0.05)
+    assert max(iterations) <= 12, iterations
+    assert error <= 1e-8
