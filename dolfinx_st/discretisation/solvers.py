@@ -134,7 +134,7 @@ k = 2 levels 1 and 2 (3 648 and 20 274 unknowns per slab); in 2D MUMPS won at ev
 measured (up to 15 000 unknowns), so 2D stays direct."""
 
 
-def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
+def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2) -> dict[str, Any]:
     r"""``petsc_options`` of the iterative slab solve.
 
     Args:
@@ -142,13 +142,17 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
             :math:`A`, the projection's mass + penalty), or GMRES(200) with
             :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (the DG
             slabs: block Gauss-Seidel over the Gauss points in time).
-        rtol: Relative tolerance of the true residual (1e-11 gives e_T of the direct solve
-            to 1e-8 or better on the DG rows of ``benchmarks/slab_solvers.py``, to 1e-12 on
-            the projection).
+        rtol: Relative tolerance of the true residual (None: 1e-11 for CG, 1e-12 for GMRES:
+            e_T of the direct solve to 1e-8 or better on the rows of
+            ``benchmarks/slab_solvers.py``; 1e-11 left circle_updown level 5 1.3e-8 off).
+        gdim: Space dimension: the MUMPS settings of :func:`direct_options` for the
+            factorisations of the time points (options prefix ``time_point_``).
 
     Returns:
         The options (``pc_type python`` with one of the two preconditioners).
     """
+    if rtol is None:
+        rtol = 1e-11 if symmetric else 1e-12
     # the true residual decides convergence (GMRES preconditioned from the right, CG on
     # the unpreconditioned norm): a preconditioned residual of 1e-10 left the DG kite
     # k = 3 solution 1.7e-3 away from the direct one
@@ -165,6 +169,17 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
         if symmetric
         else "dolfinx_st.discretisation.time_points.TimePointGaussSeidel"
     )
+    # the spatial factorisations of TimePointGaussSeidel: the direct preset's ordering, no
+    # scaling (half the setup of MUMPS's defaults on circle_updown level 4)
+    factors = (
+        {}
+        if symmetric
+        else {
+            f"time_point_{key}": value
+            for key, value in direct_options(False, gdim).items()
+            if key.startswith("mat_mumps")
+        }
+    )
     return {
         "ksp_type": "cg" if symmetric else "gmres",
         **side,
@@ -174,6 +189,7 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
         "ksp_initial_guess_nonzero": False,
         "pc_type": "python",
         "pc_python_type": preconditioner,
+        **factors,
     }
 
 
@@ -311,12 +327,15 @@ def choose_solver(
 
 
 def solver_petsc_options(
-    solver: Literal["direct", "iterative"], symmetric: bool, gdim: int, rtol: float = 1e-11
+    solver: Literal["direct", "iterative"],
+    symmetric: bool,
+    gdim: int,
+    rtol: float | None = None,
 ) -> dict[str, Any]:
     """The preset of a resolved choice: :func:`direct_options` or :func:`iterative_options`."""
     if solver == "direct":
         return direct_options(symmetric, gdim)
-    return iterative_options(symmetric, rtol)
+    return iterative_options(symmetric, rtol, gdim)
 
 
 def nearest_kronecker(

@@ -152,8 +152,10 @@ class TimePointGaussSeidel:
     dolfinx_st.discretisation.time_points.TimePointGaussSeidel``, see
     :func:`~dolfinx_st.discretisation.solvers.iterative_options`); the block size
     :math:`n_t` is the matrix's. Each :math:`\hat A^{qq}` is solved by a KSP under the
-    options prefix of the PC plus ``time_point_`` (default: ``preonly`` with MUMPS LU), so
-    e.g. ``time_point_pc_type gamg`` puts AMG there. Attributes after ``setUp``:
+    options prefix of the PC plus ``time_point_`` (default: ``preonly`` with MUMPS LU;
+    :func:`~dolfinx_st.discretisation.solvers.iterative_options` puts the direct preset's
+    MUMPS settings there), so e.g. ``time_point_pc_type gamg`` puts AMG there. Attributes
+    after ``setUp``:
     ``num_nodes`` (:math:`n_x`, all ranks) and ``upper_residual`` (the relative Frobenius
     norm of the upper triangle :math:`\hat U` that :math:`P` leaves out,
     :math:`\|\hat U\| / \|\hat A\|`, all ranks).
