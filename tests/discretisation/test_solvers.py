@@ -128,9 +128,9 @@ def test_without_the_penalty_tiny_cuts_cost_iterations(comm) -> None:
 
 @pytest.mark.slow
 def test_sphere3d_dg_rate_with_the_iterative_solver(comm) -> None:
-    """sphere3d k = 2, levels 0-2, GMRES + Kronecker on every slab: e_T converges at a
-    fitted rate >= 2.7 (direct: 2.14e-1, 1.29e-2, 1.71e-3), the iterations grow by at most
-    1.5x from level 1 to 2, and level 1 equals the direct solve to 1e-8."""
+    """sphere3d k = 2, levels 0-2, GMRES + time-point Gauss-Seidel on every slab: e_T
+    converges at a fitted rate >= 2.7 (direct: 2.14e-1, 1.29e-2, 1.71e-3), the iterations
+    grow by at most 1.5x from level 1 to 2, and level 1 equals the direct solve to 1e-8."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         info = convection_diffusion_study("sphere3d", 2, [0, 1, 2], comm=comm, solver="iterative")
@@ -231,7 +231,7 @@ def test_owned_blocks_reads_whole_and_partial_blocks() -> None:
 def test_fast_moving_slab_keeps_the_iterations_bounded(comm) -> None:
     """circle_updown k = 2, level 2 (the disc moves at speed 2, two cells per slab on the
     first and last slabs): GMRES + time-point Gauss-Seidel takes at most 40 iterations per
-    slab (measured 30, middle slabs 15) and gives the direct e_T to 1e-8; the nearest
+    slab (measured 32, middle slabs 16) and gives the direct e_T to 1e-8; the nearest
     Kronecker product S (x) T takes over 200 on the first slab (measured 309-312)."""
     rows = {}
     with warnings.catch_warnings():
@@ -286,9 +286,9 @@ def _dg_sliver_iterations(comm, offset: float, gamma: float) -> tuple[list[int],
 @pytest.mark.parametrize("offset", [1e-2, 1e-4, 1e-6])
 def test_dg_tiny_cuts_keep_the_iterations_bounded(comm, offset) -> None:
     """DG slabs with slivers of relative width 1e-2, 1e-4, 1e-6 (gamma = 0.05): at most 12
-    GMRES iterations per slab (measured 8; 13-14 with gamma = 1e-10, so here the exact
+    GMRES iterations per slab (measured 8-9; 14-15 with gamma = 1e-10, so here the exact
     spatial solves at the time points carry most of the robustness), and u_h = 1 + t to
-    1e-8 (measured 8e-14)."""
+    1e-8 (measured 4e-14)."""
     iterations, error = _dg_sliver_iterations(comm, offset, 0.05)
     assert max(iterations) <= 12, iterations
     assert error <= 1e-8
