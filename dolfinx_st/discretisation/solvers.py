@@ -125,13 +125,14 @@ def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[s
     }
 
 
-ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 20_000}
+ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 10_000}
 r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dimension.
 
 The crossover measured by ``benchmarks/slab_solvers.py`` (the table in the README's "Slab
-solvers"): in 3D the Kronecker-preconditioned Krylov solve overtakes MUMPS between sphere3d
-k = 2 levels 1 and 2 (3 648 and 20 274 unknowns per slab); in 2D MUMPS won at every level
-measured (up to 15 000 unknowns), so 2D stays direct."""
+solvers"), for both systems: in 3D the iterative solve overtakes MUMPS between sphere3d
+k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 twice as fast; the
+projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level measured
+(up to 59 415 unknowns), so 2D stays direct."""
 
 
 def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2) -> dict[str, Any]:
