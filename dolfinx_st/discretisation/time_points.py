@@ -29,8 +29,9 @@ points),
 with one sparse factorisation (MUMPS LU) of each spatial :math:`\hat A^{qq}` (:math:`n_x =
 n / n_t` unknowns) and :math:`n_t` solves per application. Unlike the nearest Kronecker
 product :math:`S \otimes T` (one :math:`T` for all nodes) it follows a domain that sweeps
-cells within a slab: GMRES took 30–38 iterations on circle_updown's first slab (speed 2, 2
-cells per slab) at levels 2–4, against 310–420 with :math:`S \otimes T`
+cells within a slab: GMRES (to 1e-12) took 32–45 iterations on circle_updown's first slab
+(speed 2, 2 cells per slab) at levels 2–5, against 300–420 with :math:`S \otimes T` at
+levels 2–4; 22–29 on kite k = 3 levels 1–3 and 15–16 on sphere3d k = 2 levels 1–2
 (``benchmarks/slab_solvers.py``, the README's "Slab solvers").
 """
 
