@@ -130,7 +130,7 @@ r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dime
 
 The crossover measured by ``benchmarks/slab_solvers.py`` (the table in the README's "Slab
 solvers"), for both systems: in 3D the iterative solve overtakes MUMPS between sphere3d
-k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 twice as fast; the
+k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 1.3x as fast; the
 projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level measured
 (up to 59 415 unknowns), so 2D stays direct."""
 
