@@ -16,10 +16,13 @@ squares over the blocks) and applies
 with one sparse factorisation of the spatial :math:`S` (MUMPS; :math:`n_x = n / n_t`
 unknowns, so a 3D factorisation costs about :math:`n_t^2` times less than that of
 :math:`A`) and :math:`n_t` solves with it per application. Its Krylov iteration counts,
-measured by ``benchmarks/slab_solvers.py``: 14–16 for the projection at every level (kite,
-sphere3d), 40–70 for the DG slabs whose domain moves slowly (kite, sphere3d, growing
-by 1.2× a level); on DG slabs where the domain crosses more than a cell per slab
-(circle_updown's first and last slabs at speed 2) it is no good, and the direct solver stays.
+measured by ``benchmarks/slab_solvers.py``: 14–20 for the projection at every level (kite,
+sphere3d): the projection's iterative solve. On the DG slabs it took 40–70 where the domain
+moves slowly and 300–420 where it crosses more than a cell per slab (circle_updown's first
+and last slabs at speed 2): one :math:`T` cannot follow nodes that are inside for part of
+the slab only. The DG slabs' iterative solve is therefore GMRES with
+:class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (block Gauss–Seidel
+over the Gauss points in time, one spatial factorisation per time point).
 
 The presets, all of the library's here: :func:`direct_options` (MUMPS LU or Cholesky, on
 :func:`mumps_options`), :func:`iterative_options` (GMRES or CG with
@@ -40,6 +43,8 @@ from petsc4py import PETSc
 
 import numpy as np
 import numpy.typing as npt
+
+from dolfinx_st.discretisation.time_points import owned_blocks
 
 __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
@@ -120,27 +125,35 @@ def direct_options(symmetric: bool, gdim: int, ordering: str = "auto") -> dict[s
     }
 
 
-ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 20_000}
+ITERATIVE_MIN_UNKNOWNS: dict[int, float] = {2: float("inf"), 3: 10_000}
 r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dimension.
 
 The crossover measured by ``benchmarks/slab_solvers.py`` (the table in the README's "Slab
-solvers"): in 3D the Kronecker-preconditioned Krylov solve overtakes MUMPS between sphere3d
-k = 2 levels 1 and 2 (3 648 and 20 274 unknowns per slab); in 2D MUMPS won at every level
-measured (up to 15 000 unknowns), so 2D stays direct."""
+solvers"), for both systems: in 3D the iterative solve overtakes MUMPS between sphere3d
+k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 1.3x as fast; the
+projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level measured
+(up to 59 415 unknowns), so 2D stays direct."""
 
 
-def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
-    r"""``petsc_options`` of the iterative slab solve with :class:`KroneckerPreconditioner`.
+def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2) -> dict[str, Any]:
+    r"""``petsc_options`` of the iterative slab solve.
 
     Args:
-        symmetric: CG (symmetric positive definite :math:`A`, e.g. the projection's mass +
-            penalty) or GMRES(200) (the DG slabs).
-        rtol: Relative tolerance of the true residual (1e-11 gives e_T of the direct solve
-            to 4e-8 or better on the DG kite k = 3, to 1e-12 on the projection).
+        symmetric: CG with :class:`KroneckerPreconditioner` (symmetric positive definite
+            :math:`A`, the projection's mass + penalty), or GMRES(200) with
+            :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (the DG
+            slabs: block Gauss-Seidel over the Gauss points in time).
+        rtol: Relative tolerance of the true residual (None: 1e-11 for CG, 1e-12 for GMRES:
+            e_T of the direct solve to 1e-8 or better on the rows of
+            ``benchmarks/slab_solvers.py``; 1e-11 left circle_updown level 5 1.3e-8 off).
+        gdim: Space dimension: the MUMPS settings of :func:`direct_options` for the
+            factorisations of the time points (options prefix ``time_point_``).
 
     Returns:
-        The options (``pc_type python`` with this module's preconditioner).
+        The options (``pc_type python`` with one of the two preconditioners).
     """
+    if rtol is None:
+        rtol = 1e-11 if symmetric else 1e-12
     # the true residual decides convergence (GMRES preconditioned from the right, CG on
     # the unpreconditioned norm): a preconditioned residual of 1e-10 left the DG kite
     # k = 3 solution 1.7e-3 away from the direct one
@@ -152,6 +165,22 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
             "ksp_pc_side": "right",
         }
     )
+    preconditioner = (
+        f"{__name__}.KroneckerPreconditioner"
+        if symmetric
+        else "dolfinx_st.discretisation.time_points.TimePointGaussSeidel"
+    )
+    # the spatial factorisations of TimePointGaussSeidel: the direct preset's ordering, no
+    # scaling (half the setup of MUMPS's defaults on circle_updown level 4)
+    factors = (
+        {}
+        if symmetric
+        else {
+            f"time_point_{key}": value
+            for key, value in direct_options(False, gdim).items()
+            if key.startswith("mat_mumps")
+        }
+    )
     return {
         "ksp_type": "cg" if symmetric else "gmres",
         **side,
@@ -160,7 +189,8 @@ def iterative_options(symmetric: bool, rtol: float = 1e-11) -> dict[str, Any]:
         "ksp_max_it": 2000,
         "ksp_initial_guess_nonzero": False,
         "pc_type": "python",
-        "pc_python_type": f"{__name__}.KroneckerPreconditioner",
+        "pc_python_type": preconditioner,
+        **factors,
     }
 
 
@@ -298,12 +328,15 @@ def choose_solver(
 
 
 def solver_petsc_options(
-    solver: Literal["direct", "iterative"], symmetric: bool, gdim: int, rtol: float = 1e-11
+    solver: Literal["direct", "iterative"],
+    symmetric: bool,
+    gdim: int,
+    rtol: float | None = None,
 ) -> dict[str, Any]:
     """The preset of a resolved choice: :func:`direct_options` or :func:`iterative_options`."""
     if solver == "direct":
         return direct_options(symmetric, gdim)
-    return iterative_options(symmetric, rtol)
+    return iterative_options(symmetric, rtol, gdim)
 
 
 def nearest_kronecker(
@@ -340,27 +373,6 @@ def nearest_kronecker(
     return np.einsum("kab,ab->k", blocks, T) / np.sum(T * T), T
 
 
-def _owned_blocks(
-    A: PETSc.Mat, nt: int
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.float64]]:
-    r"""Owned node rows, global node columns and the :math:`n_t \times n_t` blocks of ``A``."""
-    source = A
-    if A.getType().endswith("sbaij"):  # rows hold the upper triangle only: take the full matrix
-        source = A.convert("aij", PETSc.Mat())
-    indptr, indices, data = source.getValuesCSR()
-    rstart, rend = source.getOwnershipRange()
-    rows = np.repeat(np.arange(rstart, rend, dtype=np.int64), np.diff(indptr))
-    columns = np.asarray(indices, dtype=np.int64)
-    num_nodes = source.getSize()[1] // nt
-    key = (rows // nt) * num_nodes + columns // nt
-    pairs, where = np.unique(key, return_inverse=True)
-    blocks = np.zeros((pairs.size, nt, nt))
-    np.add.at(blocks, (where, rows % nt, columns % nt), data)
-    if source is not A:
-        source.destroy()
-    return pairs // num_nodes, pairs % num_nodes, blocks
-
-
 class KroneckerPreconditioner:
     r"""PETSc Python preconditioner :math:`P^{-1} = S^{-1} \otimes T^{-1}` (module docstring).
 
@@ -387,7 +399,7 @@ class KroneckerPreconditioner:
         symmetric = A.getType().endswith("sbaij") or bool(
             A.isSymmetricKnown()[0] and A.isSymmetricKnown()[1]
         )
-        rows, columns, blocks = _owned_blocks(A, nt)
+        rows, columns, blocks = owned_blocks(A, nt)
         s, T = nearest_kronecker(blocks, comm)
         misfit = comm.allreduce(float(np.sum((blocks - s[:, None, None] * T) ** 2)), op=MPI.SUM)
         total = comm.allreduce(float(np.sum(blocks**2)), op=MPI.SUM)
