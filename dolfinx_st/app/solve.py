@@ -325,7 +325,7 @@ def _dg_level(
     ndofs = 0
     mismatch = 0.0
     failures = 0
-    affine_points = clamped = one_sided = 0
+    affine_points = clamped = one_sided = guarded = 0
     mass_0 = float("nan")
     result = None
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
@@ -344,6 +344,7 @@ def _dg_level(
         failures += result.transfer_newton_failures
         affine_points += result.penalty_affine_points
         one_sided += result.penalty_one_sided_points
+        guarded += int(result.guarded_gradient_error)
         clamped += result.clamped_nodes
         iterations.append(solver.problem.iterations)
         used.add(solver.problem.solver_used)
@@ -371,6 +372,7 @@ def _dg_level(
         "transfer_failures": int(failures),
         "penalty_affine_points": int(affine_points),
         "penalty_one_sided_points": int(one_sided),
+        "guarded_gradient_error_slabs": int(guarded),
         "clamped_nodes": int(clamped),
         "solver_used": sorted(used),
         "iterative_fallbacks": int(solver.problem.iterative_fallbacks),

@@ -410,7 +410,7 @@ def _projection_level(
     iterations: list[int] = []
     err_q = 0.0
     max_dofs = 0
-    affine_points = one_sided = 0
+    affine_points = one_sided = guarded = 0
     worst = 0.0  # largest residual / h of the affine pull-back where it is used
     local_band = local_cut = 0  # this rank's owned band / cut cells, summed over slabs
     bar = ProgressBar(n_slabs, f"level {level}", comm=comm, enabled=progress)
@@ -425,6 +425,7 @@ def _projection_level(
         max_dofs = max(max_dofs, result.num_dofs)
         affine_points += result.penalty_affine_points
         one_sided += int(getattr(result, "penalty_one_sided_points", 0))
+        guarded += int(result.guarded_error)
         clamped += mapping.geometry.num_clamped_nodes
         iterations.append(projection.problem.iterations)
         worst = max(worst, float(getattr(result, "penalty_max_residual", 0.0)))
@@ -458,6 +459,7 @@ def _projection_level(
         "cut_cell_slabs_per_rank": [int(v) for v in comm.allgather(local_cut)],
         "penalty_affine_points": int(affine_points),
         "penalty_one_sided_points": int(one_sided),
+        "guarded_error_slabs": int(guarded),
         "penalty_max_residual": worst,
         "clamped_nodes": int(clamped),
         "iterations": iteration_summary(iterations),

@@ -64,7 +64,7 @@ from dolfinx_st.integration.compiled import (
     assemble_scalar,
     check_quadrature_degree,
 )
-from dolfinx_st.integration.norms import SquaredNorm, resolve_error_functionals
+from dolfinx_st.integration.norms import SquaredNorm, fitted_parts, resolve_error_functionals
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
 __all__ = [
@@ -170,6 +170,9 @@ class SlabResult:
             ranks; a study sums them over the slabs).
         seconds: Wall time per stage on this rank (``transfer``: the values of
             :math:`u_h^{n-1,-}` at the start quadrature points, taken out of ``assembly``).
+        guarded_gradient_error: The nonnegative route's guard: the fitted cut part of
+            :math:`e_{H^1}^2` was negative, and this slab's value is the
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` one.
     """
 
     error_end_squared: float
@@ -182,6 +185,7 @@ class SlabResult:
     clamped_nodes: int
     seconds: dict[str, float]
     penalty_one_sided_points: int = 0
+    guarded_gradient_error: bool = False
 
 
 class SpaceTimeConvectionDiffusion:
@@ -206,16 +210,16 @@ class SpaceTimeConvectionDiffusion:
             4.4e-05 where the converged value is 5.0e-05.
         error_functionals: ``"auto"`` (default: ``"nonnegative"`` in 2D, ``"fitted"`` in 3D,
             :func:`~dolfinx_st.integration.norms.resolve_error_functionals`);
-            ``"nonnegative"``: :math:`e_T^2` and
-            :math:`e_{H^1}^2` by :class:`~dolfinx_st.integration.norms.SquaredNorm`
-            (positive rules inside, the :math:`L^2` projection of the error on each cut part
-            integrated exactly: nonnegative on every slab; the cut parts on the fitted rule
-            of the error degree and, for :math:`e_{H^1}`, :math:`2k_t + 4` in time);
-            ``"fitted"``: on the fitted rule of the forms' degree on the cut cells (partly
-            negative weights: a slab's value can be negative). circle_updown k = 2 against
-            a rule of degree 14 (16 in time): the nonnegative :math:`e_{H^1}^2` is 4e-6 /
-            5e-7 relative off at levels 2 / 3 and :math:`e_T^2` 3e-7 / 5e-9 (README, "Norms
-            that cannot come out negative", for the cost).
+            ``"nonnegative"``: :math:`e_T^2` by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` (positive rules inside, the
+            :math:`L^2` projection of the error on each cut part integrated exactly:
+            nonnegative on every slab), :math:`e_{H^1}^2` on the fitted rule, guarded: a slab
+            whose fitted cut part is negative takes the ``SquaredNorm`` value (on the error
+            degree, :math:`2k_t + 4` in time) and is counted in
+            :attr:`SlabResult.guarded_gradient_error`; ``"fitted"``: both on the fitted rule
+            of the forms' degree on the cut cells (partly negative weights: a slab's value can
+            be negative). circle_updown k = 2 against a rule of degree 14 (16 in time): the
+            nonnegative :math:`e_T^2` is 3e-7 / 5e-9 relative off at levels 2 / 3.
         time_points: Gauss points in time on inside cells.
         cut_time_points: Points in time of the fitted rule on cut cells.
         petsc_options: KSP options of the non-symmetric slab systems; they override
@@ -336,20 +340,27 @@ class SpaceTimeConvectionDiffusion:
         error_functionals = resolve_error_functionals(error_functionals, mapping.mesh.topology.dim)
         self.error_functionals = error_functionals
         """The route of the errors, ``"nonnegative"`` or ``"fitted"`` (``"auto"`` resolved)."""
+        self._gradient_fitted: CompiledSpaceTimeForm | None = None
+        if exact is not None:
+            assert self.error_quadrature_degree is not None
+            # |grad(u - u_h)|^2 is of degree 2k_s at leading order: two degrees less
+            self._gradient_fitted = CompiledSpaceTimeForm(
+                st,
+                ufl.inner(grad_error, grad_error) * st.dQ,
+                quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
+            )
         if exact is not None and error_functionals == "fitted":
             assert self.error_quadrature_degree is not None
             self._functionals["error_end"] = CompiledSpaceTimeForm(
                 st, e**2 * st.dOmega_end, quadrature_degree=self.error_quadrature_degree
             )
-            # |grad(u - u_h)|^2 is of degree 2k_s at leading order: two degrees less
-            self._functionals["gradient_error"] = CompiledSpaceTimeForm(
-                st,
-                ufl.inner(grad_error, grad_error) * st.dQ,
-                quadrature_degree=max(st.quadrature_degree, self.error_quadrature_degree - 2),
-            )
+        self.guarded_slabs = 0
+        """Slabs whose fitted :math:`e_{H^1}^2` had a negative cut part and were integrated by
+        :class:`~dolfinx_st.integration.norms.SquaredNorm` instead (nonnegative route)."""
         if exact is not None and error_functionals == "nonnegative":
-            # nonnegative on every slab (positive rules inside, the L2 projection on each
-            # cut part integrated exactly: integration/norms.py)
+            # e_T: nonnegative on every slab (positive rules inside, the L2 projection on
+            # each cut part integrated exactly: integration/norms.py); e_H1: the fitted rule
+            # where its cut part is >= 0, else the same projection (guarded)
             assert self.error_quadrature_degree is not None
             self._nonnegative = {
                 "error_end": SquaredNorm(st, e, st.dOmega_end(degree=self.error_quadrature_degree)),
@@ -407,8 +418,16 @@ class SpaceTimeConvectionDiffusion:
         self._last_end = float(slab.t_end)
         tic = time.perf_counter()
         values = {key: assemble_scalar(self.space, form) for key, form in self._functionals.items()}
-        if self.error_functionals == "nonnegative":
-            values.update({key: norm.assemble() for key, norm in self._nonnegative.items()})
+        guarded = False
+        if self._gradient_fitted is not None:
+            parts = fitted_parts(self._gradient_fitted)
+            values["gradient_error"] = parts["inside"] + parts["cut"]
+            if self.error_functionals == "nonnegative":
+                values["error_end"] = self._nonnegative["error_end"].assemble()
+                if parts["cut"] < 0.0:  # the same on every rank (a global sum)
+                    values["gradient_error"] = self._nonnegative["gradient_error"].assemble()
+                    guarded = True
+                    self.guarded_slabs += 1
         seconds["errors"] = time.perf_counter() - tic
         failures = self.transfer.global_failures()
         return SlabResult(
@@ -422,4 +441,5 @@ class SpaceTimeConvectionDiffusion:
             penalty_one_sided_points=int(self.penalty.one_sided_points),
             clamped_nodes=int(self.mapping.num_clamped_nodes),
             seconds=seconds,
+            guarded_gradient_error=guarded,
         )

@@ -44,7 +44,7 @@ from dolfinx_st.discretisation.solvers import (
 )
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.integration.compiled import CompiledSpaceTimeForm, assemble_scalar
-from dolfinx_st.integration.norms import SquaredNorm, resolve_error_functionals
+from dolfinx_st.integration.norms import SquaredNorm, fitted_parts, resolve_error_functionals
 from dolfinx_st.integration.space import SpaceTimeFunction, SpaceTimeFunctionSpace
 
 __all__ = ["ProjectionResult", "SpaceTimeL2Projection"]
@@ -65,6 +65,9 @@ class ProjectionResult:
         penalty_one_sided_points: Points without a pull-back whose half of the patch was
             left out (the patch integrated over the neighbour only).
         solution: :math:`u_h` on the slab.
+        guarded_error: The nonnegative route's guard: the fitted cut part of
+            :math:`\|u - u_h\|^2_{L^2(Q_h^n)}` was negative, and this slab's value is the
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` one.
     """
 
     error_squared: float
@@ -75,6 +78,7 @@ class ProjectionResult:
     penalty_max_residual: float = 0.0
     solution: SpaceTimeFunction | None = None
     penalty_one_sided_points: int = 0
+    guarded_error: bool = False
 
 
 def solver_options(
@@ -128,12 +132,13 @@ class SpaceTimeL2Projection:
             the paper measured with :math:`2k`).
         error_functionals: ``"auto"`` (default: ``"nonnegative"`` in 2D, ``"fitted"`` in 3D,
             :func:`~dolfinx_st.integration.norms.resolve_error_functionals`);
-            ``"nonnegative"``: by
-            :class:`~dolfinx_st.integration.norms.SquaredNorm`, nonnegative on every slab
-            (the cut parts of :math:`L^2(Q_h)` with :math:`2k_t + 4` in time); ``"fitted"``:
-            on the fitted rule (partly negative weights on the cut cells). Kite, FE
-            blending: the two differ by at most 9e-4 relative (k = 2, levels 1–3) and 5e-5
-            (k = 4, levels 1–2).
+            ``"nonnegative"``: :math:`L^2(\Omega_h(t_n))` by
+            :class:`~dolfinx_st.integration.norms.SquaredNorm` (nonnegative on every slab),
+            :math:`L^2(Q_h)` on the fitted rule, guarded: a slab whose fitted cut part is
+            negative takes the ``SquaredNorm`` value (:math:`2k_t + 4` in time) and sets
+            :attr:`ProjectionResult.guarded_error`; ``"fitted"``: both on the fitted rule
+            (partly negative weights on the cut cells). Kite, FE blending: the routes differ by
+            at most 9e-4 relative (k = 2, levels 1–3) and 5e-5 (k = 4, levels 1–2).
         solver: ``"mumps"`` (default; = ``"direct"``), ``"iterative"`` (CG with the
             nearest-Kronecker preconditioner, h-robust: 14–16 iterations), ``"auto"`` (per
             slab by the measured crossover,
@@ -242,14 +247,16 @@ class SpaceTimeL2Projection:
         self.error_functionals = error_functionals
         """The route of the errors, ``"nonnegative"`` or ``"fitted"`` (``"auto"`` resolved)."""
         self._errors: dict[str, Any] = {}
+        self._error_q = CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dQ)
         if error_functionals == "nonnegative":
+            # L2(Omega_h(t_n)): nonnegative on every slab; L2(Q_h): the fitted rule where its
+            # cut part is >= 0, else the cut parts' projection (guarded, counted)
             self._errors = {
                 "Q": SquaredNorm(es, uh - fe, es.dQ(time_degree=2 * es.time_degree + 4)),
                 "end": SquaredNorm(es, uh - fe, es.dOmega_end),
             }
         else:
             self._errors = {
-                "Q": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dQ),
                 "end": CompiledSpaceTimeForm(es, (uh - fe) ** 2 * es.dOmega_end),
             }
 
@@ -298,10 +305,15 @@ class SpaceTimeL2Projection:
         self.problem.solve()
         seconds = {"quadrature": quadrature, **self.problem.seconds}
         tic = time.perf_counter()
+        parts = fitted_parts(self._error_q)
+        err_q = parts["inside"] + parts["cut"]
+        guarded = False
         if self.error_functionals == "nonnegative":
-            err_q, err_t = self._errors["Q"].assemble(), self._errors["end"].assemble()
+            err_t = self._errors["end"].assemble()
+            if parts["cut"] < 0.0:  # a global sum: the same on every rank
+                err_q = self._errors["Q"].assemble()
+                guarded = True
         else:
-            err_q = assemble_scalar(self.error_space, self._errors["Q"])
             err_t = assemble_scalar(self.error_space, self._errors["end"])
         seconds["errors"] = time.perf_counter() - tic
         return ProjectionResult(
@@ -313,4 +325,5 @@ class SpaceTimeL2Projection:
             penalty_max_residual=self.penalty.max_residual,
             penalty_one_sided_points=self.penalty.one_sided_points,
             solution=self.problem.u,
+            guarded_error=guarded,
         )

@@ -47,10 +47,37 @@ from dolfinx_st.integration.fitted_weights import moment_exponents, monomials
 from dolfinx_st.integration.forms import Part, SpaceTimeMeasure
 from dolfinx_st.integration.space import SpaceTimeFunctionSpace
 
-__all__ = ["ERROR_FUNCTIONALS", "SquaredNorm", "resolve_error_functionals"]
+__all__ = ["ERROR_FUNCTIONALS", "SquaredNorm", "fitted_parts", "resolve_error_functionals"]
 
 ERROR_FUNCTIONALS = ("auto", "nonnegative", "fitted")
 """The error-functional routes of the solvers and studies (:func:`resolve_error_functionals`)."""
+
+
+def _local_parts(form: CompiledSpaceTimeForm, cut: bool = True) -> tuple[float, float]:
+    """This rank's inside and cut contributions of a compiled functional on the slab."""
+    inside = cut_value = 0.0
+    for evaluation in form.evaluations():
+        is_cut = evaluation.part.part == Part.CUT
+        if is_cut and not cut:
+            continue
+        value = float(np.real(fem.assemble_scalar(evaluation.form))) * evaluation.time_weight
+        if is_cut:
+            cut_value += value
+        else:
+            inside += value
+    return inside, cut_value
+
+
+def fitted_parts(form: CompiledSpaceTimeForm) -> dict[str, float]:
+    r"""``{"inside": ..., "cut": ...}`` of a functional on the current slab, all ranks.
+
+    The inside parts are on plain Gauss rules (positive weights); the cut part is on the
+    fitted rule, whose weights are partly negative, so for a nonnegative integrand only the
+    cut part can come out negative (collective).
+    """
+    local = np.array(_local_parts(form))
+    total = form.space.mesh.comm.allreduce(local, op=MPI.SUM)
+    return {"inside": float(total[0]), "cut": float(total[1])}
 
 
 def resolve_error_functionals(choice: str, tdim: int) -> str:
@@ -171,12 +198,7 @@ class SquaredNorm:
         st = self.space
         inside = 0.0
         if self._inside is not None:
-            for evaluation in self._inside.evaluations():
-                if evaluation.part.part == Part.CUT:
-                    continue
-                inside += float(np.real(fem.assemble_scalar(evaluation.form))) * (
-                    evaluation.time_weight
-                )
+            inside = _local_parts(self._inside, cut=False)[0]
         cut = self._cut_value()
         comm = st.mesh.comm
         total = comm.allreduce(np.array([inside, cut]), op=MPI.SUM)

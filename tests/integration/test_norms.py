@@ -203,3 +203,38 @@ def test_error_functionals_route_by_dimension():
     assert resolve_error_functionals("fitted", 2) == "fitted"
     with pytest.raises(ValueError, match="error_functionals"):
         resolve_error_functionals("positive", 2)
+
+
+def test_fitted_parts_split_the_functional(space):
+    """``fitted_parts``: inside (positive rules) + cut = the functional; on the steep w the
+    fitted cut part is the negative one (what the guarded routes replace)."""
+    from dolfinx_st.integration.compiled import CompiledSpaceTimeForm
+    from dolfinx_st.integration.norms import fitted_parts
+
+    st = SpaceTimeFunctionSpace(space.mapping, 1, 1)
+    st.update()
+    w = _steep(st, 20.0)
+    form = CompiledSpaceTimeForm(st, w * w * st.dQ)
+    parts = fitted_parts(form)
+    assert parts["inside"] >= 0.0 > parts["cut"]
+    assert parts["inside"] + parts["cut"] == pytest.approx(assemble_scalar(st, form), rel=1e-12)
+
+
+def test_projection_guard_replaces_a_negative_cut_part(space):
+    """The projection's nonnegative route: where the fitted cut part of L2(Q_h) is negative
+    (a steep target on the rule of degree 4), the slab takes the SquaredNorm value (>= 0)."""
+    from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
+
+    def steep(x, t):
+        return np.exp(20.0 * (x[0] - 0.3 - 0.2 * t))
+
+    results = {}
+    for route in ("fitted", "nonnegative"):
+        projection = SpaceTimeL2Projection(
+            space.mapping, 1, 1, quadrature_degree=2, error_functionals=route
+        )
+        results[route] = projection.solve(steep)
+    assert results["fitted"].error_squared < 0.0
+    assert results["nonnegative"].guarded_error
+    assert results["nonnegative"].error_squared > 0.0
+    assert not results["fitted"].guarded_error
