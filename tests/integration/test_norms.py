@@ -118,8 +118,9 @@ def test_dg_nonnegative_error_functionals():
 
 def test_projection_nonnegative_error_functionals():
     r"""Kite, k = 2, level 1, FE blending: ``error_functionals="nonnegative"`` gives the
-    fitted L2(Q_h) and L2(Omega_h(T)) errors to 4e-3 in the squares (measured 9.8e-4 and
-    1.8e-3; the paper's table is kept to 1 %), nonnegative on every slab."""
+    fitted L2(Omega_h(T)) error to 4e-3 in the square (measured 1.8e-3; the paper's table is
+    kept to 1 %) by the projection, and L2(Q_h) on the fitted rule where no slab's cut part
+    is negative (none here: equal to the fitted route), nonnegative on every slab."""
     from dolfinx_st import load_case
     from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 
@@ -134,11 +135,12 @@ def test_projection_nonnegative_error_functionals():
             mapping.update(case.levelset, slab)
             r = projection.solve(case.solution)
             assert r.error_squared >= 0.0 and r.final_error_squared >= 0.0
+            assert not r.guarded_error
             err_q += r.error_squared
         totals[route] = (err_q, r.final_error_squared)
-    for fitted, nonnegative in zip(totals["fitted"], totals["nonnegative"], strict=True):
-        assert nonnegative == pytest.approx(fitted, rel=4e-3)
-        assert nonnegative != fitted
+    assert totals["nonnegative"][0] == totals["fitted"][0]
+    assert totals["nonnegative"][1] == pytest.approx(totals["fitted"][1], rel=4e-3)
+    assert totals["nonnegative"][1] != totals["fitted"][1]
 
 
 def _pseudo_inverse_value(mu, v, space_basis, time_basis, cutoff):
