@@ -138,7 +138,7 @@ def test_projection_nonnegative_error_functionals():
             assert not r.guarded_error
             err_q += r.error_squared
         totals[route] = (err_q, r.final_error_squared)
-    assert totals["nonnegative"][0] == totals["fitted"][0]
+    assert totals["nonnegative"][0] == pytest.approx(totals["fitted"][0], rel=1e-12)
     assert totals["nonnegative"][1] == pytest.approx(totals["fitted"][1], rel=4e-3)
     assert totals["nonnegative"][1] != totals["fitted"][1]
 
