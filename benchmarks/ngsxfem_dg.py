@@ -50,11 +50,10 @@ import platform
 import time
 from math import pi
 
-import numpy as np
 from netgen.geom2d import SplineGeometry
+from ngs_mesh import export_mesh
 from ngsolve import (
     H1,
-    VOL,
     BitArray,
     CoefficientFunction,
     GridFunction,
@@ -109,13 +108,6 @@ def build_mesh(level: int) -> Mesh:
     return Mesh(ngmesh)
 
 
-def export_mesh(mesh: Mesh, path: str) -> None:
-    """Vertices and triangles of ``mesh`` (netgen numbering, 0-based) to ``path`` (.npz)."""
-    vertices = np.array([v.point for v in mesh.vertices], dtype=np.float64)
-    triangles = np.array([[v.nr for v in el.vertices] for el in mesh.Elements(VOL)], dtype=np.int64)
-    np.savez(path, vertices=vertices, triangles=triangles, maxh=MAXH, box=np.array(BOX))
-
-
 def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
     """Errors, unknowns and seconds per stage of the demo at one level."""
     n_slabs = 2**level
@@ -130,7 +122,7 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
     if args.export_mesh:
         os.makedirs(args.export_mesh, exist_ok=True)
         mesh_file = os.path.join(args.export_mesh, f"circle_updown_level{level}.npz")
-        export_mesh(mesh, mesh_file)
+        export_mesh(mesh, mesh_file, BOX, maxh=MAXH)
 
     tic = time.perf_counter()
     told = Parameter(0.0)

@@ -41,6 +41,7 @@ from math import pi
 
 import numpy as np
 from netgen.geom2d import SplineGeometry
+from ngs_mesh import export_mesh
 from ngsolve import (
     H1,
     L2,
@@ -96,13 +97,6 @@ def build_mesh(level: int) -> Mesh:
     return Mesh(geometry.GenerateMesh(maxh=H0 * 2.0**-level, quad_dominated=False))
 
 
-def export_mesh(mesh: Mesh, path: str) -> None:
-    """Vertices and triangles of ``mesh`` (netgen numbering, 0-based) to ``path`` (.npz)."""
-    vertices = np.array([v.point for v in mesh.vertices], dtype=np.float64)
-    triangles = np.array([[v.nr for v in el.vertices] for el in mesh.Elements(VOL)], dtype=np.int64)
-    np.savez(path, vertices=vertices, triangles=triangles, box=np.array(BOX))
-
-
 def longest_edge(mesh: Mesh) -> GridFunction:
     """The element's longest edge as a piecewise constant (our penalty's h)."""
     h = GridFunction(L2(mesh, order=0))
@@ -125,7 +119,7 @@ def dg_study(k: int, level: int, args: argparse.Namespace) -> dict:
     if args.export_mesh:
         os.makedirs(args.export_mesh, exist_ok=True)
         mesh_file = os.path.join(args.export_mesh, f"kite_level{level}.npz")
-        export_mesh(mesh, mesh_file)
+        export_mesh(mesh, mesh_file, BOX)
 
     told = Parameter(0.0)
     t = told + delta_t * tref
