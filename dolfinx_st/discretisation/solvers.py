@@ -49,6 +49,7 @@ from dolfinx_st.discretisation.time_points import owned_blocks
 __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
     "MUMPS_ORDERINGS",
+    "TIME_POINT_SOLVERS",
     "KroneckerPreconditioner",
     "MatrixType",
     "SlabKSP",
@@ -67,6 +68,7 @@ __all__ = [
     "remove_options",
     "set_options",
     "solver_petsc_options",
+    "time_point_options",
 ]
 
 SolverChoice = Literal["direct", "iterative", "auto"]
@@ -135,7 +137,62 @@ projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level 
 (up to 59 415 unknowns), so 2D stays direct."""
 
 
-def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2) -> dict[str, Any]:
+TIME_POINT_SOLVERS = ("auto", "lu", "amg")
+"""How :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` solves its spatial
+blocks: ``"lu"`` (MUMPS), ``"amg"`` (one GAMG V-cycle) or ``"auto"`` (LU in 2D, AMG in 3D)."""
+
+
+def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
+    r"""Options (prefix ``time_point_``) of the spatial solves :math:`\hat A^{qq}` of the DG
+    slabs' time-point Gauss–Seidel preconditioner.
+
+    - ``"lu"``: one MUMPS factorisation per time point, with the ordering and scaling of
+      :func:`direct_options`. GMRES then takes 15–45 iterations per slab (circle_updown
+      k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
+    - ``"amg"``: one GAMG V-cycle per time point (SOR-preconditioned Chebyshev smoothing,
+      aggregation threshold 0.02), a fixed linear operator, so plain GMRES stays valid.
+      GMRES takes more iterations (68–79 at sphere3d k = 2 levels 2 and 3, 237–364 at
+      circle_updown level 5), but in 3D the setup is what costs: at sphere3d k = 2 level 3
+      (37 000 spatial unknowns per time point, 2 ranks) the three MUMPS factorisations took
+      7–9 s of a 9–11 s slab solve, the AMG set-ups about 2 s of 4.3–4.6 s
+      (``benchmarks/slab_solvers.py --rows dg-sphere``). In 2D MUMPS factorises fast and LU
+      stays.
+    - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
+
+    Args:
+        solver: A key of :data:`TIME_POINT_SOLVERS`.
+        gdim: Space dimension (2 or 3).
+
+    Returns:
+        The options, keys with the prefix ``time_point_``.
+    """
+    if solver not in TIME_POINT_SOLVERS:
+        raise ValueError(
+            f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}"
+        )
+    if solver == "auto":
+        solver = "lu" if gdim == 2 else "amg"
+    if solver == "amg":
+        options = {
+            "ksp_type": "preonly",
+            "pc_type": "gamg",
+            "pc_gamg_threshold": 0.02,
+            "mg_levels_pc_type": "sor",
+        }
+    else:
+        # the direct preset's ordering, no scaling (half the setup of MUMPS's defaults on
+        # circle_updown level 4)
+        options = {
+            key: value
+            for key, value in direct_options(False, gdim).items()
+            if key.startswith("mat_mumps")
+        }
+    return {f"time_point_{key}": value for key, value in options.items()}
+
+
+def iterative_options(
+    symmetric: bool, rtol: float | None = None, gdim: int = 2, time_point_solver: str = "auto"
+) -> dict[str, Any]:
     r"""``petsc_options`` of the iterative slab solve.
 
     Args:
@@ -146,8 +203,9 @@ def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2)
         rtol: Relative tolerance of the true residual (None: 1e-11 for CG, 1e-12 for GMRES:
             e_T of the direct solve to 1e-8 or better on the rows of
             ``benchmarks/slab_solvers.py``; 1e-11 left circle_updown level 5 1.3e-8 off).
-        gdim: Space dimension: the MUMPS settings of :func:`direct_options` for the
-            factorisations of the time points (options prefix ``time_point_``).
+        gdim: Space dimension: picks the spatial solves of the time points.
+        time_point_solver: Those solves (GMRES only), see :func:`time_point_options`:
+            ``"auto"`` (MUMPS LU in 2D, GAMG in 3D), ``"lu"`` or ``"amg"``.
 
     Returns:
         The options (``pc_type python`` with one of the two preconditioners).
@@ -170,17 +228,7 @@ def iterative_options(symmetric: bool, rtol: float | None = None, gdim: int = 2)
         if symmetric
         else "dolfinx_st.discretisation.time_points.TimePointGaussSeidel"
     )
-    # the spatial factorisations of TimePointGaussSeidel: the direct preset's ordering, no
-    # scaling (half the setup of MUMPS's defaults on circle_updown level 4)
-    factors = (
-        {}
-        if symmetric
-        else {
-            f"time_point_{key}": value
-            for key, value in direct_options(False, gdim).items()
-            if key.startswith("mat_mumps")
-        }
-    )
+    factors = {} if symmetric else time_point_options(time_point_solver, gdim)
     return {
         "ksp_type": "cg" if symmetric else "gmres",
         **side,

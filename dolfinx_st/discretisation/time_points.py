@@ -26,8 +26,10 @@ points),
     \hat A^{qq} \hat y_q = \hat x_q - \sum_{r < q} \hat A^{qr} \hat y_r,\quad
     y_i = \Psi^{-\mathsf T} \hat y_i,
 
-with one sparse factorisation (MUMPS LU) of each spatial :math:`\hat A^{qq}` (:math:`n_x =
-n / n_t` unknowns) and :math:`n_t` solves per application. Unlike the nearest Kronecker
+with one solver of each spatial :math:`\hat A^{qq}` (:math:`n_x = n / n_t` unknowns) and
+:math:`n_t` solves per application: a sparse factorisation (MUMPS LU) in 2D, one GAMG
+V-cycle in 3D, where the factorisations cost most of the solve
+(:func:`~dolfinx_st.discretisation.solvers.time_point_options`). Unlike the nearest Kronecker
 product :math:`S \otimes T` (one :math:`T` for all nodes) it follows a domain that sweeps
 cells within a slab: GMRES (to 1e-12) took 32–45 iterations on circle_updown's first slab
 (speed 2, 2 cells per slab) at levels 2–5, against 300–420 with :math:`S \otimes T` at
@@ -154,8 +156,9 @@ class TimePointGaussSeidel:
     :func:`~dolfinx_st.discretisation.solvers.iterative_options`); the block size
     :math:`n_t` is the matrix's. Each :math:`\hat A^{qq}` is solved by a KSP under the
     options prefix of the PC plus ``time_point_`` (default: ``preonly`` with MUMPS LU;
-    :func:`~dolfinx_st.discretisation.solvers.iterative_options` puts the direct preset's
-    MUMPS settings there), so e.g. ``time_point_pc_type gamg`` puts AMG there. Attributes
+    :func:`~dolfinx_st.discretisation.solvers.iterative_options` puts
+    :func:`~dolfinx_st.discretisation.solvers.time_point_options` there: the direct
+    preset's MUMPS settings in 2D, GAMG in 3D). Attributes
     after ``setUp``:
     ``num_nodes`` (:math:`n_x`, all ranks) and ``upper_residual`` (the relative Frobenius
     norm of the upper triangle :math:`\hat U` that :math:`P` leaves out,

@@ -25,6 +25,7 @@ from dolfinx_st.discretisation.solvers import (
     direct_options,
     iterative_options,
     nearest_kronecker,
+    time_point_options,
 )
 from dolfinx_st.discretisation.time_points import owned_blocks, time_point_basis
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
@@ -254,19 +255,22 @@ def test_fast_moving_slab_keeps_the_iterations_bounded(comm) -> None:
         assert rows["iterative"][key] == pytest.approx(rows["direct"][key], rel=1e-8)
 
 
-def _dg_sliver_iterations(comm, offset: float, gamma: float) -> tuple[list[int], float]:
+def _dg_sliver_iterations(
+    comm, offset: float, gamma: float, gdim: int = 2
+) -> tuple[list[int], float]:
     """GMRES + time-point Gauss-Seidel iterations per DG slab (k = 2) behind a front that
-    leaves slivers of relative width ``offset`` at t = 0 in the cells of a structured mesh,
-    and the largest error of u_h = u = 1 + t (u lies in V_h: exact to the tolerance)."""
-    h = 0.125
+    leaves slivers of relative width ``offset`` at t = 0 in the cells of a structured mesh
+    (the unit square, h = 1/8, or the unit cube, h = 1/4, where the time points' solves are
+    GAMG), and the largest error of u_h = u = 1 + t (u lies in V_h: exact to the tolerance)."""
+    h = 0.125 if gdim == 2 else 0.25
     front = 0.25 + offset * h
     case = Case(
         name="sliver_front",
-        gdim=2,
-        box=((0.0, 0.0), (1.0, 1.0)),
+        gdim=gdim,
+        box=((0.0,) * gdim, (1.0,) * gdim),
         t_end=0.25,
         levelset=lambda x, t, m: x[0] - front - 0.25 * t,
-        velocity=lambda x, t, m: (0.25 + m.zero(x), m.zero(x)),  # w . n = V_n
+        velocity=lambda x, t, m: (0.25 + m.zero(x),) + (m.zero(x),) * (gdim - 1),  # w . n = V_n
         alpha=1.0,
         solution=lambda x, t, m: 1.0 + t + m.zero(x),
         h0=h,
@@ -292,3 +296,49 @@ def test_dg_tiny_cuts_keep_the_iterations_bounded(comm, offset) -> None:
     iterations, error = _dg_sliver_iterations(comm, offset, 0.05)
     assert max(iterations) <= 12, iterations
     assert error <= 1e-8
+
+
+@pytest.mark.parametrize("offset", [1e-2, 1e-4, 1e-6])
+def test_dg_tiny_cuts_in_3d_keep_the_amg_iterations_bounded(comm, offset) -> None:
+    """The same front in the unit cube (h = 1/4), where each time point is one GAMG V-cycle:
+    at most 80 GMRES iterations per slab at sliver widths 1e-2, 1e-4, 1e-6 (measured 41 and
+    35 at every width serially, 61-62 and 52-53 on 2 ranks, where SOR is per rank), and
+    u_h = 1 + t to 1e-8 (measured 2e-13)."""
+    iterations, error = _dg_sliver_iterations(comm, offset, 0.05, gdim=3)
+    assert max(iterations) <= 80, iterations
+    assert error <= 1e-8
+
+
+def test_without_the_penalty_tiny_cuts_cost_amg_iterations(comm) -> None:
+    """Negative control in 3D: with gamma = 1e-10 the 1e-6 slivers take over 150 iterations on
+    the first slab (measured 272), so the bound above is the penalty's doing."""
+    assert max(_dg_sliver_iterations(comm, 1e-6, 1e-10, gdim=3)[0]) > 150
+
+
+def test_time_point_solves_are_lu_in_2d_and_amg_in_3d() -> None:
+    """``time_point_options``: MUMPS (the direct preset's ordering) in 2D, GAMG in 3D, either
+    on request, and a clear error for another name."""
+    assert iterative_options(False, gdim=2)["time_point_mat_mumps_icntl_7"] == 6  # QAMD
+    amg = iterative_options(False, gdim=3)
+    assert amg["time_point_pc_type"] == "gamg"
+    assert not any(key.startswith("time_point_mat_mumps") for key in amg)
+    assert time_point_options("amg", 2)["time_point_pc_type"] == "gamg"
+    assert time_point_options("lu", 3)["time_point_mat_mumps_icntl_7"] == 5  # METIS
+    assert "time_point_pc_type" not in iterative_options(True, gdim=3)  # CG + Kronecker
+    with pytest.raises(ValueError, match="time_point_solver must be one of"):
+        time_point_options("ilu", 3)
+
+
+def test_amg_time_points_give_the_direct_solution_in_3d(comm) -> None:
+    """sphere3d k = 2, level 1 (2 871 unknowns per slab): GMRES with GAMG at the time points
+    gives MUMPS's e_T, e_H1 and mass to 1e-8, on 1 and 2 ranks."""
+    rows = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for solver in ("direct", "iterative"):
+            info = convection_diffusion_study("sphere3d", 2, [1], comm=comm, solver=solver)
+            rows[solver] = info["levels"][0]
+    assert rows["iterative"]["solver_used"] == ["iterative"]
+    assert rows["iterative"]["iterations"]["max"] > 1
+    for key in ("e_T", "e_H1", "mass_T"):
+        assert rows["iterative"][key] == pytest.approx(rows["direct"][key], rel=1e-8)
