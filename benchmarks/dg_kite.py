@@ -8,7 +8,7 @@ For each ``k`` this runs, in one go,
   which also writes its netgen meshes (``maxh = 0.9·2^-i``) to a temporary folder, and
 - ours (:func:`dolfinx_st.app.solve.convection_diffusion_study`, ``OMP_NUM_THREADS=1``) on
   those meshes with FE blending and with smooth blending (``--wb``, default the kite's own
-  :attr:`~dolfinx_st.app.cases.Case.blending_width`, 0.25), and with
+  :attr:`~dolfinx_st.app.cases.Case.blending_width`, 0.3), and with
   FE blending on our own gmsh mesh (``case_mesh``, what ``dolfinx-st solve --case kite``
   runs).
 

@@ -148,9 +148,9 @@ class Case:
             None: the paper's 0.1. :math:`w_b` must be :math:`O(1)` (not :math:`\propto h`),
             at least the mesh size of the levels one studies (so that :math:`b = 0` on the cut
             cells, assumption ``ass:blending``) and with the band :math:`|\phi| < 2w_b`
-            inside the region where :math:`\phi` is smooth (kite: 0.25, a quarter of the
-            distance from the interface to the kink of :math:`\phi = r - 1` at
-            :math:`r = 0`; README, "Kite: smooth blending").
+            inside the region where :math:`\phi` is smooth (kite: 0.3, the best of the
+            widths measured at level 2, with :math:`2w_b = 0.6` clear of the kink of
+            :math:`\phi = r - 1` at :math:`r = 0`; README, "Kite: smooth blending").
         velocity: Convection–diffusion only: :math:`w(x, t, m)`, ``gdim`` components with
             :math:`w \cdot n = V_n` on :math:`\partial\Omega(t)`; None: not a
             convection–diffusion case.
@@ -345,7 +345,7 @@ _BUILTIN_CASES: dict[str, Case] = {
             solution=case_functions.kite_u,
             h0=0.9,
             dt0=0.125,
-            blending_width=0.25,  # w_b >= h from level 2 on, |phi| < 2 w_b away from r = 0
+            blending_width=0.3,  # w_b >= h from level 2 on, |phi| < 2 w_b away from r = 0
             velocity=case_functions.kite_w,
             alpha=1.0,
         ),

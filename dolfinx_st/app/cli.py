@@ -39,6 +39,7 @@ from dolfinx_st.app.report import (
     write_json,
 )
 from dolfinx_st.app.studies import geometry_study, projection_study
+from dolfinx_st.geometry.blending import PAPER_BLENDING_WIDTH
 
 # format_geometry_table, format_projection_table and plot_projection live in
 # dolfinx_st.app.report; they stay importable from here for existing scripts
@@ -52,9 +53,6 @@ __all__ = [
 ]
 
 
-PAPER_BLENDING_WIDTH = 0.1
-"""w_b of the paper's geometry figure and projection table: the default of ``geometry`` and
-``project``, and of ``solve`` for a case without its own ``blending_width``."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -76,7 +74,7 @@ def _parser() -> argparse.ArgumentParser:
             "--wb",
             type=float,
             default=None,
-            help="smooth blending width w_b; default: solve the case's own (kite 0.25), "
+            help="smooth blending width w_b; default: solve the case's own (kite 0.3), "
             "else 0.1 (geometry, project: the paper's)",
         )
         p.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")

@@ -20,7 +20,12 @@ from mpi4py import MPI
 import numpy as np
 
 from dolfinx_st._parallel import OtherRankError, run_on_every_rank
-from dolfinx_st.geometry.blending import Blending, FEBlending, SmoothBlending
+from dolfinx_st.geometry.blending import (
+    PAPER_BLENDING_WIDTH,
+    Blending,
+    FEBlending,
+    SmoothBlending,
+)
 from dolfinx_st.geometry.distance import DistanceNewtonError
 from dolfinx_st.geometry.errors import eoc
 
@@ -198,7 +203,9 @@ def blending_parameters(blending: Blending) -> dict[str, Any]:
     return {}
 
 
-def make_blending(name: str, width: float = 0.1, smoothness: int = 4) -> Blending:
+def make_blending(
+    name: str, width: float = PAPER_BLENDING_WIDTH, smoothness: int = 4
+) -> Blending:
     """Blending object from its CLI name ``"fe"`` or ``"smooth"``."""
     if name == "fe":
         return FEBlending()

@@ -7,7 +7,19 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Blending", "FEBlending", "SmoothBlending", "as_blending", "smooth_blending_function"]
+__all__ = [
+    "PAPER_BLENDING_WIDTH",
+    "Blending",
+    "FEBlending",
+    "SmoothBlending",
+    "as_blending",
+    "smooth_blending_function",
+]
+
+PAPER_BLENDING_WIDTH = 0.1
+"""The paper's smooth-blending width :math:`w_b` (its geometry figure and projection table):
+the default of :class:`SmoothBlending`, of ``dolfinx-st geometry`` and ``project``, and of
+``solve`` for a case without its own ``blending_width``."""
 
 
 def smooth_blending_function(
@@ -64,7 +76,7 @@ class SmoothBlending:
         smoothness: :math:`s \ge 1`.
     """
 
-    width: float = 0.1
+    width: float = PAPER_BLENDING_WIDTH
     smoothness: int = 4
     name: str = "smooth"
 

@@ -11,7 +11,8 @@ for, each against the paper's :math:`w_b = 0.1` as the negative control:
 - assumption ``ass:blending`` (1): :math:`b = 0` on every cut cell (:math:`w_b \gtrsim h`),
   up to :math:`b < 0.01` at level 2;
 - the nodal interpolant of :math:`u(\cdot, t)` in :math:`V_h^{k} \circ \Theta_h^{-1}`
-  (:math:`k = q_s = 3`) is within twice its FE-blending error (measured 1.6x; 0.1: 4.0x).
+  (:math:`k = q_s = 3`) is within twice its FE-blending error (measured 1.33x with 0.3, 1.61x
+  with 0.25; 0.1: 4.0x).
 """
 
 from __future__ import annotations
@@ -82,8 +83,8 @@ def _interpolation_error(kite, mapping: SpaceTimeMapping, tau: float = 0.5) -> f
 
 
 def test_kite_width_is_the_case_default() -> None:
-    """The kite's own width (what ``dolfinx-st solve`` uses) is 0.25; other cases: None."""
-    assert load_case("kite").blending_width == 0.25
+    """The kite's own width (what ``dolfinx-st solve`` uses) is 0.3; other cases: None."""
+    assert load_case("kite").blending_width == 0.3
     assert load_case("circle_updown").blending_width is None
 
 
@@ -91,8 +92,8 @@ def test_kite_width_is_the_case_default() -> None:
 def test_blending_nearly_vanishes_on_cut_cells(kite, k) -> None:
     r"""Assumption ``ass:blending`` (1), b = 0 on the cut cells, at level 2 (h = 0.225).
 
-    The kite's width: :math:`b \le 0.0088` at the nodes of the cut cells over all slabs
-    (exactly 0 from level 3 on); the paper's 0.1 reaches b = 1 there (Θ_h = id at nodes of
+    The kite's width: :math:`b = 0` at the nodes of the cut cells over all slabs (0.25 gave
+    up to 0.0088); the paper's 0.1 reaches b = 1 there (Θ_h = id at nodes of
     cut cells; at level 3 still b = 0.73, on 45 % of the cut cells).
     """
     case = load_case("kite")
@@ -113,9 +114,10 @@ def test_blending_nearly_vanishes_on_cut_cells(kite, k) -> None:
 
 def test_kite_width_keeps_the_interpolation_error(kite) -> None:
     r"""k = q_s = 3: the mapped space's interpolation error with the kite's width is within 2x
-    of FE blending's (measured 1.6x); with the paper's 0.1 it is 4x (negative control)."""
+    of FE blending's (measured 1.33x); with the paper's 0.1 it is 4x (negative control)."""
     fe = _interpolation_error(kite, _mapping(kite, FEBlending()))
-    case_width = _interpolation_error(kite, _mapping(kite, SmoothBlending(0.25, 4)))
+    width = load_case("kite").blending_width
+    case_width = _interpolation_error(kite, _mapping(kite, SmoothBlending(width, 4)))
     paper = _interpolation_error(kite, _mapping(kite, SmoothBlending(PAPER_WIDTH, 4)))
     assert 0.0 < fe < case_width < 2.0 * fe, (fe, case_width)
     assert paper > 2.0 * fe, (fe, paper)
