@@ -53,8 +53,6 @@ __all__ = [
 ]
 
 
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dolfinx-st", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)

@@ -203,9 +203,7 @@ def blending_parameters(blending: Blending) -> dict[str, Any]:
     return {}
 
 
-def make_blending(
-    name: str, width: float = PAPER_BLENDING_WIDTH, smoothness: int = 4
-) -> Blending:
+def make_blending(name: str, width: float = PAPER_BLENDING_WIDTH, smoothness: int = 4) -> Blending:
     """Blending object from its CLI name ``"fe"`` or ``"smooth"``."""
     if name == "fe":
         return FEBlending()

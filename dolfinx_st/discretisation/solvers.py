@@ -143,8 +143,10 @@ blocks: ``"lu"`` (MUMPS), ``"amg"`` (one GAMG V-cycle) or ``"auto"`` (LU in 2D, 
 
 
 def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
-    r"""Options (prefix ``time_point_``) of the spatial solves :math:`\hat A^{qq}` of the DG
-    slabs' time-point Gauss–Seidel preconditioner.
+    r"""The spatial solves :math:`\hat A^{qq}` of the DG slabs' time-point Gauss–Seidel.
+
+    Options under the prefix ``time_point_`` of
+    :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`:
 
     - ``"lu"``: one MUMPS factorisation per time point, with the ordering and scaling of
       :func:`direct_options`. GMRES then takes 15–45 iterations per slab (circle_updown
@@ -167,9 +169,7 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
         The options, keys with the prefix ``time_point_``.
     """
     if solver not in TIME_POINT_SOLVERS:
-        raise ValueError(
-            f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}"
-        )
+        raise ValueError(f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}")
     if solver == "auto":
         solver = "lu" if gdim == 2 else "amg"
     if solver == "amg":
