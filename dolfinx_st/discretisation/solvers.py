@@ -153,12 +153,12 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
       k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
     - ``"amg"``: one GAMG V-cycle per time point (SOR-preconditioned Chebyshev smoothing,
       aggregation threshold 0.02), a fixed linear operator, so plain GMRES stays valid.
-      GMRES takes more iterations (68–79 at sphere3d k = 2 levels 2 and 3, 237–364 at
-      circle_updown level 5), but in 3D the setup is what costs: at sphere3d k = 2 level 3
-      (37 000 spatial unknowns per time point, 2 ranks) the three MUMPS factorisations took
-      7–9 s of a 9–11 s slab solve, the AMG set-ups about 2 s of 4.3–4.6 s
-      (``benchmarks/slab_solvers.py --rows dg-sphere``). In 2D MUMPS factorises fast and LU
-      stays.
+      GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
+      2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
+      sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
+      MUMPS factorisations took 7.0–7.8 s of an 8.6–9.0 s slab solve, the AMG set-ups
+      2.0–2.4 s of 4.4–5.2 s, MUMPS on the whole slab 23–29 s
+      (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
     - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
 
     Args:
