@@ -156,8 +156,8 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
       GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
       2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
       sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
-      MUMPS factorisations took 7.0–7.8 s of an 8.6–9.0 s slab solve, the AMG set-ups
-      2.0–2.4 s of 4.4–5.2 s, MUMPS on the whole slab 23–29 s
+      MUMPS factorisations took 5.8–6.8 s of a 7.1–8.2 s slab solve, the AMG set-ups
+      2.0–2.3 s of 4.5–4.6 s, MUMPS on the whole slab 21–23 s
       (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
     - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
 
