@@ -44,7 +44,11 @@ from petsc4py import PETSc
 import numpy as np
 import numpy.typing as npt
 
-from dolfinx_st.discretisation.time_points import owned_blocks
+from dolfinx_st.discretisation.time_points import (
+    TIME_POINT_SOLVERS,
+    owned_blocks,
+    time_point_options,
+)
 
 __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
@@ -135,59 +139,6 @@ solvers"), for both systems: in 3D the iterative solve overtakes MUMPS between s
 k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 1.3x as fast; the
 projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level measured
 (up to 59 415 unknowns), so 2D stays direct."""
-
-
-TIME_POINT_SOLVERS = ("auto", "lu", "amg")
-"""How :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` solves its spatial
-blocks: ``"lu"`` (MUMPS), ``"amg"`` (one GAMG V-cycle) or ``"auto"`` (LU in 2D, AMG in 3D)."""
-
-
-def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
-    r"""The spatial solves :math:`\hat A^{qq}` of the DG slabs' time-point Gauss–Seidel.
-
-    Options under the prefix ``time_point_`` of
-    :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`:
-
-    - ``"lu"``: one MUMPS factorisation per time point, with the ordering and scaling of
-      :func:`direct_options`. GMRES then takes 15–45 iterations per slab (circle_updown
-      k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
-    - ``"amg"``: one GAMG V-cycle per time point (SOR-preconditioned Chebyshev smoothing,
-      aggregation threshold 0.02), a fixed linear operator, so plain GMRES stays valid.
-      GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
-      2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
-      sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
-      MUMPS factorisations took 5.8–6.8 s of a 7.1–8.2 s slab solve, the AMG set-ups
-      2.0–2.3 s of 4.5–4.6 s, MUMPS on the whole slab 21–23 s
-      (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
-    - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
-
-    Args:
-        solver: A key of :data:`TIME_POINT_SOLVERS`.
-        gdim: Space dimension (2 or 3).
-
-    Returns:
-        The options, keys with the prefix ``time_point_``.
-    """
-    if solver not in TIME_POINT_SOLVERS:
-        raise ValueError(f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}")
-    if solver == "auto":
-        solver = "lu" if gdim == 2 else "amg"
-    if solver == "amg":
-        options = {
-            "ksp_type": "preonly",
-            "pc_type": "gamg",
-            "pc_gamg_threshold": 0.02,
-            "mg_levels_pc_type": "sor",
-        }
-    else:
-        # the direct preset's ordering, no scaling (half the setup of MUMPS's defaults on
-        # circle_updown level 4)
-        options = {
-            key: value
-            for key, value in direct_options(False, gdim).items()
-            if key.startswith("mat_mumps")
-        }
-    return {f"time_point_{key}": value for key, value in options.items()}
 
 
 def iterative_options(
