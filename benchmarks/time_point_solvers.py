@@ -72,10 +72,11 @@ def solve(args: argparse.Namespace) -> None:
     from mpi4py import MPI
     from petsc4py import PETSc
 
+    from dolfinx_st.app.cases import load_case
     from dolfinx_st.discretisation.solvers import direct_options, iterative_options
 
     comm = MPI.COMM_WORLD
-    gdim = 3 if args.case == "sphere3d" else 2
+    gdim = load_case(args.case).gdim
     if args.solver == "direct":
         options = direct_options(False, gdim)
     else:
@@ -89,7 +90,7 @@ def solve(args: argparse.Namespace) -> None:
         viewer = PETSc.Viewer().createBinary(f"{args.out}/slab{n}.bin", "r", comm=comm)
         A = PETSc.Mat().create(comm)
         A.setType("baij")
-        A.setBlockSize(args.k + 1)
+        A.setBlockSize(args.k + 1)  # n_t = k_t + 1 with k_t = k, as the study
         A.load(viewer)
         b = PETSc.Vec().create(comm)
         b.load(viewer)

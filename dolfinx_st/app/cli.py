@@ -72,8 +72,9 @@ def _parser() -> argparse.ArgumentParser:
             "--wb",
             type=float,
             default=None,
-            help="smooth blending width w_b; default: solve the case's own (kite 0.3), "
-            "else 0.1 (geometry, project: the paper's)",
+            help="smooth blending width w_b; default: solve the case's own (kite "
+            f"{load_case('kite').blending_width}), else {PAPER_BLENDING_WIDTH} (geometry, "
+            "project: the paper's)",
         )
         p.add_argument("--s", type=int, default=4, help="smooth blending smoothness s")
         p.add_argument("--mesh", choices=["unstructured", "structured"], default="unstructured")
@@ -156,6 +157,13 @@ def _parser() -> argparse.ArgumentParser:
         "iterative (GMRES with the time-point block Gauss-Seidel preconditioner)",
     )
     dg.add_argument(
+        "--time-point-solver",
+        choices=["auto", "lu", "amg"],
+        default="auto",
+        help="the iterative solver's spatial solves at the time points: auto (MUMPS LU in 2D, "
+        "one GAMG V-cycle in 3D), lu, amg",
+    )
+    dg.add_argument(
         "--iterative",
         action="store_true",
         help="GMRES with additive Schwarz / ILU(2) (ITERATIVE_PETSC_OPTIONS; overrides --solver)",
@@ -234,6 +242,7 @@ def _solve(args: argparse.Namespace, comm: MPI.Comm) -> int:
         rebalance=args.partition == "balanced",
         levelset_approximation=args.levelset,
         solver=args.solver,
+        time_point_solver=args.time_point_solver,
         error_functionals=args.error_functionals,
         layer_extension=args.layer_extension,
     )

@@ -126,6 +126,7 @@ def convection_diffusion_study(
     rebalance: bool = True,
     levelset_approximation: str = "interpolation",
     solver: str = "auto",
+    time_point_solver: str = "auto",
     error_functionals: str = "auto",
     layer_extension: str = "matched",
 ) -> dict[str, Any]:
@@ -158,6 +159,10 @@ def convection_diffusion_study(
             (:class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`); the row
             records what each slab got (``solver_used``) and the Krylov iterations
             (``iterations``: min, mean, max over the slabs).
+        time_point_solver: The spatial solves at the time points of the iterative DG
+            solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
+            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
+            ``"amg"``.
         json_path: Write the study (all finished levels) to this JSON file after each level.
         progress: A progress bar over the slabs (rank 0, terminals only).
         mesh_factory: ``mesh_factory(comm, level)`` instead of :func:`case_mesh`.
@@ -216,6 +221,7 @@ def convection_diffusion_study(
         "levelset_approximation": levelset_approximation,
         "petsc_options": petsc_options,
         "solver": solver,
+        "time_point_solver": time_point_solver,
         "error_functionals": resolve_error_functionals(error_functionals, case.gdim),
         "layer_extension": layer_extension,
         "ranks": comm.size,
@@ -256,6 +262,7 @@ def convection_diffusion_study(
             rebalance,
             levelset_approximation,
             solver,
+            time_point_solver,
             error_functionals,
             layer_extension,
         ),
@@ -282,6 +289,7 @@ def _dg_level(
     rebalance: bool,
     levelset_approximation: str,
     solver_choice: str,
+    time_point_solver: str,
     error_functionals: str,
     layer_extension: str,
 ) -> dict[str, Any]:
@@ -311,6 +319,7 @@ def _dg_level(
         gamma=gamma,
         petsc_options=petsc_options,
         solver=solver_choice,  # type: ignore[arg-type]
+        time_point_solver=time_point_solver,
         error_functionals=error_functionals,
     )
     iterations: list[int] = []

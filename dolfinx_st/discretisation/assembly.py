@@ -107,6 +107,10 @@ class SpaceTimeLinearProblem:
             dimension (:func:`~dolfinx_st.discretisation.solvers.choose_solver`; direct in
             2D). :attr:`solver_used` and :attr:`iterations` say what each slab got.
         symmetric: ``a`` is symmetric positive definite (Cholesky, CG, SBAIJ blocks).
+        time_point_solver: The spatial solves at the time points of the iterative DG
+            solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
+            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
+            ``"amg"``.
         keep_blocks: Keep a copy of ``A``'s blocks in :attr:`layout` (``layout.data``),
             for a caller that adds them to a matrix of the same pattern.
         reuse_slab_patterns: Keep the factor matrix and the block positions while the space
@@ -140,6 +144,7 @@ class SpaceTimeLinearProblem:
         symmetric: bool = False,
         keep_blocks: bool = False,
         reuse_slab_patterns: bool = False,
+        time_point_solver: str = "auto",
     ):
         """Compile the forms (ffcx, once) and create the solver."""
         choose_solver(solver, 0, 2)  # validates the name
@@ -158,7 +163,13 @@ class SpaceTimeLinearProblem:
         self.u = u if u is not None else space.function("u")
         prefix = petsc_options_prefix or f"dolfinx_st_problem_{next(_counter)}_"
         self._ksp = SlabKSP(
-            space.mesh.comm, prefix, petsc_options, solver, symmetric, space.mesh.geometry.dim
+            space.mesh.comm,
+            prefix,
+            petsc_options,
+            solver,
+            symmetric,
+            space.mesh.geometry.dim,
+            time_point_solver=time_point_solver,
         )
         self.matrix_type = matrix_type_for(matrix_type, self._ksp.options)
         self.A: PETSc.Mat | None = None

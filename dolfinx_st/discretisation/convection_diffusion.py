@@ -233,6 +233,10 @@ class SpaceTimeConvectionDiffusion:
             :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`) or ``"auto"``
             (default: by the measured crossover,
             :func:`~dolfinx_st.discretisation.solvers.choose_solver`).
+        time_point_solver: The spatial solves at the time points of the iterative DG
+            solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
+            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
+            ``"amg"``.
 
     Call :meth:`step` for each slab in order; :attr:`solution` is :math:`u_h` on the
     current slab.
@@ -254,6 +258,7 @@ class SpaceTimeConvectionDiffusion:
         petsc_options: dict[str, Any] | None = None,
         petsc_options_prefix: str | None = None,
         solver: SolverChoice = "auto",
+        time_point_solver: str = "auto",
     ):
         """Write the forms in UFL and compile them."""
         if case.gdim != mapping.mesh.geometry.dim:
@@ -322,6 +327,7 @@ class SpaceTimeConvectionDiffusion:
             petsc_options=petsc_options,
             petsc_options_prefix=petsc_options_prefix,
             solver=solver,
+            time_point_solver=time_point_solver,
             u=uh_function,
         )
         uh = self.problem.u.value

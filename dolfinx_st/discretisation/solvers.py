@@ -22,10 +22,13 @@ moves slowly and 300–420 where it crosses more than a cell per slab (circle_up
 and last slabs at speed 2): one :math:`T` cannot follow nodes that are inside for part of
 the slab only. The DG slabs' iterative solve is therefore GMRES with
 :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (block Gauss–Seidel
-over the Gauss points in time, one spatial factorisation per time point).
+over the Gauss points in time, one spatial solve per time point: MUMPS LU in 2D, a GAMG
+V-cycle in 3D, :func:`~dolfinx_st.discretisation.time_points.time_point_options`).
 
 The presets, all of the library's here: :func:`direct_options` (MUMPS LU or Cholesky, on
-:func:`mumps_options`), :func:`iterative_options` (GMRES or CG with
+:func:`mumps_options`), :func:`iterative_options` (GMRES with
+:class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`, whose spatial solves
+:func:`~dolfinx_st.discretisation.time_points.time_point_options` sets, or CG with
 :class:`KroneckerPreconditioner`), :func:`newton_options` (SNES), :func:`asm_options`,
 :func:`jacobi_cg_options` and :func:`gmres_asm_ilu_options`; :func:`choose_solver` resolves
 ``"auto"`` by the measured crossover (:data:`ITERATIVE_MIN_UNKNOWNS`), :func:`matrix_type_for`
@@ -136,9 +139,10 @@ r"""Unknowns per slab from which ``"auto"`` takes the iterative solver, per dime
 
 The crossover measured by ``benchmarks/slab_solvers.py`` (the table in the README's "Slab
 solvers"), for both systems: in 3D the iterative solve overtakes MUMPS between sphere3d
-k = 2 levels 1 and 2 (DG: 2 871 unknowns per slab even, 17 403 1.3x as fast; the
-projection: 3 648 slower, 20 274 twice as fast); in 2D MUMPS won at every level measured
-(up to 59 415 unknowns), so 2D stays direct."""
+k = 2 levels 1 and 2 (DG with LU at the time points, serially: 2 871 unknowns per slab even,
+17 403 1.3x as fast; with GAMG there, on 2 ranks: 2 871 2.3x slower, 17 403 1.07x as fast,
+110 904-111 036 4.8-5.1x as fast per slab; the projection: 3 648 slower, 20 274 twice as
+fast); in 2D MUMPS won at every level measured (up to 59 415 unknowns), so 2D stays direct."""
 
 
 def iterative_options(
@@ -161,6 +165,7 @@ def iterative_options(
     Returns:
         The options (``pc_type python`` with one of the two preconditioners).
     """
+    time_point_options(time_point_solver, gdim)  # validates the name, also for CG
     if rtol is None:
         rtol = 1e-11 if symmetric else 1e-12
     # the true residual decides convergence (GMRES preconditioned from the right, CG on
@@ -331,11 +336,12 @@ def solver_petsc_options(
     symmetric: bool,
     gdim: int,
     rtol: float | None = None,
+    time_point_solver: str = "auto",
 ) -> dict[str, Any]:
     """The preset of a resolved choice: :func:`direct_options` or :func:`iterative_options`."""
     if solver == "direct":
         return direct_options(symmetric, gdim)
-    return iterative_options(symmetric, rtol, gdim)
+    return iterative_options(symmetric, rtol, gdim, time_point_solver)
 
 
 def nearest_kronecker(
@@ -470,6 +476,9 @@ class SlabKSP:
             :func:`choose_solver`).
         symmetric: The matrices are symmetric positive definite (Cholesky, CG).
         gdim: Space dimension (the ordering and the crossover).
+        time_point_solver: The spatial solves of the DG preconditioner's time points,
+            :func:`~dolfinx_st.discretisation.time_points.time_point_options` (``"auto"``:
+            MUMPS LU in 2D, GAMG in 3D).
 
     Attributes:
         choice: ``solver``, or ``"petsc_options"`` where those were given.
@@ -489,9 +498,12 @@ class SlabKSP:
         solver: SolverChoice,
         symmetric: bool,
         gdim: int,
+        time_point_solver: str = "auto",
     ):
         """Put the options under ``prefix`` and create the KSP."""
         choose_solver(solver, 0, 2)  # validates the name
+        time_point_options(time_point_solver, gdim)  # validates the name
+        self.time_point_solver = time_point_solver
         self.prefix = prefix
         # petsc_options override everything; otherwise the preset of the choice, resolved
         # per slab for "auto" (the matrix type is that of the direct preset)
@@ -500,12 +512,10 @@ class SlabKSP:
         )
         self.symmetric = bool(symmetric)
         self.gdim = gdim
-        self.options: dict[str, Any] = (
-            dict(petsc_options)
-            if petsc_options
-            else solver_petsc_options(
-                "iterative" if solver == "iterative" else "direct", self.symmetric, gdim
-            )
+        preset = "iterative" if solver == "iterative" else "direct"
+        self.options: dict[str, Any] = dict(
+            petsc_options
+            or solver_petsc_options(preset, self.symmetric, gdim, None, time_point_solver)
         )
         self.used: str = "petsc_options" if petsc_options else str(solver)
         self.iterations = 0
@@ -524,6 +534,7 @@ class SlabKSP:
             choice,  # type: ignore[arg-type]
             self.symmetric,
             self.gdim,
+            time_point_solver=self.time_point_solver,
         )
         set_options(self.prefix, self.options)
         self.used = choice

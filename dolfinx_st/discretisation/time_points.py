@@ -33,8 +33,9 @@ V-cycle in 3D, where the factorisations cost most of the solve
 product :math:`S \otimes T` (one :math:`T` for all nodes) it follows a domain that sweeps
 cells within a slab: GMRES (to 1e-12) took 32–45 iterations on circle_updown's first slab
 (speed 2, 2 cells per slab) at levels 2–5, against 300–420 with :math:`S \otimes T` at
-levels 2–4; 22–29 on kite k = 3 levels 1–3 and 15–16 on sphere3d k = 2 levels 1–2
-(``benchmarks/slab_solvers.py``, the README's "Slab solvers").
+levels 2–4; 22–29 on kite k = 3 levels 1–3 and 15–16 on sphere3d k = 2 levels 1–2 with LU at
+the time points, 68–96 at sphere3d levels 2–3 with GAMG (``benchmarks/slab_solvers.py``, the
+README's "Slab solvers").
 """
 
 from __future__ import annotations
@@ -152,15 +153,16 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
     :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel`:
 
     - ``"lu"``: one MUMPS factorisation per time point, with the ordering and scaling of
-      :func:`~dolfinx_st.discretisation.solvers.direct_options`. GMRES then takes 15–45
+      :func:`~dolfinx_st.discretisation.solvers.direct_options`. GMRES then takes 13–45
       iterations per slab (circle_updown k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
     - ``"amg"``: one GAMG V-cycle per time point (SOR-preconditioned Chebyshev smoothing,
       aggregation threshold 0.02), a fixed linear operator, so plain GMRES stays valid.
       GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
       2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
       sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
-      MUMPS factorisations took 5.8–6.8 s of a 7.1–8.2 s slab solve, the AMG set-ups
-      2.0–2.3 s of 4.5–4.6 s, MUMPS on the whole slab 21–23 s
+      preconditioner's set-up (the block transform and the three MUMPS factorisations) took
+      5.8–6.8 s of a 7.1–8.2 s slab solve, with AMG 2.0–2.3 s of 4.5–4.6 s, MUMPS on the
+      whole slab 21–23 s
       (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
     - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
 
@@ -182,6 +184,7 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
             "ksp_type": "preonly",
             "pc_type": "gamg",
             "pc_gamg_threshold": 0.02,
+            "mg_levels_ksp_type": "chebyshev",
             "mg_levels_pc_type": "sor",
         }
     else:
@@ -235,7 +238,7 @@ class TimePointGaussSeidel:
         self._vecs: list[PETSc.Vec] = []
 
     def setUp(self, pc: PETSc.PC) -> None:
-        r"""Transform the blocks to the time points, factorise the :math:`\hat A^{qq}`."""
+        r"""Transform the blocks to the time points; set up the :math:`\hat A^{qq}` solvers."""
         A, _ = pc.getOperators()
         comm = A.getComm().tompi4py()
         nt = max(int(A.getBlockSize()), 1)
@@ -302,5 +305,5 @@ class TimePointGaussSeidel:
         self._ksps, self._mats, self._vecs = [], {}, []
 
     def destroy(self, pc: PETSc.PC) -> None:
-        """Free the factorisations and the spatial matrices."""
+        """Free the spatial solvers (factorisations or AMG hierarchies) and matrices."""
         self._destroy()

@@ -37,7 +37,9 @@ LEVELS = {  # (case, k) -> levels; the rates use the last three (two for circle_
     ("kite", 3): (0, 1, 2, 3),
     ("kite", 4): (1, 2, 3),  # level 3 costs ~30 s per blending
 }
-WIDTH = {"circle_updown": 0.1, "kite": 0.25}  # w_b of the smooth blending (s = 4)
+# w_b of the smooth blending (s = 4); the kite's 0.25 on purpose, not its case width 0.3: the
+# README's DG table rows were measured with it
+WIDTH = {"circle_updown": 0.1, "kite": 0.25}
 
 
 @functools.cache

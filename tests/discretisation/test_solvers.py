@@ -21,10 +21,12 @@ from dolfinx_st.app.studies import projection_study
 from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 from dolfinx_st.discretisation.solvers import (
+    SlabKSP,
     choose_solver,
     direct_options,
     iterative_options,
     nearest_kronecker,
+    remove_options,
     time_point_options,
 )
 from dolfinx_st.discretisation.time_points import owned_blocks, time_point_basis
@@ -311,7 +313,7 @@ def test_dg_tiny_cuts_in_3d_keep_the_amg_iterations_bounded(comm, offset) -> Non
 
 def test_without_the_penalty_tiny_cuts_cost_amg_iterations(comm) -> None:
     """Negative control in 3D: with gamma = 1e-10 the 1e-6 slivers take over 150 iterations on
-    the first slab (measured 272), so the bound above is the penalty's doing."""
+    a slab (measured 272 on the first), so the bound above is the penalty's doing."""
     assert max(_dg_sliver_iterations(comm, 1e-6, 1e-10, gdim=3)[0]) > 150
 
 
@@ -327,18 +329,33 @@ def test_time_point_solves_are_lu_in_2d_and_amg_in_3d() -> None:
     assert "time_point_pc_type" not in iterative_options(True, gdim=3)  # CG + Kronecker
     with pytest.raises(ValueError, match="time_point_solver must be one of"):
         time_point_options("ilu", 3)
+    with pytest.raises(ValueError, match="time_point_solver must be one of"):
+        iterative_options(True, gdim=3, time_point_solver="ilu")  # checked for CG too
+    slab_ksp = SlabKSP(MPI.COMM_SELF, "test_tp_", None, "iterative", False, 3, "lu")
+    assert slab_ksp.options["time_point_mat_mumps_icntl_7"] == 5
+    remove_options("test_tp_", slab_ksp.options)
+    slab_ksp.ksp.destroy()
 
 
 def test_amg_time_points_give_the_direct_solution_in_3d(comm) -> None:
     """sphere3d k = 2, level 1 (2 871 unknowns per slab): GMRES with GAMG at the time points
-    gives MUMPS's e_T, e_H1 and mass to 1e-8, on 1 and 2 ranks."""
+    gives MUMPS's e_T, e_H1 and mass to 1e-8, on 1 and 2 ranks, with no MUMPS fallback; over
+    30 iterations on a slab say that GAMG, not LU, ran at the time points (measured 71-88 on
+    2 ranks); ``time_point_solver="lu"`` puts LU there (at most 20, measured 15)."""
     rows = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         for solver in ("direct", "iterative"):
             info = convection_diffusion_study("sphere3d", 2, [1], comm=comm, solver=solver)
             rows[solver] = info["levels"][0]
+        lu = convection_diffusion_study(
+            "sphere3d", 2, [1], comm=comm, solver="iterative", time_point_solver="lu"
+        )
     assert rows["iterative"]["solver_used"] == ["iterative"]
-    assert rows["iterative"]["iterations"]["max"] > 1
+    assert rows["iterative"]["iterative_fallbacks"] == 0
+    assert rows["iterative"]["iterations"]["max"] > 30
+    assert lu["time_point_solver"] == "lu"
+    assert lu["levels"][0]["iterations"]["max"] <= 20  # the choice reaches the preconditioner
+    assert lu["levels"][0]["e_T"] == pytest.approx(rows["direct"]["e_T"], rel=1e-8)
     for key in ("e_T", "e_H1", "mass_T"):
         assert rows["iterative"][key] == pytest.approx(rows["direct"][key], rel=1e-8)

@@ -9,7 +9,7 @@ own meshes at level 2 (:math:`h = 0.225`), the two properties the case's width i
 for, each against the paper's :math:`w_b = 0.1` as the negative control:
 
 - assumption ``ass:blending`` (1): :math:`b = 0` on every cut cell (:math:`w_b \gtrsim h`),
-  up to :math:`b < 0.01` at level 2;
+  checked as :math:`b < 0.01` at level 2 (measured 0 with the kite's 0.3, 0.0088 with 0.25);
 - the nodal interpolant of :math:`u(\cdot, t)` in :math:`V_h^{k} \circ \Theta_h^{-1}`
   (:math:`k = q_s = 3`) is within twice its FE-blending error (measured 1.33x with 0.3, 1.61x
   with 0.25; 0.1: 4.0x).
@@ -25,11 +25,11 @@ import pytest
 
 from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.solve import case_mesh
-from dolfinx_st.geometry.blending import FEBlending, SmoothBlending
+from dolfinx_st.geometry.blending import PAPER_BLENDING_WIDTH, FEBlending, SmoothBlending
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs
 
-PAPER_WIDTH = 0.1
+PAPER_WIDTH = PAPER_BLENDING_WIDTH
 LEVEL = 2
 
 
@@ -92,8 +92,8 @@ def test_kite_width_is_the_case_default() -> None:
 def test_blending_nearly_vanishes_on_cut_cells(kite, k) -> None:
     r"""Assumption ``ass:blending`` (1), b = 0 on the cut cells, at level 2 (h = 0.225).
 
-    The kite's width: :math:`b = 0` at the nodes of the cut cells over all slabs (0.25 gave
-    up to 0.0088); the paper's 0.1 reaches b = 1 there (Θ_h = id at nodes of
+    The kite's width: :math:`b = 0` at the nodes of the cut cells of the slab from T/2 (0.25
+    gave up to 0.0088); the paper's 0.1 reaches b = 1 there (Θ_h = id at nodes of
     cut cells; at level 3 still b = 0.73, on 45 % of the cut cells).
     """
     case = load_case("kite")
