@@ -72,6 +72,9 @@ __getattr__ = moved_names(
     },
 )
 
+INITIAL_GUESSES = ("previous_end", "zero")
+"""Starts of the iterative slab solve (``initial_guess`` of :class:`SpaceTimeLinearProblem`)."""
+
 _counter = itertools.count()
 
 
@@ -111,6 +114,14 @@ class SpaceTimeLinearProblem:
             solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
             ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
             ``"amg"``.
+        initial_guess: The Krylov solve's start (the iterative solver only; a direct solve
+            ignores it): ``"zero"`` (default), or ``"previous_end"``: the values that ``u``
+            holds at the slab's end, :math:`\hat u(\cdot, 1)` (after a solve: the last
+            slab's :math:`u_h(t_{n-1}^-)`), constant in time on every active dof. The
+            tolerance is relative to :math:`\|b\|` either way, so the solution is the same
+            to it. Measured on the DG slabs (GMRES iterations, mean over the slabs, zero /
+            previous_end): sphere3d k = 2 level 1 58.8 / 54.4, kite k = 3 level 2 25.8 / 25.6,
+            circle_updown k = 2 level 3 25.1 / 27.0, hence the default.
         keep_blocks: Keep a copy of ``A``'s blocks in :attr:`layout` (``layout.data``),
             for a caller that adds them to a matrix of the same pattern.
         reuse_slab_patterns: Keep the factor matrix and the block positions while the space
@@ -145,9 +156,15 @@ class SpaceTimeLinearProblem:
         keep_blocks: bool = False,
         reuse_slab_patterns: bool = False,
         time_point_solver: str = "auto",
+        initial_guess: str = "zero",
     ):
         """Compile the forms (ffcx, once) and create the solver."""
         choose_solver(solver, 0, 2)  # validates the name
+        if initial_guess not in INITIAL_GUESSES:
+            raise ValueError(
+                f"initial_guess must be one of {INITIAL_GUESSES}, got {initial_guess!r}"
+            )
+        self.initial_guess = initial_guess
         self.space = space
         self.assembler = SlabBlockAssembler(
             space,
@@ -301,8 +318,12 @@ class SpaceTimeLinearProblem:
         A, b = self.assemble()
         with _timed(self.seconds, "solve"):
             x = A.createVecRight()
-            self._ksp.solve(A, b, x, stacklevel=2)
             nt = self.space.num_time_dofs
+            guess = self.initial_guess == "previous_end"
+            if guess:  # the Lagrange time basis: a constant has equal coefficients
+                end = self.u.values_at(1.0)[self.active_dofs]
+                x.array.reshape(-1, nt)[:] = end[:, np.newaxis]
+            self._ksp.solve(A, b, x, stacklevel=2, initial_guess=guess)
             values = self.u.coefficients.x.array.reshape(-1, nt)
             values[:] = 0.0
             values[self.active_dofs] = x.array_r.reshape(-1, nt)

@@ -237,6 +237,9 @@ class SpaceTimeConvectionDiffusion:
             solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
             ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
             ``"amg"``.
+        initial_guess: The iterative solve's start, ``"zero"`` (default) or
+            ``"previous_end"`` (:math:`u_h(t_{n-1}^-)`, constant in time; see
+            :class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`).
 
     Call :meth:`step` for each slab in order; :attr:`solution` is :math:`u_h` on the
     current slab.
@@ -259,6 +262,7 @@ class SpaceTimeConvectionDiffusion:
         petsc_options_prefix: str | None = None,
         solver: SolverChoice = "auto",
         time_point_solver: str = "auto",
+        initial_guess: str = "zero",
     ):
         """Write the forms in UFL and compile them."""
         if case.gdim != mapping.mesh.geometry.dim:
@@ -328,6 +332,7 @@ class SpaceTimeConvectionDiffusion:
             petsc_options_prefix=petsc_options_prefix,
             solver=solver,
             time_point_solver=time_point_solver,
+            initial_guess=initial_guess,
             u=uh_function,
         )
         uh = self.problem.u.value

@@ -258,7 +258,7 @@ def test_fast_moving_slab_keeps_the_iterations_bounded(comm) -> None:
 
 
 def _dg_sliver_iterations(
-    comm, offset: float, gamma: float, gdim: int = 2
+    comm, offset: float, gamma: float, gdim: int = 2, initial_guess: str = "zero"
 ) -> tuple[list[int], float]:
     """GMRES + time-point Gauss-Seidel iterations per DG slab (k = 2) behind a front that
     leaves slivers of relative width ``offset`` at t = 0 in the cells of a structured mesh
@@ -280,7 +280,9 @@ def _dg_sliver_iterations(
     )
     mesh = create_box_mesh(comm, *case.box, h, kind="structured")
     mapping = SpaceTimeMapping(mesh, 2, 2, outside_box="ignore")
-    dg = SpaceTimeConvectionDiffusion(mapping, case, 2, 2, gamma=gamma, solver="iterative")
+    dg = SpaceTimeConvectionDiffusion(
+        mapping, case, 2, 2, gamma=gamma, solver="iterative", initial_guess=initial_guess
+    )
     iterations, error = [], 0.0
     for slab in time_slabs(case.t_end, 2, 2):
         result = dg.step(slab)
@@ -298,6 +300,18 @@ def test_dg_tiny_cuts_keep_the_iterations_bounded(comm, offset) -> None:
     iterations, error = _dg_sliver_iterations(comm, offset, 0.05)
     assert max(iterations) <= 12, iterations
     assert error <= 1e-8
+
+
+def test_the_previous_end_start_keeps_the_solution(comm) -> None:
+    """initial_guess="previous_end" starts GMRES from u_h(t_{n-1}^-): the slivers' u_h = 1 + t
+    is still exact to 1e-8, in other iteration counts than from zero on the second slab (the
+    first starts from u = 0 either way); an unknown start is refused."""
+    zero, _ = _dg_sliver_iterations(comm, 1e-2, 0.05)
+    guessed, error = _dg_sliver_iterations(comm, 1e-2, 0.05, initial_guess="previous_end")
+    assert error <= 1e-8
+    assert guessed[0] == zero[0] and guessed[1:] != zero[1:], (zero, guessed)
+    with pytest.raises(ValueError, match="initial_guess must be one of"):
+        _dg_sliver_iterations(comm, 1e-2, 0.05, initial_guess="last")
 
 
 @pytest.mark.parametrize("offset", [1e-2, 1e-4, 1e-6])
