@@ -184,6 +184,10 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
             "ksp_type": "preonly",
             "pc_type": "gamg",
             "pc_gamg_threshold": 0.02,
+            # plain aggregation, no aggressive first level: sparser coarse operators, the
+            # same iterations, 15 % less per slab at sphere3d level 3 (session 12)
+            "pc_gamg_agg_nsmooths": 0,
+            "pc_gamg_aggressive_coarsening": 0,
             "mg_levels_ksp_type": "chebyshev",
             "mg_levels_pc_type": "sor",
         }

@@ -318,7 +318,7 @@ def test_the_previous_end_start_keeps_the_solution(comm) -> None:
 def test_dg_tiny_cuts_in_3d_keep_the_amg_iterations_bounded(comm, offset) -> None:
     """The same front in the unit cube (h = 1/4), where each time point is one GAMG V-cycle:
     at most 80 GMRES iterations per slab at sliver widths 1e-2, 1e-4, 1e-6 (measured 41 and
-    35 at every width serially, 61-62 and 52-53 on 2 ranks, where SOR is per rank), and
+    34 at every width serially, 59-60 and 52-53 on 2 ranks, where SOR is per rank), and
     u_h = 1 + t to 1e-8 (measured 2e-13)."""
     iterations, error = _dg_sliver_iterations(comm, offset, 0.05, gdim=3)
     assert max(iterations) <= 80, iterations
@@ -327,7 +327,7 @@ def test_dg_tiny_cuts_in_3d_keep_the_amg_iterations_bounded(comm, offset) -> Non
 
 def test_without_the_penalty_tiny_cuts_cost_amg_iterations(comm) -> None:
     """Negative control in 3D: with gamma = 1e-10 the 1e-6 slivers take over 150 iterations on
-    a slab (measured 272 on the first), so the bound above is the penalty's doing."""
+    a slab (measured 278 on the first), so the bound above is the penalty's doing."""
     assert max(_dg_sliver_iterations(comm, 1e-6, 1e-10, gdim=3)[0]) > 150
 
 
