@@ -155,8 +155,10 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
     - ``"lu"``: one MUMPS factorisation per time point, with the ordering and scaling of
       :func:`~dolfinx_st.discretisation.solvers.direct_options`. GMRES then takes 13–45
       iterations per slab (circle_updown k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
-    - ``"amg"``: one GAMG V-cycle per time point (SOR-preconditioned Chebyshev smoothing,
-      aggregation threshold 0.02), a fixed linear operator, so plain GMRES stays valid.
+    - ``"amg"``: one GAMG V-cycle per time point (plain aggregation, threshold 0.02,
+      SOR-preconditioned Chebyshev smoothing), a fixed linear operator, so plain GMRES
+      stays valid. Good for :math:`k_s = 2`; at :math:`k_s = 3` it takes 600–730
+      iterations per slab (sphere3d levels 1 and 3), against 19 with ``"lu"``.
       GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
       2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
       sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
