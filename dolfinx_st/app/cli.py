@@ -160,8 +160,8 @@ def _parser() -> argparse.ArgumentParser:
         "--time-point-solver",
         choices=["auto", "lu", "amg"],
         default="auto",
-        help="the iterative solver's spatial solves at the time points: auto (MUMPS LU in 2D, "
-        "one GAMG V-cycle in 3D), lu, amg",
+        help="the iterative solver's spatial solves at the time points: auto (one GAMG V-cycle "
+        "in 3D at k <= 2, MUMPS LU otherwise), lu, amg",
     )
     dg.add_argument(
         "--iterative",

@@ -161,8 +161,8 @@ def convection_diffusion_study(
             (``iterations``: min, mean, max over the slabs).
         time_point_solver: The spatial solves at the time points of the iterative DG
             solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
-            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
-            ``"amg"``.
+            ``"auto"`` (default: one GAMG V-cycle in 3D at :math:`k_s \le 2`, MUMPS LU
+            otherwise), ``"lu"`` or ``"amg"``.
         json_path: Write the study (all finished levels) to this JSON file after each level.
         progress: A progress bar over the slabs (rank 0, terminals only).
         mesh_factory: ``mesh_factory(comm, level)`` instead of :func:`case_mesh`.
@@ -189,6 +189,7 @@ def convection_diffusion_study(
         ...]}``, each row with ``e_T``, ``e_max``, ``e_H1``, ``eoc_T``, ``eoc_max``,
         ``eoc_H1``, ``mass_0``, ``mass_T``, ``mass_drift``, ``ndofs``,
         ``slab_end_mismatch``, ``transfer_failures``, ``solver_used``, ``iterations``,
+        ``time_point_solver`` (``"lu"`` / ``"amg"``, what an iterative slab used),
         ``peak_rss_mb`` (the largest peak resident memory of a rank so far, MB),
         ``seconds`` and ``wall``; a level
         whose geometry is under-resolved is a failure record ``{"level", "h", "failed"}``
@@ -385,6 +386,7 @@ def _dg_level(
         "clamped_nodes": int(clamped),
         "solver_used": sorted(used),
         "iterative_fallbacks": int(solver.problem.iterative_fallbacks),
+        "time_point_solver": solver.problem.time_point_solver,
         "iterations": iteration_summary(iterations),
         "peak_rss_mb": peak_memory_mb(comm),
         "ranks": comm.size,

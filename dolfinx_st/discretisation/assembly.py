@@ -112,8 +112,8 @@ class SpaceTimeLinearProblem:
         symmetric: ``a`` is symmetric positive definite (Cholesky, CG, SBAIJ blocks).
         time_point_solver: The spatial solves at the time points of the iterative DG
             solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
-            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
-            ``"amg"``.
+            ``"auto"`` (default: one GAMG V-cycle in 3D at :math:`k_s \le 2`, MUMPS LU
+            otherwise), ``"lu"`` or ``"amg"``.
         initial_guess: The Krylov solve's start (the iterative solver only; a direct solve
             ignores it): ``"zero"`` (default), or ``"previous_end"``: the values that ``u``
             holds at the slab's end, :math:`\hat u(\cdot, 1)` (after a solve: the last
@@ -187,6 +187,7 @@ class SpaceTimeLinearProblem:
             symmetric,
             space.mesh.geometry.dim,
             time_point_solver=time_point_solver,
+            space_degree=space.degree,
         )
         self.matrix_type = matrix_type_for(matrix_type, self._ksp.options)
         self.A: PETSc.Mat | None = None
@@ -226,6 +227,11 @@ class SpaceTimeLinearProblem:
     def solver_used(self) -> str:
         """The solver of the last slab: ``"direct"``, ``"iterative"`` or ``"petsc_options"``."""
         return self._ksp.used
+
+    @property
+    def time_point_solver(self) -> str:
+        """The iterative DG solve's spatial solves at the time points, ``"lu"`` or ``"amg"``."""
+        return self._ksp.time_point_solver
 
     @property
     def iterations(self) -> int:

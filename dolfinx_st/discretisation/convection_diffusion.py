@@ -235,8 +235,8 @@ class SpaceTimeConvectionDiffusion:
             :func:`~dolfinx_st.discretisation.solvers.choose_solver`).
         time_point_solver: The spatial solves at the time points of the iterative DG
             solve (:func:`~dolfinx_st.discretisation.time_points.time_point_options`):
-            ``"auto"`` (default: MUMPS LU in 2D, one GAMG V-cycle in 3D), ``"lu"`` or
-            ``"amg"``.
+            ``"auto"`` (default: one GAMG V-cycle in 3D at :math:`k_s \le 2`, MUMPS LU
+            otherwise), ``"lu"`` or ``"amg"``.
         initial_guess: The iterative solve's start, ``"zero"`` (default) or
             ``"previous_end"`` (:math:`u_h(t_{n-1}^-)`, constant in time; see
             :class:`~dolfinx_st.discretisation.assembly.SpaceTimeLinearProblem`).

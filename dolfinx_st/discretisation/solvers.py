@@ -22,8 +22,9 @@ moves slowly and 300–420 where it crosses more than a cell per slab (circle_up
 and last slabs at speed 2): one :math:`T` cannot follow nodes that are inside for part of
 the slab only. The DG slabs' iterative solve is therefore GMRES with
 :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` (block Gauss–Seidel
-over the Gauss points in time, one spatial solve per time point: MUMPS LU in 2D, a GAMG
-V-cycle in 3D, :func:`~dolfinx_st.discretisation.time_points.time_point_options`).
+over the Gauss points in time, one spatial solve per time point: a GAMG V-cycle in 3D at
+:math:`k_s \le 2`, MUMPS LU otherwise;
+:func:`~dolfinx_st.discretisation.time_points.time_point_options`).
 
 The presets, all of the library's here: :func:`direct_options` (MUMPS LU or Cholesky, on
 :func:`mumps_options`), :func:`iterative_options` (GMRES with
@@ -47,7 +48,11 @@ from petsc4py import PETSc
 import numpy as np
 
 from dolfinx_st.discretisation.kronecker import KroneckerPreconditioner, nearest_kronecker
-from dolfinx_st.discretisation.time_points import TIME_POINT_SOLVERS, time_point_options
+from dolfinx_st.discretisation.time_points import (
+    TIME_POINT_SOLVERS,
+    resolve_time_point_solver,
+    time_point_options,
+)
 
 __all__ = [
     "ITERATIVE_MIN_UNKNOWNS",
@@ -156,7 +161,9 @@ def iterative_options(
             ``benchmarks/slab_solvers.py``; 1e-11 left circle_updown level 5 1.3e-8 off).
         gdim: Space dimension: picks the spatial solves of the time points.
         time_point_solver: Those solves (GMRES only), see :func:`time_point_options`:
-            ``"auto"`` (MUMPS LU in 2D, GAMG in 3D), ``"lu"`` or ``"amg"``.
+            ``"auto"`` (MUMPS LU in 2D, GAMG in 3D: :math:`k_s` is not known here, so
+            taken as at most 2; :class:`SlabKSP` resolves it by :math:`k_s`), ``"lu"`` or
+            ``"amg"``.
 
     Returns:
         The options (``pc_type python`` with one of the two preconditioners).
@@ -353,7 +360,8 @@ class SlabKSP:
         gdim: Space dimension (the ordering and the crossover).
         time_point_solver: The spatial solves of the DG preconditioner's time points,
             :func:`~dolfinx_st.discretisation.time_points.time_point_options` (``"auto"``:
-            MUMPS LU in 2D, GAMG in 3D).
+            GAMG in 3D at :math:`k_s \le 2`, MUMPS LU otherwise).
+        space_degree: :math:`k_s` (resolves ``"auto"``; None: taken as at most 2).
 
     Attributes:
         choice: ``solver``, or ``"petsc_options"`` where those were given.
@@ -363,6 +371,7 @@ class SlabKSP:
         iterations: Krylov iterations of the last slab.
         iterative_fallbacks: Slabs whose iterative solve failed and that MUMPS solved.
         ksp: The PETSc KSP (reset for each slab, its options kept).
+        time_point_solver: ``"lu"`` or ``"amg"``, ``"auto"`` resolved.
     """
 
     def __init__(
@@ -374,11 +383,11 @@ class SlabKSP:
         symmetric: bool,
         gdim: int,
         time_point_solver: str = "auto",
+        space_degree: int | None = None,
     ):
         """Put the options under ``prefix`` and create the KSP."""
         choose_solver(solver, 0, 2)  # validates the name
-        time_point_options(time_point_solver, gdim)  # validates the name
-        self.time_point_solver = time_point_solver
+        self.time_point_solver = resolve_time_point_solver(time_point_solver, gdim, space_degree)
         self.prefix = prefix
         # petsc_options override everything; otherwise the preset of the choice, resolved
         # per slab for "auto" (the matrix type is that of the direct preset)
@@ -390,7 +399,7 @@ class SlabKSP:
         preset = "iterative" if solver == "iterative" else "direct"
         self.options: dict[str, Any] = dict(
             petsc_options
-            or solver_petsc_options(preset, self.symmetric, gdim, None, time_point_solver)
+            or solver_petsc_options(preset, self.symmetric, gdim, None, self.time_point_solver)
         )
         self.used: str = "petsc_options" if petsc_options else str(solver)
         self.iterations = 0

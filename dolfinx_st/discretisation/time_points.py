@@ -54,6 +54,7 @@ __all__ = [
     "TIME_POINT_SOLVERS",
     "TimePointGaussSeidel",
     "owned_blocks",
+    "resolve_time_point_solver",
     "time_point_basis",
     "time_point_options",
 ]
@@ -142,11 +143,31 @@ def time_point_basis(nt: int) -> npt.NDArray[np.float64]:
 
 
 TIME_POINT_SOLVERS = ("auto", "lu", "amg")
-"""How :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` solves its spatial
-blocks: ``"lu"`` (MUMPS), ``"amg"`` (one GAMG V-cycle) or ``"auto"`` (LU in 2D, AMG in 3D)."""
+r"""How :class:`~dolfinx_st.discretisation.time_points.TimePointGaussSeidel` solves its spatial
+blocks: ``"lu"`` (MUMPS), ``"amg"`` (one GAMG V-cycle) or ``"auto"`` (AMG in 3D at
+:math:`k_s \le 2`, LU otherwise: :func:`resolve_time_point_solver`)."""
 
 
-def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
+def resolve_time_point_solver(solver: str, gdim: int, space_degree: int | None = None) -> str:
+    r"""``"lu"`` or ``"amg"`` for a :data:`TIME_POINT_SOLVERS` key (``"auto"`` resolved).
+
+    ``"auto"`` is ``"amg"`` in 3D at :math:`k_s \le 2` (or where ``space_degree`` is None) and
+    ``"lu"`` otherwise: in 2D MUMPS factorises fast, and at :math:`k_s = 3` one GAMG V-cycle
+    per time point costs GMRES 527 iterations on a captured sphere3d level-2 slab (71 912
+    unknowns, 2 ranks: 60.0 s, 986 MiB per rank) against 22 with LU (14.2 s, 1 080 MiB;
+    MUMPS on the whole slab 26.9 s, 2 214 MiB).
+
+    Raises:
+        ValueError: ``solver`` is not a key of :data:`TIME_POINT_SOLVERS`.
+    """
+    if solver not in TIME_POINT_SOLVERS:
+        raise ValueError(f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}")
+    if solver != "auto":
+        return solver
+    return "amg" if gdim == 3 and (space_degree is None or space_degree <= 2) else "lu"
+
+
+def time_point_options(solver: str, gdim: int, space_degree: int | None = None) -> dict[str, Any]:
     r"""The spatial solves :math:`\hat A^{qq}` of the DG slabs' time-point Gauss–Seidel.
 
     Options under the prefix ``time_point_`` of
@@ -166,19 +187,18 @@ def time_point_options(solver: str, gdim: int) -> dict[str, Any]:
       5.8–6.8 s of a 7.1–8.2 s slab solve, with AMG 2.0–2.3 s of 4.5–4.6 s, MUMPS on the
       whole slab 21–23 s
       (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
-    - ``"auto"``: ``"lu"`` in 2D, ``"amg"`` in 3D.
+    - ``"auto"``: ``"amg"`` in 3D at :math:`k_s \le 2`, ``"lu"`` otherwise
+      (:func:`resolve_time_point_solver`).
 
     Args:
         solver: A key of :data:`TIME_POINT_SOLVERS`.
         gdim: Space dimension (2 or 3).
+        space_degree: :math:`k_s` of the slab space (None: taken as at most 2).
 
     Returns:
         The options, keys with the prefix ``time_point_``.
     """
-    if solver not in TIME_POINT_SOLVERS:
-        raise ValueError(f"time_point_solver must be one of {TIME_POINT_SOLVERS}, got {solver!r}")
-    if solver == "auto":
-        solver = "lu" if gdim == 2 else "amg"
+    solver = resolve_time_point_solver(solver, gdim, space_degree)
     from dolfinx_st.discretisation.solvers import direct_options  # solvers imports this module
 
     if solver == "amg":

@@ -29,7 +29,11 @@ from dolfinx_st.discretisation.solvers import (
     remove_options,
     time_point_options,
 )
-from dolfinx_st.discretisation.time_points import owned_blocks, time_point_basis
+from dolfinx_st.discretisation.time_points import (
+    owned_blocks,
+    resolve_time_point_solver,
+    time_point_basis,
+)
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
 from dolfinx_st.geometry.slab import time_slabs
 
@@ -331,6 +335,22 @@ def test_without_the_penalty_tiny_cuts_cost_amg_iterations(comm) -> None:
     assert max(_dg_sliver_iterations(comm, 1e-6, 1e-10, gdim=3)[0]) > 150
 
 
+def test_auto_time_points_are_lu_from_k_s_3_in_3d() -> None:
+    """ "auto" is AMG in 3D only at k_s <= 2 (at k_s = 3 GAMG cost 527 GMRES iterations on a
+    captured sphere3d slab, LU 22): SlabKSP resolves it by the space degree."""
+    assert resolve_time_point_solver("auto", 3, 2) == "amg"
+    assert resolve_time_point_solver("auto", 3, None) == "amg"
+    assert resolve_time_point_solver("auto", 3, 3) == "lu"
+    assert resolve_time_point_solver("auto", 2, 1) == "lu"
+    assert resolve_time_point_solver("amg", 3, 4) == "amg"  # an explicit choice stays
+    ksp = SlabKSP(MPI.COMM_SELF, "resolve_test_", None, "iterative", False, 3, space_degree=3)
+    assert ksp.time_point_solver == "lu"
+    assert ksp.options.get("time_point_pc_type") != "gamg"  # LU: the MUMPS keys only
+    ksp.destroy()
+    with pytest.raises(ValueError, match="time_point_solver must be one of"):
+        resolve_time_point_solver("ilu", 3, 2)
+
+
 def test_time_point_solves_are_lu_in_2d_and_amg_in_3d() -> None:
     """``time_point_options``: MUMPS (the direct preset's ordering) in 2D, GAMG in 3D, either
     on request, and a clear error for another name."""
@@ -369,6 +389,8 @@ def test_amg_time_points_give_the_direct_solution_in_3d(comm) -> None:
     assert rows["iterative"]["iterative_fallbacks"] == 0
     assert rows["iterative"]["iterations"]["max"] > 30
     assert lu["time_point_solver"] == "lu"
+    assert lu["levels"][0]["time_point_solver"] == "lu"
+    assert rows["iterative"]["time_point_solver"] == "amg"  # "auto" at k_s = 2 in 3D
     assert lu["levels"][0]["iterations"]["max"] <= 20  # the choice reaches the preconditioner
     assert lu["levels"][0]["e_T"] == pytest.approx(rows["direct"]["e_T"], rel=1e-8)
     for key in ("e_T", "e_H1", "mass_T"):
