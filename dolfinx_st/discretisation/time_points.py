@@ -178,14 +178,14 @@ def time_point_options(solver: str, gdim: int, space_degree: int | None = None) 
       iterations per slab (circle_updown k = 2 levels 2–5, sphere3d k = 2 levels 1–3).
     - ``"amg"``: one GAMG V-cycle per time point (plain aggregation, threshold 0.02,
       SOR-preconditioned Chebyshev smoothing), a fixed linear operator, so plain GMRES
-      stays valid. Good for :math:`k_s = 2`; at :math:`k_s = 3` it takes 600–730
-      iterations per slab (sphere3d levels 1 and 3), against 19 with ``"lu"``.
-      GMRES takes more iterations (68–96 over the slabs of sphere3d k = 2 levels 2 and 3 on
-      2 ranks, 237–364 at circle_updown level 5), but in 3D the set-up is what costs: at
-      sphere3d k = 2 level 3 (37 000 spatial unknowns per time point, 2 ranks) the three
-      preconditioner's set-up (the block transform and the three MUMPS factorisations) took
-      5.8–6.8 s of a 7.1–8.2 s slab solve, with AMG 2.0–2.3 s of 4.5–4.6 s, MUMPS on the
-      whole slab 21–23 s
+      stays valid. Good for :math:`k_s = 2`; at :math:`k_s = 3` GMRES takes 527–728
+      iterations per slab (sphere3d levels 1–3), against 19–22 with ``"lu"``. At
+      :math:`k_s = 2` GMRES takes more iterations than with LU (68–96 over the slabs of
+      sphere3d k = 2 levels 2 and 3 on 2 ranks, 237–364 at circle_updown level 5), but in
+      3D the set-up is what costs. At sphere3d k = 2 level 3 (37 000 spatial unknowns per
+      time point, 2 ranks) the LU preconditioner's set-up (the block transform and the
+      three MUMPS factorisations) took 5.8–6.8 s of a 7.1–8.2 s slab solve; AMG took
+      2.0–2.3 s of 4.5–4.6 s, and MUMPS on the whole slab 21–23 s
       (``benchmarks/time_point_solvers.py``). In 2D MUMPS factorises fast and LU stays.
     - ``"auto"``: ``"amg"`` in 3D at :math:`k_s \le 2`, ``"lu"`` otherwise
       (:func:`resolve_time_point_solver`).
@@ -207,7 +207,7 @@ def time_point_options(solver: str, gdim: int, space_degree: int | None = None) 
             "pc_type": "gamg",
             "pc_gamg_threshold": 0.02,
             # plain aggregation, no aggressive first level: sparser coarse operators, the
-            # same iterations, 15 % less per slab at sphere3d level 3 (session 12)
+            # same iterations, 10-15 % less per slab at sphere3d level 3 (session 12)
             "pc_gamg_agg_nsmooths": 0,
             "pc_gamg_aggressive_coarsening": 0,
             "mg_levels_ksp_type": "chebyshev",
