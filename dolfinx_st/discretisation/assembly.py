@@ -75,6 +75,13 @@ __getattr__ = moved_names(
 INITIAL_GUESSES = ("previous_end", "zero")
 """Starts of the iterative slab solve (``initial_guess`` of :class:`SpaceTimeLinearProblem`)."""
 
+
+def check_initial_guess(initial_guess: str) -> None:
+    """Raise ValueError unless ``initial_guess`` is one of :data:`INITIAL_GUESSES`."""
+    if initial_guess not in INITIAL_GUESSES:
+        raise ValueError(f"initial_guess must be one of {INITIAL_GUESSES}, got {initial_guess!r}")
+
+
 _counter = itertools.count()
 
 
@@ -160,10 +167,7 @@ class SpaceTimeLinearProblem:
     ):
         """Compile the forms (ffcx, once) and create the solver."""
         choose_solver(solver, 0, 2)  # validates the name
-        if initial_guess not in INITIAL_GUESSES:
-            raise ValueError(
-                f"initial_guess must be one of {INITIAL_GUESSES}, got {initial_guess!r}"
-            )
+        check_initial_guess(initial_guess)
         self.initial_guess = initial_guess
         self.space = space
         self.assembler = SlabBlockAssembler(

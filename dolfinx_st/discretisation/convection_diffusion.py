@@ -55,7 +55,7 @@ import numpy.typing as npt
 import ufl
 from ufl.algorithms.apply_derivatives import apply_derivatives
 
-from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem
+from dolfinx_st.discretisation.assembly import SpaceTimeLinearProblem, check_initial_guess
 from dolfinx_st.discretisation.ghost_penalty import PatchGhostPenalty
 from dolfinx_st.discretisation.solvers import SolverChoice, gmres_asm_ilu_options
 from dolfinx_st.geometry.mapping import SpaceTimeMapping
@@ -265,6 +265,7 @@ class SpaceTimeConvectionDiffusion:
         initial_guess: str = "zero",
     ):
         """Write the forms in UFL and compile them."""
+        check_initial_guess(initial_guess)  # before anything collective is built
         if case.gdim != mapping.mesh.geometry.dim:
             raise ValueError(f"case {case.name!r} is {case.gdim}D, the mesh is not")
         self.mapping = mapping

@@ -18,6 +18,7 @@ from dolfinx_st.app.cases import Case, load_case
 from dolfinx_st.app.meshes import create_box_mesh
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.app.studies import projection_study
+from dolfinx_st.discretisation.assembly import check_initial_guess
 from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDiffusion
 from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
 from dolfinx_st.discretisation.solvers import (
@@ -315,7 +316,7 @@ def test_the_previous_end_start_keeps_the_solution(comm) -> None:
     assert error <= 1e-8
     assert guessed[0] == zero[0] and guessed[1:] != zero[1:], (zero, guessed)
     with pytest.raises(ValueError, match="initial_guess must be one of"):
-        _dg_sliver_iterations(comm, 1e-2, 0.05, initial_guess="last")
+        check_initial_guess("last")
 
 
 @pytest.mark.parametrize("offset", [1e-2, 1e-4, 1e-6])
