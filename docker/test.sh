@@ -39,18 +39,22 @@ timed() {  # timed NAME LOG CMD...: run, keep the log, print the pytest summary 
 
 timed "fast tier, serial" "$OUT/fast-serial.log" \
     "${RUN[@]}" "$IMAGE" timeout 2400 python -m pytest -q -m "not slow"
-# the 2-rank tier in three processes: in one process, this image's stack (Python 3.13) ended
+# the 2-rank tier in four processes: in one process, this image's stack (Python 3.13) ended
 # silently (a segmentation fault) after some 500-700 tests, each time at the same place
 # for the same tree, after every test before it had passed (tests/integration/
 # test_measures.py in session 11; with app and discretisation in one process, at 250 of
-# their 258 tests in session 12). Each part passes on its own, and the whole tier passes
+# their 258 tests, then with discretisation alone at 177 of its 187, in session 12; its
+# test_solvers.py passes on its own). Each part passes on its own, and the whole tier passes
 # natively (Python 3.12) in one process. The counts add up to the native ones.
 timed "fast tier, 2 ranks (app)" "$OUT/fast-mpi2-a.log" \
     "${RUN[@]}" "$IMAGE" timeout 2400 mpiexec -n 2 python -m mpi4py -m pytest -q -m "not slow" \
     tests/app
-timed "fast tier, 2 ranks (discretisation)" "$OUT/fast-mpi2-b.log" \
+timed "fast tier, 2 ranks (discretisation, less test_solvers.py)" "$OUT/fast-mpi2-b.log" \
     "${RUN[@]}" "$IMAGE" timeout 2400 mpiexec -n 2 python -m mpi4py -m pytest -q -m "not slow" \
-    tests/discretisation
+    tests/discretisation --ignore=tests/discretisation/test_solvers.py
+timed "fast tier, 2 ranks (test_solvers.py)" "$OUT/fast-mpi2-s.log" \
+    "${RUN[@]}" "$IMAGE" timeout 2400 mpiexec -n 2 python -m mpi4py -m pytest -q -m "not slow" \
+    tests/discretisation/test_solvers.py
 timed "fast tier, 2 ranks (the rest of tests/)" "$OUT/fast-mpi2-c.log" \
     "${RUN[@]}" "$IMAGE" timeout 2400 mpiexec -n 2 python -m mpi4py -m pytest -q -m "not slow" \
     tests --ignore=tests/app --ignore=tests/discretisation
