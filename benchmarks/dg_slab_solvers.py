@@ -26,12 +26,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from _ksp_timing import timed_solve  # noqa: E402
 from dg_circle_updown import MESH_DIR, load_mesh  # noqa: E402
 
 # variants of the solver's default options (MUMPS LU, QAMD in 2D, no scaling): ICNTL(7)
@@ -111,23 +111,10 @@ def time_solvers(systems, solvers: dict[str, dict], repeat: int) -> dict[str, di
                     opts[prefix + key] = value
             seconds = 0.0
             for A, b in converted.get(name, systems):
-                comm.Barrier()
-                tic = time.perf_counter()
-                ksp = PETSc.KSP().create(comm)
-                ksp.setOptionsPrefix(prefix)
-                ksp.setFromOptions()
-                ksp.setOperators(A)
-                x = A.createVecRight()
-                ksp.solve(b, x)
-                comm.Barrier()
-                seconds += time.perf_counter() - tic
-                r = b.duplicate()
-                A.mult(x, r)
-                r.axpy(-1.0, b)
-                residual[name] = max(residual[name], r.norm() / b.norm())
-                for obj in (ksp, x, r):
-                    obj.destroy()
-            best[name] = min(best[name], comm.allreduce(seconds, op=MPI.MAX))
+                row = timed_solve(A, b, prefix, comm)
+                seconds += row["solve_s"]
+                residual[name] = max(residual[name], row["residual"])
+            best[name] = min(best[name], seconds)
     return {name: {"seconds": best[name], "residual": residual[name]} for name in solvers}
 
 

@@ -21,10 +21,13 @@ import os
 import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _ksp_timing import timed_solve  # noqa: E402
+
 SOLVERS = ("direct", "lu", "amg")
 
 
@@ -95,35 +98,8 @@ def solve(args: argparse.Namespace) -> None:
         b = PETSc.Vec().create(comm)
         b.load(viewer)
         viewer.destroy()
-        comm.Barrier()
-        tic = time.perf_counter()
-        ksp = PETSc.KSP().create(comm)
-        ksp.setOptionsPrefix(prefix)
-        ksp.setFromOptions()
-        ksp.setOperators(A)
-        ksp.setUp()
-        comm.Barrier()
-        setup = time.perf_counter() - tic
-        x = A.createVecRight()
-        ksp.solve(b, x)
-        comm.Barrier()
-        total = time.perf_counter() - tic
-        r = b.duplicate()
-        A.mult(x, r)
-        r.axpy(-1.0, b)
-        residual = r.norm() / b.norm()
-        rows.append(
-            {
-                "slab": n,
-                "unknowns": A.getSize()[0],
-                "iterations": ksp.getIterationNumber(),
-                "setup_s": comm.allreduce(setup, op=MPI.MAX),
-                "solve_s": comm.allreduce(total, op=MPI.MAX),
-                "residual": residual,
-                "reason": ksp.getConvergedReason(),
-            }
-        )
-        for obj in (ksp, A, b, x, r):
+        rows.append({"slab": n, "unknowns": A.getSize()[0], **timed_solve(A, b, prefix, comm)})
+        for obj in (A, b):
             obj.destroy()
     peak = comm.allreduce(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, op=MPI.MAX)
     if comm.rank == 0:

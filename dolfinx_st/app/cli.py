@@ -39,6 +39,7 @@ from dolfinx_st.app.report import (
     write_json,
 )
 from dolfinx_st.app.studies import geometry_study, projection_study
+from dolfinx_st.discretisation.time_points import TIME_POINT_SOLVERS
 from dolfinx_st.geometry.blending import PAPER_BLENDING_WIDTH
 
 # format_geometry_table, format_projection_table and plot_projection live in
@@ -149,20 +150,21 @@ def _parser() -> argparse.ArgumentParser:
         help="phi_h by nodal interpolation (the paper's) or averaged element-wise L2 "
         "projection (NGSolve's Set, as ngsxfem's demo)",
     )
-    dg.add_argument(
-        "--solver",
-        choices=["auto", "direct", "iterative"],
-        default="auto",
-        help="slab solver: auto (by the measured crossover: direct in 2D), direct (MUMPS LU), "
-        "iterative (GMRES with the time-point block Gauss-Seidel preconditioner)",
-    )
-    dg.add_argument(
-        "--time-point-solver",
-        choices=["auto", "lu", "amg"],
-        default="auto",
-        help="the iterative solver's spatial solves at the time points: auto (one GAMG V-cycle "
-        "in 3D at k <= 2, MUMPS LU otherwise), lu, amg",
-    )
+    for flag, choices, text in (
+        (
+            "--solver",
+            ("auto", "direct", "iterative"),
+            "slab solver: auto (by the measured crossover: direct in 2D), direct (MUMPS LU), "
+            "iterative (GMRES with the time-point block Gauss-Seidel preconditioner)",
+        ),
+        (
+            "--time-point-solver",
+            TIME_POINT_SOLVERS,
+            "the iterative solver's spatial solves at the time points: auto (one GAMG V-cycle "
+            "in 3D at k <= 2, MUMPS LU otherwise), lu, amg",
+        ),
+    ):
+        dg.add_argument(flag, choices=list(choices), default="auto", help=text)
     dg.add_argument(
         "--iterative",
         action="store_true",

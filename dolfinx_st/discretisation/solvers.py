@@ -168,7 +168,7 @@ def iterative_options(
     Returns:
         The options (``pc_type python`` with one of the two preconditioners).
     """
-    time_point_options(time_point_solver, gdim)  # validates the name, also for CG
+    resolve_time_point_solver(time_point_solver, gdim)  # validates the name, also for CG
     if rtol is None:
         rtol = 1e-11 if symmetric else 1e-12
     # the true residual decides convergence (GMRES preconditioned from the right, CG on

@@ -63,15 +63,21 @@ def test_choose_solver_follows_the_crossover() -> None:
     assert iterative_options(True)["ksp_type"] == "cg"
 
 
-def test_iterative_dg_gives_the_direct_solution(comm) -> None:
-    """DG kite k = 2, level 1: e_T, e_H1 and the mass of GMRES + Kronecker equal MUMPS's to
-    1e-8 relative (tolerance 1e-10 on the residual), on 1 and 2 ranks."""
+def _direct_and_iterative_levels(case: str, comm) -> dict[str, dict]:
+    """The level-1 rows of the DG study of ``case`` at k = 2, by solver (direct, iterative)."""
     rows = {}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         for solver in ("direct", "iterative"):
-            info = convection_diffusion_study("kite", 2, [1], comm=comm, solver=solver)
+            info = convection_diffusion_study(case, 2, [1], comm=comm, solver=solver)
             rows[solver] = info["levels"][0]
+    return rows
+
+
+def test_iterative_dg_gives_the_direct_solution(comm) -> None:
+    """DG kite k = 2, level 1: e_T, e_H1 and the mass of GMRES + Kronecker equal MUMPS's to
+    1e-8 relative (tolerance 1e-10 on the residual), on 1 and 2 ranks."""
+    rows = _direct_and_iterative_levels("kite", comm)
     assert rows["direct"]["solver_used"] == ["direct"]
     assert rows["iterative"]["solver_used"] == ["iterative"]
     assert rows["iterative"]["iterations"]["max"] > 1
@@ -377,12 +383,9 @@ def test_amg_time_points_give_the_direct_solution_in_3d(comm) -> None:
     gives MUMPS's e_T, e_H1 and mass to 1e-8, on 1 and 2 ranks, with no MUMPS fallback; over
     30 iterations on a slab say that GAMG, not LU, ran at the time points (measured 71-88 on
     2 ranks); ``time_point_solver="lu"`` puts LU there (at most 20, measured 15)."""
-    rows = {}
+    rows = _direct_and_iterative_levels("sphere3d", comm)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        for solver in ("direct", "iterative"):
-            info = convection_diffusion_study("sphere3d", 2, [1], comm=comm, solver=solver)
-            rows[solver] = info["levels"][0]
         lu = convection_diffusion_study(
             "sphere3d", 2, [1], comm=comm, solver="iterative", time_point_solver="lu"
         )
