@@ -150,7 +150,7 @@ def test_integrate_spacetime_scalar_time_fallback(comm) -> None:
     )
 
 
-def _mapped_measures(comm, dim: int) -> np.ndarray:
+def _mapped_measures(comm, dim: int, slab_measures) -> np.ndarray:
     # The circle above keeps its leftmost point on the mesh vertex (-0.5, 0): phi_h there is
     # rounding noise (0 or 1e-16, depending on the partition's dof coordinates), so the cut
     # cells and D_i differ between partitions by O(1e-6). Shift it off the vertices.
@@ -164,21 +164,13 @@ def _mapped_measures(comm, dim: int) -> np.ndarray:
     else:
         mesh = create_box_mesh(comm, [-0.75] * 3, [0.75] * 3, 0.25, kind="structured")
     mapping = SpaceTimeMapping(mesh, 2, 2).update(phi, TimeSlab(0.0, 0.2, 2))
-    return np.array(
-        [
-            spacetime_volume(mapping),
-            integrate_spacetime(mapping, lambda x, t: x[0] * t + x[1] ** 2),
-            domain_measure_at(mapping, 0.3),
-            interface_measure_at(mapping, 0.7),
-            spacetime_interface_measure(mapping),
-        ]
-    )
+    return slab_measures(mapping)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_mapped_measures_mpi_equals_serial(comm, dim: int) -> None:
-    parallel = _mapped_measures(comm, dim)
-    serial = _mapped_measures(MPI.COMM_SELF, dim)
+def test_mapped_measures_mpi_equals_serial(comm, dim: int, slab_measures) -> None:
+    parallel = _mapped_measures(comm, dim, slab_measures)
+    serial = _mapped_measures(MPI.COMM_SELF, dim, slab_measures)
     assert np.allclose(parallel, serial, rtol=1e-12, atol=0)
 
 

@@ -28,13 +28,6 @@ from dolfinx_st.geometry.reference_geometry import classify_cells
 from dolfinx_st.geometry.slab import TimeSlab
 from dolfinx_st.geometry.space import BackgroundSpace
 from dolfinx_st.integration.mapped_rules import map_interface_rule, map_rule
-from dolfinx_st.integration.measures import (
-    domain_measure_at,
-    integrate_spacetime,
-    interface_measure_at,
-    spacetime_interface_measure,
-    spacetime_volume,
-)
 from dolfinx_st.integration.rules import (
     cut_cell_rule,
     full_cell_rule,
@@ -491,25 +484,17 @@ def test_nanson_for_affine_deformation() -> None:
 
 
 # ------------------------------------------------------------------------ MPI = serial
-def _identity_measures(comm, dim: int) -> np.ndarray:
+def _identity_measures(comm, dim: int, slab_measures) -> np.ndarray:
     h = 0.25 if dim == 2 else 0.5
     mesh = create_box_mesh(comm, np.zeros(dim), np.ones(dim), h, kind="structured")
     mapping = IdentityMapping(mesh, 2, 2)
     mapping.update(_curved(dim), TimeSlab(0.1, 0.5, 2))
-    return np.array(
-        [
-            spacetime_volume(mapping),
-            integrate_spacetime(mapping, lambda x, t: x[0] * t + x[1] ** 2),
-            domain_measure_at(mapping, 0.3),
-            interface_measure_at(mapping, 0.7),
-            spacetime_interface_measure(mapping),
-        ]
-    )
+    return slab_measures(mapping)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
-def test_identity_measures_mpi_equals_serial(comm, dim: int) -> None:
-    parallel = _identity_measures(comm, dim)
-    serial = _identity_measures(MPI.COMM_SELF, dim)
+def test_identity_measures_mpi_equals_serial(comm, dim: int, slab_measures) -> None:
+    parallel = _identity_measures(comm, dim, slab_measures)
+    serial = _identity_measures(MPI.COMM_SELF, dim, slab_measures)
     assert np.all(parallel > 0)
     assert np.allclose(parallel, serial, rtol=1e-13, atol=0)
