@@ -358,6 +358,27 @@ def test_auto_time_points_are_lu_from_k_s_3_in_3d() -> None:
         resolve_time_point_solver("ilu", 3, 2)
 
 
+@pytest.mark.slow
+def test_k_s_3_in_3d_iterates_with_lu_at_the_time_points(comm) -> None:
+    """sphere3d k = 3, level 1 (11 768 unknowns per slab): the default solver is GMRES with
+    MUMPS LU at the time points ("auto" at k_s = 3), it gives MUMPS's e_T, e_H1 and mass
+    to 1e-8, with no fallback, in at most 25 iterations per slab (measured 19-21 on 2 ranks;
+    GAMG there took 400-1 666 and failed on 5 slabs)."""
+    rows = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for solver in ("direct", "auto"):
+            info = convection_diffusion_study("sphere3d", 3, [1], comm=comm, solver=solver)
+            rows[solver] = info["levels"][0]
+    auto = rows["auto"]
+    assert auto["solver_used"] == ["iterative"]
+    assert auto["time_point_solver"] == "lu"
+    assert auto["iterative_fallbacks"] == 0
+    assert 5 < auto["iterations"]["max"] <= 25
+    for key in ("e_T", "e_H1", "mass_T"):
+        assert auto[key] == pytest.approx(rows["direct"][key], rel=1e-8)
+
+
 def test_time_point_solves_are_lu_in_2d_and_amg_in_3d() -> None:
     """``time_point_options``: MUMPS (the direct preset's ordering) in 2D, GAMG in 3D, either
     on request, and a clear error for another name."""
