@@ -11,17 +11,11 @@ space with :math:`a + b = p + 1`, in time with :math:`c = r + 1`.
 
 from __future__ import annotations
 
-from mpi4py import MPI
-
 import numpy as np
 import pytest
 
 from dolfinx_st import (
-    SpaceTimeFunctionSpace,
-    SpaceTimeMapping,
-    TimeSlab,
     assemble_scalar,
-    create_box_mesh,
 )
 from dolfinx_st.geometry.slab import gauss_legendre
 
@@ -51,16 +45,6 @@ def _exact(kind, a, b, c):
     if kind == "interface":
         return _time_integral(lambda t: t**c * _edge(t) ** a) / (b + 1)
     raise ValueError(kind)
-
-
-@pytest.fixture(scope="module")
-def space():
-    mesh = create_box_mesh(MPI.COMM_WORLD, (0.0, 0.0), (1.0, 1.0), 0.25, kind="structured")
-    mapping = SpaceTimeMapping(mesh, 1, 1, outside_box="ignore")
-    st = SpaceTimeFunctionSpace(mapping, 2, 2)
-    mapping.update(_front, TimeSlab(T0, T1, 1))
-    st.update()
-    return st
 
 
 def _relative_error(st, measure, kind, a, b, c):
@@ -93,8 +77,8 @@ CASES = [
 
 
 @pytest.mark.parametrize(("kind", "options", "p", "r", "time_control"), CASES)
-def test_measure_exactness(space, kind, options, p, r, time_control):
-    st = space
+def test_measure_exactness(planar_front_space, kind, options, p, r, time_control):
+    st = planar_front_space
     measure = {"Q": st.dQ, "interface": st.dGamma, "end": st.dOmega_end}[kind]
     if options:
         measure = measure(**options)
@@ -109,8 +93,8 @@ def test_measure_exactness(space, kind, options, p, r, time_control):
         assert _relative_error(st, measure, kind, a, b, time_control) > 1e-9
 
 
-def test_measure_options_bad_input(space):
-    st = space
+def test_measure_options_bad_input(planar_front_space):
+    st = planar_front_space
     with pytest.raises(ValueError, match="degree"):
         st.dQ(degree=0)
     with pytest.raises(ValueError, match="time_degree"):
@@ -121,10 +105,10 @@ def test_measure_options_bad_input(space):
         st.dQ(degree=3, metadata={"quadrature_degree": 4})
 
 
-def test_callable_on_a_measure_of_its_own_rule(space):
+def test_callable_on_a_measure_of_its_own_rule(planar_front_space):
     """``st.coefficient(f)`` is sampled on the measure's rule: it gives the UFL integrand's
     value on dQ(degree=3, time_degree=3), also on the cut part."""
-    st = space
+    st = planar_front_space
     f = st.coefficient(lambda x, t: x[0] ** 2 * x[1] * t**3)
     measure = st.dQ(degree=3, time_degree=3)
     sampled = assemble_scalar(st, f * measure)

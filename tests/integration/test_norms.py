@@ -25,12 +25,11 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 import ufl
-from test_exactness import T0, T1, _edge, _exact, _front, _time_integral
+from test_exactness import T1, _edge, _exact, _time_integral
 
 from dolfinx_st import (
     SpaceTimeFunctionSpace,
     SpaceTimeMapping,
-    TimeSlab,
     assemble_scalar,
     create_box_mesh,
     time_slabs,
@@ -38,19 +37,9 @@ from dolfinx_st import (
 from dolfinx_st.integration.norms import SquaredNorm
 
 
-@pytest.fixture(scope="module")
-def space():
-    mesh = create_box_mesh(MPI.COMM_WORLD, (0.0, 0.0), (1.0, 1.0), 0.25, kind="structured")
-    mapping = SpaceTimeMapping(mesh, 1, 1, outside_box="ignore")
-    st = SpaceTimeFunctionSpace(mapping, 2, 2)
-    mapping.update(_front, TimeSlab(T0, T1, 1))
-    st.update()
-    return st
-
-
 @pytest.mark.parametrize("kind", ["Q", "end", "interface"])
-def test_squared_norm_is_exact_on_its_polynomials(space, kind):
-    st = space
+def test_squared_norm_is_exact_on_its_polynomials(planar_front_space, kind):
+    st = planar_front_space
     x = st.x
     measure = {"Q": st.dQ, "end": st.dOmega_end, "interface": st.dGamma}[kind]
     norm = SquaredNorm(st, x[0] * x[1] ** 2 * st.t**2, measure)
@@ -69,8 +58,8 @@ def _steep(st, lam):
     return ufl.exp(lam * (x[0] - 0.3 - 0.2 * st.t)) * (1.0 + 0.0 * x[1])
 
 
-def test_squared_norm_stays_nonnegative_where_the_fitted_rule_does_not(space):
-    st = SpaceTimeFunctionSpace(space.mapping, 1, 1)  # the rule of degree 4
+def test_squared_norm_stays_nonnegative_where_the_fitted_rule_does_not(planar_front_space):
+    st = SpaceTimeFunctionSpace(planar_front_space.mapping, 1, 1)  # the rule of degree 4
     st.update()
     w = _steep(st, 20.0)
     assert assemble_scalar(st, w * w * st.dQ) < 0.0  # the fitted rule's failure
@@ -80,8 +69,8 @@ def test_squared_norm_stays_nonnegative_where_the_fitted_rule_does_not(space):
         assert parts["cut"] >= 0.0
 
 
-def test_squared_norm_of_a_smooth_function(space):
-    st = space
+def test_squared_norm_of_a_smooth_function(planar_front_space):
+    st = planar_front_space
     exact = _time_integral(lambda t: (1.0 - np.exp(-10.0 * _edge(t))) / 10.0)
     assert SquaredNorm(st, _steep(st, 5.0), st.dQ).assemble() == pytest.approx(exact, rel=1e-4)
 
@@ -187,8 +176,8 @@ def test_compiled_cut_projection_is_the_pseudo_inverse_value():
     assert np.all(value <= np.einsum("tcs,itcs->c", mu, v**2) * (1 + 1e-10))
 
 
-def test_squared_norm_degrees_are_bounded_by_the_rule(space):
-    st = space
+def test_squared_norm_degrees_are_bounded_by_the_rule(planar_front_space):
+    st = planar_front_space
     norm = SquaredNorm(st, st.x[0], st.dQ, degrees=(1, 0))
     assert norm.degrees == (1, 0)
     with pytest.raises(ValueError, match="projection's degrees"):
@@ -207,13 +196,13 @@ def test_error_functionals_route_by_dimension():
         resolve_error_functionals("positive", 2)
 
 
-def test_fitted_parts_split_the_functional(space):
+def test_fitted_parts_split_the_functional(planar_front_space):
     """``fitted_parts``: inside (positive rules) + cut = the functional; on the steep w the
     fitted cut part is the negative one (what the guarded routes replace)."""
     from dolfinx_st.integration.compiled import CompiledSpaceTimeForm
     from dolfinx_st.integration.norms import fitted_parts
 
-    st = SpaceTimeFunctionSpace(space.mapping, 1, 1)
+    st = SpaceTimeFunctionSpace(planar_front_space.mapping, 1, 1)
     st.update()
     w = _steep(st, 20.0)
     form = CompiledSpaceTimeForm(st, w * w * st.dQ)
@@ -222,7 +211,7 @@ def test_fitted_parts_split_the_functional(space):
     assert parts["inside"] + parts["cut"] == pytest.approx(assemble_scalar(st, form), rel=1e-12)
 
 
-def test_projection_guard_replaces_a_negative_cut_part(space):
+def test_projection_guard_replaces_a_negative_cut_part(planar_front_space):
     """The projection's nonnegative route: where the fitted cut part of L2(Q_h) is negative
     (a steep target on the rule of degree 4), the slab takes the SquaredNorm value (>= 0)."""
     from dolfinx_st.discretisation.projection import SpaceTimeL2Projection
@@ -233,7 +222,7 @@ def test_projection_guard_replaces_a_negative_cut_part(space):
     results = {}
     for route in ("fitted", "nonnegative"):
         projection = SpaceTimeL2Projection(
-            space.mapping, 1, 1, quadrature_degree=2, error_functionals=route
+            planar_front_space.mapping, 1, 1, quadrature_degree=2, error_functionals=route
         )
         results[route] = projection.solve(steep)
     assert results["fitted"].error_squared < 0.0
