@@ -155,7 +155,9 @@ def resolve_time_point_solver(solver: str, gdim: int, space_degree: int | None =
     ``"lu"`` otherwise: in 2D MUMPS factorises fast, and at :math:`k_s = 3` one GAMG V-cycle
     per time point costs GMRES 527 iterations on a captured sphere3d level-2 slab (71 912
     unknowns, 2 ranks: 60.0 s, 986 MiB per rank) against 22 with LU (14.2 s, 1 080 MiB;
-    MUMPS on the whole slab 26.9 s, 2 214 MiB).
+    MUMPS on the whole slab 26.9 s, 2 214 MiB). At sphere3d k = 3 level 3 (489 876 unknowns
+    per slab, 32 slabs, 2 ranks) LU at the time points takes 23–25 iterations per slab and
+    9 963 MiB per rank at the peak (``dolfinx-st solve --case sphere3d --k 3 --levels 3``).
 
     Raises:
         ValueError: ``solver`` is not a key of :data:`TIME_POINT_SOLVERS`.
@@ -179,7 +181,7 @@ def time_point_options(solver: str, gdim: int, space_degree: int | None = None) 
     - ``"amg"``: one GAMG V-cycle per time point (plain aggregation, threshold 0.02,
       SOR-preconditioned Chebyshev smoothing), a fixed linear operator, so plain GMRES
       stays valid. Good for :math:`k_s = 2`; at :math:`k_s = 3` GMRES takes 527–728
-      iterations per slab (sphere3d levels 1–3), against 19–22 with ``"lu"``. At
+      iterations per slab (sphere3d levels 1–3), against 19–25 with ``"lu"``. At
       :math:`k_s = 2` GMRES takes more iterations than with LU (68–96 over the slabs of
       sphere3d k = 2 levels 2 and 3 on 2 ranks, 237–364 at circle_updown level 5), but in
       3D the set-up is what costs. At sphere3d k = 2 level 3 (37 000 spatial unknowns per
