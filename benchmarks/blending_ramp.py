@@ -1,7 +1,8 @@
 r"""Where smooth blending loses accuracy: the interpolation error of the mapped space by cell class.
 
-For the kite (``benchmarks/ngsxfem_dg_kite.py --export-mesh DIR`` meshes, or ours with
-``--own``) at one level and the slab at ``--slab`` · T, this builds :math:`\Theta_h`
+For the kite (ngsxfem's meshes, exported into ``--mesh-dir`` by ``ngs_mesh.py`` where
+missing, or ours with ``--own``) at one level and the slab at ``--slab`` · T, this builds
+:math:`\Theta_h`
 (:math:`q_s = q_t = k`, limiter 0.5) for FE blending and for smooth blending of each
 ``--wb`` and prints, at :math:`\tau = 1/2`, the error of the nodal interpolant
 :math:`\|I_h(u \circ \Theta_h) \circ \Theta_h^{-1} - u\|_{L^2}` (the approximation of the
@@ -21,13 +22,13 @@ from __future__ import annotations
 
 import argparse
 import warnings
-from pathlib import Path
 
 from mpi4py import MPI
 
 import basix
 import numpy as np
 from dg_circle_updown import load_mesh
+from ngs_venv import ROOT, ensure_meshes
 
 from dolfinx_st.app.cases import load_case
 from dolfinx_st.app.solve import case_mesh
@@ -66,17 +67,17 @@ def main() -> None:
     p.add_argument("--wb", type=float, nargs="+", default=[0.1, 0.25, 0.5])
     p.add_argument("--s", type=int, default=4)
     p.add_argument("--slab", type=float, default=0.5, help="the slab at this fraction of T")
-    p.add_argument("--mesh-dir", default="build/ngs-meshes/kite")
+    p.add_argument("--mesh-dir", default=str(ROOT / "build" / "ngs-meshes" / "kite"))
     p.add_argument("--own", action="store_true", help="our gmsh mesh of the level instead")
     a = p.parse_args()
     warnings.simplefilter("ignore", UserWarning)
     case = load_case("kite")
     comm = MPI.COMM_SELF
-    mesh = (
-        case_mesh(case, comm, a.level)
-        if a.own
-        else load_mesh(comm, Path(a.mesh_dir) / f"kite_level{a.level}.npz")
-    )
+    if a.own:
+        mesh = case_mesh(case, comm, a.level)
+    else:
+        mesh_dir = ensure_meshes("kite", a.mesh_dir, [a.level])
+        mesh = load_mesh(comm, mesh_dir / f"kite_level{a.level}.npz")
     n = case.num_slabs(a.level, exact=False)
     slab = list(time_slabs(case.t_end, n, a.k))[min(n - 1, int(a.slab * n))]
     tau = 0.5

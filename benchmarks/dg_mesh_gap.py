@@ -22,7 +22,7 @@ import warnings
 from pathlib import Path
 
 from dg_circle_updown import load_mesh
-from ngs_venv import DEFAULT_MESH_DIR
+from ngs_venv import DEFAULT_MESH_DIR, ensure_meshes
 
 
 def _cpu() -> float:
@@ -44,6 +44,7 @@ def main() -> None:
 
     warnings.simplefilter("ignore", UserWarning)
     comm = MPI.COMM_WORLD
+    ensure_meshes("circle_updown", args.mesh_dir, [args.level], comm=comm)
     path = Path(args.mesh_dir) / f"circle_updown_level{args.level}.npz"
 
     def netgen(c, level):

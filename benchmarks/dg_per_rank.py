@@ -18,6 +18,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 from dg_circle_updown import MESH_DIR, load_mesh
+from ngs_venv import ensure_meshes
 
 from dolfinx_st.app.solve import convection_diffusion_study
 from dolfinx_st.discretisation import convection_diffusion
@@ -34,6 +35,7 @@ def main() -> None:
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)
     comm = MPI.COMM_WORLD
+    ensure_meshes("circle_updown", args.mesh_dir, [0, args.level], comm=comm)
     sums: dict[str, float] = {}
     step = convection_diffusion.SpaceTimeConvectionDiffusion.step
 

@@ -26,7 +26,7 @@ from dolfinx_st.discretisation.convection_diffusion import SpaceTimeConvectionDi
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dg_circle_updown import load_mesh
-from ngs_venv import DEFAULT_MESH_DIR
+from ngs_venv import DEFAULT_MESH_DIR, ensure_meshes
 
 
 def main() -> None:
@@ -43,13 +43,8 @@ def main() -> None:
     if args.gmsh:
         mesh = case_mesh(case, comm, args.level)
     else:
-        path = Path(args.mesh_dir) / f"circle_updown_level{args.level}.npz"
-        if not path.exists():
-            raise SystemExit(
-                f"{path} is missing: make the meshes with `python benchmarks/dg_circle_updown.py "
-                f"--k 2 --levels {args.level}` (or --mesh-dir DIR)"
-            )
-        mesh = load_mesh(comm, path)
+        ensure_meshes("circle_updown", args.mesh_dir, [args.level], comm=comm)
+        mesh = load_mesh(comm, Path(args.mesh_dir) / f"circle_updown_level{args.level}.npz")
     q_s = args.qs or args.k
     mapping = SpaceTimeMapping(mesh, q_s, args.k, blending=FEBlending(), distance_limiter=0.5)
     solver = SpaceTimeConvectionDiffusion(mapping, case, args.k, args.k)

@@ -33,6 +33,7 @@ sys.path.insert(0, str(HERE))
 
 from _ksp_timing import timed_solve  # noqa: E402
 from dg_circle_updown import MESH_DIR, load_mesh  # noqa: E402
+from ngs_venv import ensure_meshes  # noqa: E402
 
 # variants of the solver's default options (MUMPS LU, QAMD in 2D, no scaling): ICNTL(7)
 ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "metis": 5}
@@ -148,6 +149,7 @@ def main() -> None:
     if args.worker:
         worker(args)
         return
+    ensure_meshes("circle_updown", args.mesh_dir, [0, args.level])  # the workers load them
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
     mpiexec = Path(sys.executable).parent / "mpiexec"
     results = {}

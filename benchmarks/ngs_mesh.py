@@ -19,3 +19,35 @@ def export_mesh(mesh: Any, path: str, box: tuple, **extra: Any) -> None:
     vertices = np.array([v.point for v in mesh.vertices], dtype=np.float64)
     triangles = np.array([[v.nr for v in el.vertices] for el in mesh.Elements(VOL)], dtype=np.int64)
     np.savez(path, vertices=vertices, triangles=triangles, box=np.array(box), **extra)
+
+
+def main() -> None:
+    """``python ngs_mesh.py CASE DIR LEVEL ...``: export the demo meshes of these levels.
+
+    CASE is ``circle_updown`` (``ngsxfem_dg.py``'s mesh) or ``kite``
+    (``ngsxfem_dg_kite.py``'s); the files are ``DIR/{CASE}_level{i}.npz``, as the ngsxfem
+    runs' ``--export-mesh DIR`` writes them. No solve: the mesh only.
+    """
+    import os
+    import sys
+
+    case, directory, *levels = sys.argv[1:]
+    if case == "circle_updown":
+        from ngsxfem_dg import BOX, MAXH, build_mesh
+
+        extra = {"maxh": MAXH}
+    elif case == "kite":
+        from ngsxfem_dg_kite import BOX, build_mesh  # type: ignore[no-redef]
+
+        extra = {}
+    else:
+        raise SystemExit(f"unknown case {case!r}: circle_updown or kite")
+    os.makedirs(directory, exist_ok=True)
+    for level in map(int, levels):
+        path = os.path.join(directory, f"{case}_level{level}.npz")
+        export_mesh(build_mesh(level), path, BOX, **extra)
+        print(f"[ngs] {path}")
+
+
+if __name__ == "__main__":
+    main()

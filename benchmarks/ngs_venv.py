@@ -8,6 +8,7 @@ there is none, makes the venv with a Python 3.11 found on PATH or under pyenv an
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -45,3 +46,37 @@ def ensure_ngs_python(python: str) -> str:
     subprocess.run([_python311(), "-m", "venv", str(venv)], check=True)
     subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "xfem", "ngsolve"], check=True)
     return str(venv / "bin" / "python")
+
+
+def ensure_meshes(
+    case: str, mesh_dir: str | Path, levels, ngs_python: str = DEFAULT_NGS_PYTHON, comm=None
+) -> Path:
+    """``mesh_dir`` with ngsxfem's ``{case}_level{i}.npz`` for every level, exported if missing.
+
+    ``case`` is ``circle_updown`` or ``kite``. A missing file is made by ``ngs_mesh.py`` in
+    the ngsxfem interpreter (:func:`ensure_ngs_python`: the venv is made on first use), the
+    mesh alone, no solve; files already there are kept. Under MPI pass ``comm``: rank 0
+    makes them, the others wait (collective).
+    """
+    directory = Path(mesh_dir)
+    missing = [int(i) for i in levels if not (directory / f"{case}_level{int(i)}.npz").exists()]
+    if comm is not None and comm.size > 1:
+        failed = None
+        if comm.rank == 0:
+            try:
+                ensure_meshes(case, directory, missing, ngs_python)
+            except (OSError, subprocess.CalledProcessError, SystemExit) as error:
+                failed = f"{type(error).__name__}: {error}"
+        failed = comm.bcast(failed, root=0)
+        if failed is not None:
+            raise SystemExit(f"making the ngsxfem meshes failed on rank 0: {failed}")
+        return directory
+    if missing:
+        python = ensure_ngs_python(ngs_python)
+        script = Path(__file__).resolve().parent / "ngs_mesh.py"
+        subprocess.run(
+            [python, str(script), case, str(directory), *map(str, missing)],
+            check=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+    return directory
